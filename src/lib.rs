@@ -1,0 +1,12 @@
+//! railwim: a railway weigh-in-motion station.
+//!
+//! Data flows through the crate in the order of its modules:
+//! - [`model`]: the physics of paper section 3 (rail on discrete sleepers, multibody train,
+//!   wheel–rail contact, measurement chain), which produces synthetic passes;
+//! - [`pass`]: the pass itself, strain channels plus the speed/axle message;
+//! - [`io`]: the pass recording format (MCAP) and plain CSV.
+
+pub mod io;
+pub mod layout;
+pub mod model;
+pub mod pass;

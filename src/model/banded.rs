@@ -1,0 +1,238 @@
+//! Symmetric banded matrices and their Cholesky factorisation.
+//!
+//! The rail beam's mass, stiffness and damping matrices are banded (half-bandwidth 3 for
+//! Hermite elements with two DOFs per node). faer has no banded type, so this module keeps
+//! the lower band in a dense row-major strip and factors it with a banded Cholesky, whose
+//! cost is O(n·kd²) once per run. Solves are O(n·kd), and a windowed solve restricts the
+//! work to the part of the track where a right-hand side and its influence live.
+
+use thiserror::Error;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum BandError {
+    #[error("matrix is not positive definite (pivot {pivot:e} at row {row})")]
+    NotPositiveDefinite { row: usize, pivot: f64 },
+}
+
+/// A symmetric n×n matrix with `kd` sub-diagonals, lower band stored row by row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SymBand {
+    n: usize,
+    kd: usize,
+    /// `data[i * (kd + 1) + kd - (i - j)]` holds A[i][j] for `i - kd <= j <= i`.
+    data: Vec<f64>,
+}
+
+impl SymBand {
+    pub fn zeros(n: usize, kd: usize) -> Self {
+        SymBand {
+            n,
+            kd,
+            data: vec![0.0; n * (kd + 1)],
+        }
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    pub fn kd(&self) -> usize {
+        self.kd
+    }
+
+    #[inline]
+    fn idx(&self, i: usize, j: usize) -> usize {
+        debug_assert!(j <= i && i - j <= self.kd);
+        i * (self.kd + 1) + self.kd - (i - j)
+    }
+
+    /// Entry (i, j); zero outside the band.
+    pub fn get(&self, i: usize, j: usize) -> f64 {
+        let (i, j) = if i >= j { (i, j) } else { (j, i) };
+        if i - j > self.kd {
+            0.0
+        } else {
+            self.data[self.idx(i, j)]
+        }
+    }
+
+    /// Adds `v` to entry (i, j) (and so to (j, i)). Panics if outside the band: a bug.
+    pub fn add(&mut self, i: usize, j: usize, v: f64) {
+        let (i, j) = if i >= j { (i, j) } else { (j, i) };
+        assert!(i - j <= self.kd, "entry ({i},{j}) outside band {}", self.kd);
+        let k = self.idx(i, j);
+        self.data[k] += v;
+    }
+
+    /// `a·self + b·other`, same shape.
+    pub fn combine(&self, a: f64, other: &SymBand, b: f64) -> SymBand {
+        assert_eq!((self.n, self.kd), (other.n, other.kd));
+        SymBand {
+            n: self.n,
+            kd: self.kd,
+            data: self
+                .data
+                .iter()
+                .zip(&other.data)
+                .map(|(x, y)| a * x + b * y)
+                .collect(),
+        }
+    }
+
+    /// y = A·x.
+    pub fn mul(&self, x: &[f64], y: &mut [f64]) {
+        y.iter_mut().for_each(|v| *v = 0.0);
+        self.mul_add(1.0, x, y);
+    }
+
+    /// y += s·A·x.
+    pub fn mul_add(&self, s: f64, x: &[f64], y: &mut [f64]) {
+        let kd = self.kd;
+        for i in 0..self.n {
+            let row = &self.data[i * (kd + 1)..(i + 1) * (kd + 1)];
+            let lo = i.saturating_sub(kd);
+            let xi = x[i];
+            let mut acc = row[kd] * xi;
+            for j in lo..i {
+                let a = row[kd - (i - j)];
+                acc += a * x[j];
+                y[j] += s * a * xi;
+            }
+            y[i] += s * acc;
+        }
+    }
+
+    /// Banded Cholesky A = L·Lᵀ.
+    pub fn cholesky(&self) -> Result<BandCholesky, BandError> {
+        let (n, kd) = (self.n, self.kd);
+        let w = kd + 1;
+        let mut l = self.data.clone();
+        for i in 0..n {
+            let lo = i.saturating_sub(kd);
+            for j in lo..=i {
+                let lo_j = j.saturating_sub(kd);
+                let mut s = l[i * w + kd - (i - j)];
+                for k in lo.max(lo_j)..j {
+                    s -= l[i * w + kd - (i - k)] * l[j * w + kd - (j - k)];
+                }
+                if i == j {
+                    if s <= 0.0 || !s.is_finite() {
+                        return Err(BandError::NotPositiveDefinite { row: i, pivot: s });
+                    }
+                    l[i * w + kd] = s.sqrt();
+                } else {
+                    l[i * w + kd - (i - j)] = s / l[j * w + kd];
+                }
+            }
+        }
+        Ok(BandCholesky { n, kd, l })
+    }
+}
+
+/// The Cholesky factor of a [`SymBand`].
+#[derive(Debug, Clone)]
+pub struct BandCholesky {
+    n: usize,
+    kd: usize,
+    l: Vec<f64>,
+}
+
+impl BandCholesky {
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    /// Solves A·x = b in place.
+    pub fn solve_in_place(&self, b: &mut [f64]) {
+        self.solve_window(b, 0, 0, self.n);
+    }
+
+    /// Solves A·x = b in place for a right-hand side that is zero before `first`, and keeps
+    /// only the part of the solution in `lo..hi` (entries outside are left meaningless).
+    ///
+    /// The forward substitution starts at `first` (exact, since b is zero before it) and
+    /// stops at `hi`; the backward one runs from `hi` down to `lo`. Dropping the forward
+    /// solution beyond `hi` is the only approximation; the influence of a load on the rail
+    /// decays exponentially with distance, so a window a few decay lengths wide past the
+    /// support of b is exact to rounding.
+    pub fn solve_window(&self, b: &mut [f64], first: usize, lo: usize, hi: usize) {
+        let (kd, w) = (self.kd, self.kd + 1);
+        let l = &self.l;
+        let hi = hi.min(self.n);
+        for i in first..hi {
+            let lo_i = i.saturating_sub(kd).max(first);
+            let row = &l[i * w..(i + 1) * w];
+            let mut s = b[i];
+            for j in lo_i..i {
+                s -= row[kd - (i - j)] * b[j];
+            }
+            b[i] = s / row[kd];
+        }
+        for i in (lo..hi).rev() {
+            let mut s = b[i];
+            for k in (i + 1)..(i + 1 + kd).min(hi) {
+                s -= l[k * w + kd - (k - i)] * b[k];
+            }
+            b[i] = s / l[i * w + kd];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn test_matrix(n: usize, kd: usize) -> SymBand {
+        let mut a = SymBand::zeros(n, kd);
+        for i in 0..n {
+            a.add(i, i, 4.0 + (i % 3) as f64);
+            for d in 1..=kd {
+                if i + d < n {
+                    a.add(i + d, i, -1.0 / (d as f64 + 0.5));
+                }
+            }
+        }
+        a
+    }
+
+    #[test]
+    fn cholesky_solves_against_residual() {
+        let a = test_matrix(50, 3);
+        let f = a.cholesky().unwrap();
+        let b: Vec<f64> = (0..50).map(|i| (i as f64 * 0.37).sin()).collect();
+        let mut x = b.clone();
+        f.solve_in_place(&mut x);
+        let mut r = vec![0.0; 50];
+        a.mul(&x, &mut r);
+        for (ri, bi) in r.iter().zip(&b) {
+            assert!((ri - bi).abs() < 1e-12, "{ri} vs {bi}");
+        }
+    }
+
+    #[test]
+    fn windowed_solve_matches_full_solve_near_the_load() {
+        let n = 400;
+        let a = test_matrix(n, 3);
+        let f = a.cholesky().unwrap();
+        let mut full = vec![0.0; n];
+        full[200] = 1.0;
+        let mut win = full.clone();
+        f.solve_in_place(&mut full);
+        f.solve_window(&mut win, 200, 120, 280);
+        for i in 150..250 {
+            assert!((full[i] - win[i]).abs() < 1e-14, "row {i}");
+        }
+    }
+
+    #[test]
+    fn indefinite_matrix_is_reported() {
+        let mut a = SymBand::zeros(3, 1);
+        a.add(0, 0, 1.0);
+        a.add(1, 1, -1.0);
+        a.add(2, 2, 1.0);
+        assert!(matches!(
+            a.cholesky(),
+            Err(BandError::NotPositiveDefinite { row: 1, .. })
+        ));
+    }
+}

@@ -1,0 +1,475 @@
+//! Time integration of the coupled track–train system along one rail.
+//!
+//! Scheme: BDF2 on M·ü + C·u̇ + K·u = f. It is second order and L-stable. L-stability
+//! matters here: the Rayleigh term β_r·K (Eq. 2) makes the high rail modes overdamped
+//! with poles near −β_r·ω², up to 10⁸ s⁻¹ on a fine mesh. Trapezoidal Newmark rings on
+//! such modes (amplification → −1), and generalised-α amplified them in our probes
+//! (see `docs/model.md`). BDF2 damps them in one step and keeps the slow pole −1/β_r
+//! (the speed-dependent lag of the strain peak) accurate.
+//!
+//! Structure per step (dt constant, so the effective matrices are constant):
+//! - the rail's effective matrix B = K + c·C + c²·M (c = 3/(2dt)) is banded and factored
+//!   once per run;
+//! - each vehicle's D = K_v + c·C_v + c²·M_v is factored once (nalgebra, small blocks);
+//! - the moving wheels couple the two through the contact springs of Eqs. 6–9 (one
+//!   rank-one term per wheel, which moves). They are eliminated exactly by a Schur
+//!   complement on the contact forces P: (I + HᵀB⁻¹G + S·Y)·P = b, where the entries of
+//!   B⁻¹ come from cached columns near the wheels. This system has one row per wheel.
+//! - Loss of contact is a unilateral constraint: wheels whose force would be tensile are
+//!   set free (P = 0) and the step is solved again.
+//!
+//! The contact damping uses the total time derivative of the mean rail displacement under
+//! the moving segment, ḟ = gᵀu̇ + V·(∂g/∂x)ᵀu.
+
+use std::collections::HashMap;
+
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
+
+use super::banded::BandCholesky;
+use super::statics::static_equilibrium;
+use super::track::{hermite, SparseVec, Track};
+use super::vehicle::{Axle, HalfVehicle};
+use super::ModelError;
+
+/// Longitudinal motion of the train: first-axle position x(t) = x₀ + V₀t + ½at².
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Kinematics {
+    /// Position of the first axle at t = 0, m.
+    pub first_axle: f64,
+    /// Speed at t = 0, m/s.
+    pub speed: f64,
+    /// Constant acceleration, m/s².
+    pub accel: f64,
+}
+
+impl Kinematics {
+    pub fn travel(&self, t: f64) -> f64 {
+        self.speed * t + 0.5 * self.accel * t * t
+    }
+
+    pub fn speed_at(&self, t: f64) -> f64 {
+        self.speed + self.accel * t
+    }
+
+    /// First time at which the train has travelled `distance` (None if it never does).
+    pub fn time_to_travel(&self, distance: f64) -> Option<f64> {
+        if self.accel.abs() < 1e-12 {
+            return (self.speed > 0.0).then(|| distance / self.speed);
+        }
+        let disc = self.speed * self.speed + 2.0 * self.accel * distance;
+        if disc < 0.0 {
+            return None;
+        }
+        let t = (-self.speed + disc.sqrt()) / self.accel;
+        (t >= 0.0).then_some(t)
+    }
+}
+
+/// What to integrate and what to record.
+pub struct RunRequest<'a> {
+    pub track: &'a Track,
+    pub vehicles: &'a [HalfVehicle],
+    pub axles: &'a [Axle],
+    pub kinematics: Kinematics,
+    /// Simulated time, s.
+    pub duration: f64,
+    /// Output sample rate, Hz.
+    pub output_rate: f64,
+    /// Largest integration step, s (the step divides the output period exactly).
+    pub dt_max: f64,
+    /// Rail-foot strain is recorded at these track positions.
+    pub points: &'a [f64],
+    /// Also record every wheel's contact force.
+    pub record_contact: bool,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone)]
+pub struct RunOutput {
+    /// Rail-foot strain (dimensionless) per point, per output sample from t = 0.
+    pub strain: Vec<Vec<f64>>,
+    /// Contact force per axle per output sample (N), when requested.
+    pub contact: Vec<Vec<f64>>,
+    /// Contact forces in the initial static equilibrium, N.
+    pub static_contact: Vec<f64>,
+    /// Integration step used, s.
+    pub dt: f64,
+    pub steps: usize,
+}
+
+/// Distance beyond which the one-step influence of a load on the rail is below rounding:
+/// the effective matrix's Green's function decays like e^(−λx) with λ ≥ 1.5 m⁻¹ for
+/// dt ≤ 1 ms, so e^(−λ·25) < 1e−16.
+const INFLUENCE_RADIUS: f64 = 25.0;
+
+/// Cached columns of B⁻¹, each kept only within `INFLUENCE_RADIUS` of its DOF.
+struct ColumnCache {
+    cols: HashMap<usize, (usize, Vec<f64>)>,
+    scratch: Vec<f64>,
+}
+
+impl ColumnCache {
+    fn ensure(&mut self, j: usize, factor: &BandCholesky, track: &Track) {
+        if self.cols.contains_key(&j) {
+            return;
+        }
+        let nodes = &track.mesh.nodes;
+        let x = nodes[j / 2];
+        let lo = 2 * nodes.partition_point(|&p| p < x - INFLUENCE_RADIUS);
+        let hi = (2 * nodes.partition_point(|&p| p <= x + INFLUENCE_RADIUS)).min(factor.n());
+        let b = &mut self.scratch;
+        b[lo..hi].iter_mut().for_each(|v| *v = 0.0);
+        b[j] = 1.0;
+        factor.solve_window(b, j, lo, hi);
+        self.cols.insert(j, (lo, b[lo..hi].to_vec()));
+    }
+
+    fn get(&self, i: usize, j: usize) -> f64 {
+        let (lo, col) = &self.cols[&j];
+        if i >= *lo && i - lo < col.len() {
+            col[i - lo]
+        } else {
+            0.0
+        }
+    }
+
+    /// Drops columns of DOFs behind position `x` (no wheel will come back to them).
+    fn evict_behind(&mut self, track: &Track, x: f64) {
+        let nodes = &track.mesh.nodes;
+        self.cols.retain(|&j, _| nodes[j / 2] >= x);
+    }
+}
+
+struct VehicleStep {
+    chol: Cholesky<f64, Dyn>,
+    /// D⁻¹·E: response of every DOF to a unit upward force on each wheel.
+    g: DMatrix<f64>,
+    /// Eᵀ·D⁻¹·E.
+    y: DMatrix<f64>,
+}
+
+/// Integrates one rail's pass from the static equilibrium.
+pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput, ModelError> {
+    let track = req.track;
+    let n = track.n_dofs();
+    for (field, v) in [
+        ("duration", req.duration),
+        ("output_rate", req.output_rate),
+        ("dt_max", req.dt_max),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(ModelError::Setting {
+                field,
+                value: v,
+                why: "must be a positive finite number",
+            });
+        }
+    }
+    let period = 1.0 / req.output_rate;
+    let substeps = (period / req.dt_max - 1e-9).ceil().max(1.0) as usize;
+    let dt = period / substeps as f64;
+    let samples = (req.duration * req.output_rate).floor() as usize + 1;
+    let steps = (samples - 1) * substeps;
+    let kin = req.kinematics;
+    let t_end = (samples - 1) as f64 * period;
+    if kin.speed_at(t_end) <= 0.0 || kin.speed <= 0.0 {
+        return Err(ModelError::Setting {
+            field: "speed",
+            value: kin.speed_at(t_end),
+            why: "the train must keep moving forward during the run",
+        });
+    }
+
+    // Wheels: (vehicle, local DOF, axle), in train order.
+    let mut wheels = Vec::new();
+    for (vi, v) in req.vehicles.iter().enumerate() {
+        for (&d, &a) in v.wheel_dofs.iter().zip(&v.axles) {
+            wheels.push((vi, d, a));
+        }
+    }
+    let nw = wheels.len();
+    let x0: Vec<f64> = req
+        .axles
+        .iter()
+        .map(|a| kin.first_axle - a.behind_first)
+        .collect();
+    let strain_fns: Vec<SparseVec> = req
+        .points
+        .iter()
+        .map(|&p| track.strain_functional(p))
+        .collect::<Result<_, _>>()?;
+
+    // Static equilibrium and the convected initial velocity of the rail.
+    let st = static_equilibrium(track, req.vehicles, req.axles, &x0)?;
+    let mut u = st.track.clone();
+    let mut v = convected_velocity(track, &u, kin.speed);
+    let mut q: Vec<DVector<f64>> = st.vehicles.clone();
+    let mut qd: Vec<DVector<f64>> = q.iter().map(|x| DVector::zeros(x.len())).collect();
+    let mut u_prev: Vec<f64> = u.iter().zip(&v).map(|(a, b)| a - dt * b).collect();
+    let mut v_prev = v.clone();
+    let mut q_prev = q.clone();
+    let mut qd_prev = qd.clone();
+
+    // Constant effective matrices.
+    let c1 = 1.5 / dt;
+    let b_eff = track
+        .stiffness
+        .combine(1.0, &track.damping, c1)
+        .combine(1.0, &track.mass, c1 * c1);
+    let factor = b_eff
+        .cholesky()
+        .map_err(|e| ModelError::Numeric(format!("rail effective matrix: {e}")))?;
+    let mut vsteps = Vec::with_capacity(req.vehicles.len());
+    for veh in req.vehicles {
+        let d = &veh.stiffness + &veh.damping * c1 + &veh.mass * (c1 * c1);
+        let chol = Cholesky::new(d).ok_or_else(|| {
+            ModelError::Numeric(format!(
+                "vehicle {}: effective matrix not positive definite",
+                veh.id
+            ))
+        })?;
+        let nv = veh.n_dofs();
+        let mut e = DMatrix::zeros(nv, veh.wheel_dofs.len());
+        for (k, &w) in veh.wheel_dofs.iter().enumerate() {
+            e[(w, k)] = 1.0;
+        }
+        let g = chol.solve(&e);
+        let y = e.transpose() * &g;
+        vsteps.push(VehicleStep { chol, g, y });
+    }
+    // Index of each wheel within its vehicle.
+    let local: Vec<usize> = {
+        let mut c = vec![0usize; req.vehicles.len()];
+        wheels
+            .iter()
+            .map(|&(vi, _, _)| {
+                c[vi] += 1;
+                c[vi] - 1
+            })
+            .collect()
+    };
+
+    let mut cache = ColumnCache {
+        cols: HashMap::new(),
+        scratch: vec![0.0; n],
+    };
+    let mut out = RunOutput {
+        strain: vec![Vec::with_capacity(samples); req.points.len()],
+        contact: if req.record_contact {
+            vec![Vec::with_capacity(samples); nw]
+        } else {
+            Vec::new()
+        },
+        static_contact: st.contact_forces.clone(),
+        dt,
+        steps,
+    };
+    for (s, f) in out.strain.iter_mut().zip(&strain_fns) {
+        s.push(f.dot(&u));
+    }
+    if req.record_contact {
+        for (k, &(_, _, a)) in wheels.iter().enumerate() {
+            out.contact[k].push(st.contact_forces[a]);
+        }
+    }
+
+    let mut vhat = vec![0.0; n];
+    let mut work = vec![0.0; n];
+    let mut rt = vec![0.0; n];
+    let mut z = vec![0.0; n];
+    let mut active = vec![true; nw];
+    let mut patches: Vec<(SparseVec, SparseVec)> = Vec::with_capacity(nw);
+    let mut h: Vec<SparseVec> = Vec::with_capacity(nw);
+    let mut a_p = DMatrix::<f64>::zeros(nw, nw);
+    let mut w_mat = DMatrix::<f64>::zeros(nw, nw);
+    let mut rhs0 = DVector::<f64>::zeros(nw);
+    let mut s_w = vec![0.0; nw];
+    let mut y0 = vec![0.0; nw];
+    let mut q0: Vec<DVector<f64>> = q.clone();
+    let report_every = (steps / 200).max(1);
+
+    for step in 1..=steps {
+        let t = step as f64 * dt;
+        let travel = kin.travel(t);
+        let speed = kin.speed_at(t);
+
+        // History terms: u̇ = c1·u + v̂, ü = c1·u̇ + â.
+        for i in 0..n {
+            vhat[i] = (-4.0 * u[i] + u_prev[i]) / (2.0 * dt);
+            let ahat = (-4.0 * v[i] + v_prev[i]) / (2.0 * dt);
+            work[i] = c1 * vhat[i] + ahat;
+        }
+        // r_t = −C·v̂ − M·(c1·v̂ + â)
+        track.mass.mul(&work, &mut rt);
+        rt.iter_mut().for_each(|x| *x = -*x);
+        track.damping.mul_add(-1.0, &vhat, &mut rt);
+        z.copy_from_slice(&rt);
+        factor.solve_in_place(&mut z);
+
+        // Vehicles.
+        let mut vhat_v: Vec<DVector<f64>> = Vec::with_capacity(req.vehicles.len());
+        for (vi, veh) in req.vehicles.iter().enumerate() {
+            let vh = (&q[vi] * -4.0 + &q_prev[vi]) / (2.0 * dt);
+            let ah = (&qd[vi] * -4.0 + &qd_prev[vi]) / (2.0 * dt);
+            let r = &veh.load - &veh.damping * &vh - &veh.mass * (&vh * c1 + ah);
+            q0[vi] = vsteps[vi].chol.solve(&r);
+            vhat_v.push(vh);
+        }
+
+        // Contact patches, their DOF columns of B⁻¹, and the wheel-force system.
+        patches.clear();
+        h.clear();
+        for (k, &(vi, d, a)) in wheels.iter().enumerate() {
+            let x = x0[a] + travel;
+            let c = &req.axles[a].contact;
+            let (g, dg) = track
+                .patch(x, c.segment)
+                .map_err(|_| ModelError::OffTrack {
+                    axle: a + 1,
+                    position: x,
+                    time: t,
+                })?;
+            s_w[k] = c.stiffness + c.damping * c1;
+            let mut hk = g.clone();
+            hk.val.iter_mut().for_each(|x| *x *= s_w[k]);
+            for (&i, &dv) in dg.idx.iter().zip(&dg.val) {
+                match hk.idx.iter().position(|&j| j == i) {
+                    Some(p) => hk.val[p] += c.damping * speed * dv,
+                    None => {
+                        hk.idx.push(i);
+                        hk.val.push(c.damping * speed * dv);
+                    }
+                }
+            }
+            for &j in &g.idx {
+                cache.ensure(j, &factor, track);
+            }
+            y0[k] = q0[vi][d];
+            rhs0[k] = hk.dot(&z) - s_w[k] * y0[k] + c.damping * (g.dot(&vhat) - vhat_v[vi][d]);
+            patches.push((g, dg));
+            h.push(hk);
+        }
+        for wi in 0..nw {
+            let xw = x0[wheels[wi].2] + travel;
+            for vj in 0..nw {
+                let xv = x0[wheels[vj].2] + travel;
+                let mut acc = 0.0;
+                if (xw - xv).abs() <= INFLUENCE_RADIUS {
+                    let gv = &patches[vj].0;
+                    for (&i, &hi) in h[wi].idx.iter().zip(&h[wi].val) {
+                        for (&j, &gj) in gv.idx.iter().zip(&gv.val) {
+                            acc += hi * gj * cache.get(i, j);
+                        }
+                    }
+                }
+                if wheels[wi].0 == wheels[vj].0 {
+                    acc += s_w[wi] * vsteps[wheels[wi].0].y[(local[wi], local[vj])];
+                }
+                w_mat[(wi, vj)] = acc;
+            }
+        }
+        // Active-set loop for the unilateral contact.
+        let mut p = DVector::<f64>::zeros(nw);
+        for _ in 0..=nw {
+            for wi in 0..nw {
+                for vj in 0..nw {
+                    a_p[(wi, vj)] = if active[wi] { w_mat[(wi, vj)] } else { 0.0 };
+                }
+                a_p[(wi, wi)] += 1.0;
+            }
+            let b = DVector::from_fn(nw, |i, _| if active[i] { rhs0[i] } else { 0.0 });
+            p = a_p.clone().lu().solve(&b).ok_or_else(|| {
+                ModelError::Numeric(format!("singular contact system at t = {t} s"))
+            })?;
+            let mut changed = false;
+            for wi in 0..nw {
+                let lin = rhs0[wi] - (w_mat.row(wi) * &p)[0];
+                if active[wi] && p[wi] < 0.0 {
+                    active[wi] = false;
+                    changed = true;
+                } else if !active[wi] && lin > 0.0 {
+                    active[wi] = true;
+                    changed = true;
+                }
+            }
+            if !changed {
+                break;
+            }
+        }
+
+        // New state: u = z − Σ P_v·B⁻¹g_v, q = q0 + D⁻¹E·P.
+        std::mem::swap(&mut u_prev, &mut u);
+        std::mem::swap(&mut v_prev, &mut v);
+        u.copy_from_slice(&z);
+        for (k, (g, _)) in patches.iter().enumerate() {
+            if p[k] == 0.0 {
+                continue;
+            }
+            for (&j, &gj) in g.idx.iter().zip(&g.val) {
+                let (lo, col) = &cache.cols[&j];
+                let s = p[k] * gj;
+                for (ui, ci) in u[*lo..*lo + col.len()].iter_mut().zip(col) {
+                    *ui -= s * ci;
+                }
+            }
+        }
+        for i in 0..n {
+            v[i] = c1 * u[i] + vhat[i];
+        }
+        for (vi, _) in req.vehicles.iter().enumerate() {
+            let idx: Vec<usize> = (0..nw).filter(|&k| wheels[k].0 == vi).collect();
+            let pv = DVector::from_fn(idx.len(), |i, _| p[idx[i]]);
+            let qn = &q0[vi] + &vsteps[vi].g * pv;
+            let qdn = &qn * c1 + &vhat_v[vi];
+            q_prev[vi] = std::mem::replace(&mut q[vi], qn);
+            qd_prev[vi] = std::mem::replace(&mut qd[vi], qdn);
+        }
+        if step % substeps == 0 {
+            for (s, f) in out.strain.iter_mut().zip(&strain_fns) {
+                s.push(f.dot(&u));
+            }
+            if req.record_contact {
+                for k in 0..nw {
+                    out.contact[k].push(p[k]);
+                }
+            }
+        }
+        if step % 64 == 0 {
+            let last = x0.iter().cloned().fold(f64::INFINITY, f64::min) + travel;
+            cache.evict_behind(track, last - 1.0);
+        }
+        if step % report_every == 0 {
+            progress(step as f64 / steps as f64);
+        }
+        if u[0].is_nan() {
+            return Err(ModelError::Numeric(format!(
+                "solution diverged at t = {t} s"
+            )));
+        }
+    }
+    progress(1.0);
+    Ok(out)
+}
+
+/// Rail velocity of a load pattern translating at `speed`: u̇ = −V·∂u/∂x, i.e.
+/// v̇ = −V·θ and θ̇ = −V·v″ (the nodal curvature averaged over the adjacent elements).
+pub fn convected_velocity(track: &Track, u: &[f64], speed: f64) -> Vec<f64> {
+    let nodes = &track.mesh.nodes;
+    let nn = nodes.len();
+    let mut curv = vec![0.0; nn];
+    let mut count = vec![0.0; nn];
+    for e in 0..nn - 1 {
+        let h = nodes[e + 1] - nodes[e];
+        for (node, xi) in [(e, 0.0), (e + 1, 1.0)] {
+            let (_, _, dd) = hermite(h, xi);
+            curv[node] += (0..4).map(|k| dd[k] * u[2 * e + k]).sum::<f64>();
+            count[node] += 1.0;
+        }
+    }
+    let mut v = vec![0.0; 2 * nn];
+    for i in 0..nn {
+        v[2 * i] = -speed * u[2 * i + 1];
+        v[2 * i + 1] = -speed * curv[i] / count[i];
+    }
+    v
+}

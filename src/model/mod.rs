@@ -1,0 +1,36 @@
+//! The physical model of paper section 3: the rail on discrete sleepers ([`track`]), the
+//! multibody train ([`vehicle`]), their coupled static equilibrium ([`statics`]), the
+//! time integration with moving wheel–rail contact ([`integrator`]), the measurement
+//! chain ([`measurement`]) and the whole simulated pass ([`simulate`]).
+
+pub mod banded;
+pub mod integrator;
+pub mod measurement;
+pub mod simulate;
+pub mod statics;
+pub mod track;
+pub mod vehicle;
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ModelError {
+    #[error(transparent)]
+    Track(#[from] track::TrackError),
+    #[error(transparent)]
+    Train(#[from] vehicle::TrainError),
+    #[error("setting `{field}` = {value} is invalid: {why}")]
+    Setting {
+        field: &'static str,
+        value: f64,
+        why: &'static str,
+    },
+    #[error("axle {axle} reaches {position:.3} m at t = {time:.3} s, beyond the end of the track")]
+    OffTrack {
+        axle: usize,
+        position: f64,
+        time: f64,
+    },
+    #[error("numerical failure: {0}")]
+    Numeric(String),
+}

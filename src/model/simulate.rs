@@ -1,0 +1,298 @@
+//! A whole simulated pass: both rails integrated, the measurement chain applied, and the
+//! result packed as a [`PassRecording`] with its ground truth.
+//!
+//! The model is planar, so each rail is simulated on its own with that side's wheel loads
+//! (equal unless the train description gives a left/right share), and each channel gets
+//! its own noise stream.
+
+use serde::{Deserialize, Serialize};
+
+use super::integrator::{run, Kinematics, RunOutput, RunRequest};
+use super::measurement::{
+    add_strain_noise, position_errors, Butterworth2, Disturbances, FilterStart, Uniform,
+    STREAM_POSITIONS, STREAM_STRAIN_BASE,
+};
+use super::track::{Mesh, MeshParams, Track, TrackParams};
+use super::vehicle::{Train, TrainSpec};
+use super::ModelError;
+use crate::layout::Layout;
+use crate::pass::{
+    AxleTruth, Direction, GroundTruth, PassRecording, Side, StrainChannel, TrainMessage,
+};
+
+/// 2026-01-01T00:00:00Z, the default time origin of simulated passes, ns.
+pub const DEFAULT_T0_NS: u64 = 1_767_225_600_000_000_000;
+
+/// How to simulate a pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimulationSpec {
+    pub station: String,
+    pub pass_id: String,
+    pub track: TrackParams,
+    pub mesh: MeshParams,
+    /// Train speed at t = 0, m/s.
+    pub speed: f64,
+    /// Constant acceleration, m/s² (negative: braking).
+    pub accel: f64,
+    /// Position of the first axle at t = 0, m. Default: `lead` before the first point.
+    pub first_axle: Option<f64>,
+    /// Default distance from the first axle at t = 0 to the first measure point, m
+    /// (the paper's benchmark: 60.3 − 52.15).
+    pub lead: f64,
+    /// The run ends when the last axle is this far past the last measure point, m.
+    pub tail: f64,
+    /// Output sample rate, Hz.
+    pub rate: f64,
+    /// Largest integration step, s.
+    pub dt_max: f64,
+    /// Butterworth cut-off f_n, Hz (Eq. 11); None: no filter.
+    pub cutoff: Option<f64>,
+    /// Table 6 disturbances (Eqs. 10, 12); None: none.
+    pub noise: Option<Disturbances>,
+    pub seed: u64,
+    /// Time of t = 0, ns since the Unix epoch.
+    pub t0_ns: u64,
+    /// Integrate the two rails on two threads.
+    pub parallel: bool,
+}
+
+impl Default for SimulationSpec {
+    fn default() -> Self {
+        SimulationSpec {
+            station: "sim".into(),
+            pass_id: "sim-1".into(),
+            track: TrackParams::default(),
+            mesh: MeshParams::default(),
+            speed: 10.0,
+            accel: 0.0,
+            first_axle: None,
+            lead: 8.15,
+            tail: 2.4,
+            rate: 1000.0,
+            dt_max: 2.5e-4,
+            cutoff: None,
+            noise: None,
+            seed: 1,
+            t0_ns: DEFAULT_T0_NS,
+            parallel: true,
+        }
+    }
+}
+
+/// A simulated pass.
+#[derive(Debug, Clone)]
+pub struct SimulatedPass {
+    pub recording: PassRecording,
+    /// Noise-free, unfiltered strain per channel (same order as the recording), µε.
+    pub clean: Vec<Vec<f64>>,
+    /// Raw integrator output per side (left, right).
+    pub runs: Vec<RunOutput>,
+    pub track: TrackParams,
+    pub n_dofs: usize,
+}
+
+/// Simulates one pass of `train` over `layout`.
+pub fn simulate(
+    train_spec: &TrainSpec,
+    layout: &Layout,
+    spec: &SimulationSpec,
+    progress: &(dyn Fn(f64) + Sync),
+) -> Result<SimulatedPass, ModelError> {
+    for (field, v) in [
+        ("speed", spec.speed),
+        ("rate", spec.rate),
+        ("dt_max", spec.dt_max),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(ModelError::Setting {
+                field,
+                value: v,
+                why: "must be a positive finite number",
+            });
+        }
+    }
+    if !spec.accel.is_finite() {
+        return Err(ModelError::Setting {
+            field: "accel",
+            value: spec.accel,
+            why: "must be finite",
+        });
+    }
+    if let Some(fc) = spec.cutoff {
+        if !(fc > 0.0 && fc < 0.5 * spec.rate) {
+            return Err(ModelError::Setting {
+                field: "cutoff",
+                value: fc,
+                why: "must lie between 0 and half the sample rate",
+            });
+        }
+    }
+    let train = Train::build(train_spec)?;
+    let (p_first, p_last) = layout.extent();
+    let x0 = spec.first_axle.unwrap_or(p_first - spec.lead);
+    let span = train.axle_span();
+    let kin = Kinematics {
+        first_axle: x0,
+        speed: spec.speed,
+        accel: spec.accel,
+    };
+    let distance = (p_last + spec.tail) - (x0 - span);
+    let duration = kin.time_to_travel(distance).ok_or(ModelError::Setting {
+        field: "accel",
+        value: spec.accel,
+        why: "the train stops before its last axle has passed the measure points",
+    })?;
+    let travelled = kin.travel(duration);
+    let track_params = spec.track.covering(x0 - span - 2.0, x0 + travelled + 2.4);
+    let points = layout.positions();
+    let mesh = Mesh::build(&track_params, &spec.mesh, &points)?;
+    let track = Track::assemble(&track_params, mesh)?;
+    let n_dofs = track.n_dofs();
+
+    let request = |side: Side| RunRequest {
+        track: &track,
+        vehicles: train.half_vehicles(side),
+        axles: &train.axles,
+        kinematics: kin,
+        duration,
+        output_rate: spec.rate,
+        dt_max: spec.dt_max,
+        points: &points,
+        record_contact: false,
+    };
+    let runs: Vec<RunOutput> = if spec.parallel {
+        let (left, right) = std::thread::scope(|s| {
+            let l = s.spawn(|| run(&request(Side::Left), &mut |f| progress(f)));
+            let r = run(&request(Side::Right), &mut |_| {});
+            (l.join(), r)
+        });
+        let left = left.map_err(|_| ModelError::Numeric("left-rail run panicked".into()))??;
+        vec![left, right?]
+    } else {
+        let left = run(&request(Side::Left), &mut |f| progress(0.5 * f))?;
+        let right = run(&request(Side::Right), &mut |f| progress(0.5 + 0.5 * f))?;
+        vec![left, right]
+    };
+
+    // Channels: every point, left then right, through the measurement chain.
+    let filter = match spec.cutoff {
+        Some(fc) => Some(
+            Butterworth2::low_pass(fc, spec.rate).ok_or(ModelError::Setting {
+                field: "cutoff",
+                value: fc,
+                why: "cannot design the filter",
+            })?,
+        ),
+        None => None,
+    };
+    let mut channels = Vec::new();
+    let mut clean = Vec::new();
+    for (pi, p) in layout.points.iter().enumerate() {
+        for (si, side) in Side::BOTH.into_iter().enumerate() {
+            let micro: Vec<f64> = runs[si].strain[pi].iter().map(|e| e * 1e6).collect();
+            let mut samples = match &filter {
+                Some(f) => f.apply(&micro, FilterStart::SteadyState),
+                None => micro.clone(),
+            };
+            if let Some(d) = &spec.noise {
+                let mut rng = Uniform::new(spec.seed, STREAM_STRAIN_BASE + (2 * pi + si) as u64);
+                let dm = Disturbances {
+                    strain_mean: d.strain_mean * 1e6,
+                    strain_amplitude: d.strain_amplitude * 1e6,
+                    ..*d
+                };
+                add_strain_noise(&mut samples, &dm, &mut rng);
+            }
+            clean.push(micro);
+            channels.push(StrainChannel {
+                point: p.id.clone(),
+                position_m: p.position,
+                side,
+                sample_rate_hz: spec.rate,
+                start_ns: spec.t0_ns,
+                samples,
+            });
+        }
+    }
+
+    // The speed/axle message, with Eq. (10) errors on the axle positions.
+    let n_axles = train.axles.len();
+    let errors = match &spec.noise {
+        Some(d) => position_errors(n_axles, d, &mut Uniform::new(spec.seed, STREAM_POSITIONS)),
+        None => vec![0.0; n_axles],
+    };
+    let measured: Vec<f64> = train
+        .axles
+        .iter()
+        .zip(&errors)
+        .map(|(a, e)| x0 - a.behind_first + e)
+        .collect();
+    let det = layout.detector_position;
+    let passage = |x_axle0: f64| -> f64 {
+        // Time at which an axle starting at x_axle0 passes the detector (extrapolated
+        // backwards with the same kinematics when it is already past at t = 0).
+        let d = det - x_axle0;
+        if spec.accel.abs() < 1e-12 {
+            d / spec.speed
+        } else {
+            let disc = (spec.speed * spec.speed + 2.0 * spec.accel * d).max(0.0);
+            (-spec.speed + disc.sqrt()) / spec.accel
+        }
+    };
+    let to_ns = |t: f64| (spec.t0_ns as f64 + t * 1e9).round() as u64;
+    let times: Vec<f64> = measured.iter().map(|&x| passage(x)).collect();
+    let message = TrainMessage {
+        train_id: spec.pass_id.clone(),
+        speed_mps: spec.speed,
+        direction: Direction::Up,
+        reference_position_m: det,
+        first_axle_time_ns: to_ns(times[0]),
+        axle_distances_m: measured.iter().map(|x| measured[0] - x).collect(),
+        axle_times_ns: Some(times.iter().map(|&t| to_ns(t)).collect()),
+        axle_speeds_mps: Some(times.iter().map(|&t| kin.speed_at(t)).collect()),
+    };
+
+    let left = train.static_wheel_loads(Side::Left);
+    let right = train.static_wheel_loads(Side::Right);
+    let axles = train
+        .axles
+        .iter()
+        .enumerate()
+        .map(|(k, a)| AxleTruth {
+            vehicle: a.vehicle,
+            left_n: left[k],
+            right_n: right[k],
+            initial_position_m: x0 - a.behind_first,
+        })
+        .collect();
+    let model = serde_json::json!({
+        "train": train_spec,
+        "layout": layout,
+        "simulation": spec,
+        "track_used": track_params,
+        "n_dofs": n_dofs,
+        "dt": runs[0].dt,
+        "steps": runs[0].steps,
+        "duration_s": duration,
+    });
+    Ok(SimulatedPass {
+        recording: PassRecording {
+            station: spec.station.clone(),
+            pass_id: spec.pass_id.clone(),
+            channels,
+            train: message,
+            truth: Some(GroundTruth {
+                axles,
+                t0_ns: spec.t0_ns,
+                speed_mps: spec.speed,
+                acceleration_mps2: spec.accel,
+                model,
+            }),
+        },
+        clean,
+        runs,
+        track: track_params,
+        n_dofs,
+    })
+}

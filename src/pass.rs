@@ -1,0 +1,155 @@
+//! The pass: everything the station knows about one train passing the measure points.
+//!
+//! This is the in-memory form of the *pass recording format* (see `docs/formats.md`):
+//! strain channels (one per measure point and rail side), the speed/axle message (the
+//! paper's external inputs V, n, x_a), and, for simulated passes only, the ground truth.
+//! The simulator produces it, the MCAP recorder writes it, `replay` and `estimate` read it.
+
+use serde::{Deserialize, Serialize};
+
+/// Rail side of a strain channel or a wheel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Side {
+    Left,
+    Right,
+}
+
+impl Side {
+    pub const BOTH: [Side; 2] = [Side::Left, Side::Right];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Side::Left => "left",
+            Side::Right => "right",
+        }
+    }
+}
+
+impl std::fmt::Display for Side {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// One contiguous record of rail-foot strain at one measure point on one rail.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StrainChannel {
+    /// Measure point identifier, e.g. `m1`.
+    pub point: String,
+    /// Longitudinal position of the measure point along the track, m.
+    pub position_m: f64,
+    pub side: Side,
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+    /// Time of the first sample, ns since the Unix epoch.
+    pub start_ns: u64,
+    /// Rail-foot longitudinal strain, microstrain (µε), tension positive.
+    pub samples: Vec<f64>,
+}
+
+impl StrainChannel {
+    /// Time of sample `k`, ns since the Unix epoch.
+    pub fn sample_time_ns(&self, k: usize) -> u64 {
+        self.start_ns + ((k as f64) * 1e9 / self.sample_rate_hz).round() as u64
+    }
+}
+
+/// Direction of travel relative to increasing track position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Direction {
+    /// Towards increasing track position (the measure points are passed in order m1, m2, ...).
+    Up,
+    /// Towards decreasing track position.
+    Down,
+}
+
+/// The speed/axle message: what the wheel detectors tell the station about a train.
+///
+/// These are the paper's external inputs (V, n, x_a): the speed, the axle count and each
+/// axle's distance behind the first axle, anchored in time by the instant at which the
+/// first axle passes a reference position (the wheel detector).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainMessage {
+    /// Train identifier assigned by the station or the interlocking.
+    pub train_id: String,
+    /// Mean train speed through the site, m/s (positive).
+    pub speed_mps: f64,
+    pub direction: Direction,
+    /// Track position of the reference point (wheel detector), m.
+    pub reference_position_m: f64,
+    /// Time at which the first axle passes the reference position, ns since the Unix epoch.
+    pub first_axle_time_ns: u64,
+    /// Distance of every axle behind the first one, m, in running order (first entry 0).
+    pub axle_distances_m: Vec<f64>,
+    /// Optional: time at which each axle passes the reference position, ns since the Unix
+    /// epoch (for trains that accelerate or brake through the site).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axle_times_ns: Option<Vec<u64>>,
+    /// Optional: each axle's speed at the reference position, m/s.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axle_speeds_mps: Option<Vec<f64>>,
+}
+
+impl TrainMessage {
+    pub fn axle_count(&self) -> usize {
+        self.axle_distances_m.len()
+    }
+}
+
+/// True static load of one axle, for simulated passes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AxleTruth {
+    /// Index of the vehicle in the consist, from the front.
+    pub vehicle: usize,
+    /// Static wheel load on the left rail, N.
+    pub left_n: f64,
+    /// Static wheel load on the right rail, N.
+    pub right_n: f64,
+    /// Position of the axle along the track at simulation time zero, m.
+    pub initial_position_m: f64,
+}
+
+impl AxleTruth {
+    /// The paper's N_ij: the mean of the left and right wheel loads, N.
+    pub fn mean_wheel_load_n(&self) -> f64 {
+        0.5 * (self.left_n + self.right_n)
+    }
+}
+
+/// Ground truth of a simulated pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundTruth {
+    pub axles: Vec<AxleTruth>,
+    /// Time of simulation time zero, ns since the Unix epoch.
+    pub t0_ns: u64,
+    /// Train speed at time zero, m/s.
+    pub speed_mps: f64,
+    /// Constant longitudinal acceleration, m/s².
+    pub acceleration_mps2: f64,
+    /// Everything the model was run with (track, train, layout, settings, disturbances), as JSON.
+    pub model: serde_json::Value,
+}
+
+/// A complete pass, as recorded.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PassRecording {
+    /// Station identifier.
+    pub station: String,
+    /// Pass identifier, unique at the station.
+    pub pass_id: String,
+    pub channels: Vec<StrainChannel>,
+    pub train: TrainMessage,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<GroundTruth>,
+}
+
+impl PassRecording {
+    /// The channel of a measure point and side, if recorded.
+    pub fn channel(&self, point: &str, side: Side) -> Option<&StrainChannel> {
+        self.channels
+            .iter()
+            .find(|c| c.point == point && c.side == side)
+    }
+}

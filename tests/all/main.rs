@@ -1,0 +1,5 @@
+//! The single integration-test binary: one module per area, shared helpers in `common`.
+
+mod common;
+mod recording;
+mod statics;

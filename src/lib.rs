@@ -6,6 +6,7 @@
 //! - [`pass`]: the pass itself, strain channels plus the speed/axle message;
 //! - [`io`]: the pass recording format (MCAP) and plain CSV.
 
+pub mod cli;
 pub mod io;
 pub mod layout;
 pub mod model;

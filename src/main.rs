@@ -1,1 +1,5 @@
-fn main() {}
+//! The `railwim` binary: a thin shell over the library's subcommands.
+
+fn main() -> std::process::ExitCode {
+    railwim::cli::main()
+}

@@ -125,7 +125,117 @@ impl SymBand {
                 }
             }
         }
-        Ok(BandCholesky { n, kd, l })
+        let inv_diag = (0..n).map(|i| 1.0 / l[i * w + kd]).collect();
+        Ok(BandCholesky { n, kd, l, inv_diag })
+    }
+}
+
+/// A banded matrix stored with full rows (2·kd + 1 entries each) for fast products:
+/// every output entry is a gather over its own row, with no scatter.
+#[derive(Debug, Clone)]
+pub struct FullBand {
+    n: usize,
+    kd: usize,
+    rows: Vec<f64>,
+}
+
+impl FullBand {
+    pub fn from_sym(a: &SymBand) -> FullBand {
+        let (n, kd) = (a.n, a.kd);
+        let w = 2 * kd + 1;
+        let mut rows = vec![0.0; n * w];
+        for i in 0..n {
+            for j in i.saturating_sub(kd)..(i + kd + 1).min(n) {
+                rows[i * w + kd + j - i] = a.get(i, j);
+            }
+        }
+        FullBand { n, kd, rows }
+    }
+
+    /// out = −(a·x + b·y) on the rows in `rows` (other rows of `out` are untouched), for
+    /// two matrices of the same shape.
+    pub fn neg_mul2(
+        a: &FullBand,
+        x: &[f64],
+        b: &FullBand,
+        y: &[f64],
+        out: &mut [f64],
+        rows: std::ops::Range<usize>,
+    ) {
+        assert_eq!((a.n, a.kd), (b.n, b.kd));
+        let (n, kd) = (a.n, a.kd);
+        let w = 2 * kd + 1;
+        assert!(x.len() >= n && y.len() >= n && out.len() >= n);
+        let (lo, hi) = (rows.start, rows.end.min(n));
+        let edge = |i: usize| -> f64 {
+            let mut s = 0.0;
+            for j in i.saturating_sub(kd)..(i + kd + 1).min(n) {
+                let k = i * w + kd + j - i;
+                s += a.rows[k] * x[j] + b.rows[k] * y[j];
+            }
+            -s
+        };
+        // Interior rows (a full window of neighbours on both sides).
+        let (ilo, ihi) = (lo.max(kd), hi.min(n.saturating_sub(kd)));
+        for i in (lo..hi).filter(|&i| i < ilo || i >= ihi) {
+            out[i] = edge(i);
+        }
+        if ilo >= ihi {
+            return;
+        }
+        if kd == 3 {
+            interior_neg_mul2::<7>(a, x, b, y, out, ilo, ihi);
+        } else {
+            for i in ilo..ihi {
+                let ra = &a.rows[i * w..i * w + w];
+                let rb = &b.rows[i * w..i * w + w];
+                let xs = &x[i - kd..i + kd + 1];
+                let ys = &y[i - kd..i + kd + 1];
+                let mut s = 0.0;
+                for k in 0..w {
+                    s += ra[k] * xs[k] + rb[k] * ys[k];
+                }
+                out[i] = -s;
+            }
+        }
+    }
+}
+
+/// Interior rows of [`FullBand::neg_mul2`] with the row width known at compile time.
+fn interior_neg_mul2<const W: usize>(
+    a: &FullBand,
+    x: &[f64],
+    b: &FullBand,
+    y: &[f64],
+    out: &mut [f64],
+    lo: usize,
+    hi: usize,
+) {
+    let kd = W / 2;
+    let rows_a = a.rows[lo * W..hi * W].chunks_exact(W);
+    let rows_b = b.rows[lo * W..hi * W].chunks_exact(W);
+    let xs = x[lo - kd..hi + kd].windows(W);
+    let ys = y[lo - kd..hi + kd].windows(W);
+    for ((((o, ra), rb), xw), yw) in out[lo..hi]
+        .iter_mut()
+        .zip(rows_a)
+        .zip(rows_b)
+        .zip(xs)
+        .zip(ys)
+    {
+        let (Ok(ra), Ok(rb), Ok(xw), Ok(yw)) = (
+            <&[f64; W]>::try_from(ra),
+            <&[f64; W]>::try_from(rb),
+            <&[f64; W]>::try_from(xw),
+            <&[f64; W]>::try_from(yw),
+        ) else {
+            unreachable!("chunks and windows have width W")
+        };
+        let mut s = 0.0;
+        for k in 0..W {
+            s += ra[k] * xw[k] + rb[k] * yw[k];
+        }
+        *o = -s;
     }
 }
 
@@ -135,6 +245,7 @@ pub struct BandCholesky {
     n: usize,
     kd: usize,
     l: Vec<f64>,
+    inv_diag: Vec<f64>,
 }
 
 impl BandCholesky {
@@ -156,24 +267,61 @@ impl BandCholesky {
     /// decays exponentially with distance, so a window a few decay lengths wide past the
     /// support of b is exact to rounding.
     pub fn solve_window(&self, b: &mut [f64], first: usize, lo: usize, hi: usize) {
+        let hi = hi.min(self.n);
+        if self.kd == 3 && hi >= first + 3 && hi >= lo + 3 {
+            return self.solve_window_kd3(b, first, lo, hi);
+        }
         let (kd, w) = (self.kd, self.kd + 1);
         let l = &self.l;
+        let d = &self.inv_diag;
         let hi = hi.min(self.n);
+        // Forward: L·y = b. Row i of L holds L[i][i−kd..=i].
         for i in first..hi {
+            let row = &l[i * w..i * w + kd];
             let lo_i = i.saturating_sub(kd).max(first);
-            let row = &l[i * w..(i + 1) * w];
             let mut s = b[i];
             for j in lo_i..i {
                 s -= row[kd - (i - j)] * b[j];
             }
-            b[i] = s / row[kd];
+            b[i] = s * d[i];
         }
+        // Backward: Lᵀ·x = y, column i of Lᵀ below the diagonal is row entries of L.
         for i in (lo..hi).rev() {
             let mut s = b[i];
-            for k in (i + 1)..(i + 1 + kd).min(hi) {
+            let top = (i + 1 + kd).min(hi);
+            for k in (i + 1)..top {
                 s -= l[k * w + kd - (k - i)] * b[k];
             }
-            b[i] = s / l[i * w + kd];
+            b[i] = s * d[i];
+        }
+    }
+
+    /// [`BandCholesky::solve_window`] for half-bandwidth 3 (the Hermite rail), with the
+    /// recurrences unrolled.
+    fn solve_window_kd3(&self, b: &mut [f64], first: usize, lo: usize, hi: usize) {
+        let l = &self.l;
+        let d = &self.inv_diag;
+        // Row i of L is l[4i..4i+4] = [L(i,i−3), L(i,i−2), L(i,i−1), L(i,i)].
+        let (mut y1, mut y2, mut y3) = (0.0, 0.0, 0.0); // y[i−1], y[i−2], y[i−3]
+        for i in first..hi {
+            let r = &l[4 * i..4 * i + 4];
+            let yi = (b[i] - r[0] * y3 - r[1] * y2 - r[2] * y1) * d[i];
+            b[i] = yi;
+            y3 = y2;
+            y2 = y1;
+            y1 = yi;
+        }
+        // x[i] = (y[i] − L(i+1,i)x[i+1] − L(i+2,i)x[i+2] − L(i+3,i)x[i+3]) / L(i,i)
+        let (mut x1, mut x2, mut x3) = (0.0, 0.0, 0.0); // x[i+1], x[i+2], x[i+3]
+        for i in (lo..hi).rev() {
+            let l1 = if i + 1 < hi { l[4 * (i + 1) + 2] } else { 0.0 };
+            let l2 = if i + 2 < hi { l[4 * (i + 2) + 1] } else { 0.0 };
+            let l3 = if i + 3 < hi { l[4 * (i + 3)] } else { 0.0 };
+            let xi = (b[i] - l1 * x1 - l2 * x2 - l3 * x3) * d[i];
+            b[i] = xi;
+            x3 = x2;
+            x2 = x1;
+            x1 = xi;
         }
     }
 }

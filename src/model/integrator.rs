@@ -21,11 +21,9 @@
 //! The contact damping uses the total time derivative of the mean rail displacement under
 //! the moving segment, ḟ = gᵀu̇ + V·(∂g/∂x)ᵀu.
 
-use std::collections::HashMap;
-
 use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
 
-use super::banded::BandCholesky;
+use super::banded::{BandCholesky, FullBand};
 use super::statics::static_equilibrium;
 use super::track::{hermite, SparseVec, Track};
 use super::vehicle::{Axle, HalfVehicle};
@@ -77,6 +75,8 @@ pub struct RunRequest<'a> {
     pub output_rate: f64,
     /// Largest integration step, s (the step divides the output period exactly).
     pub dt_max: f64,
+    /// Largest distance the train may travel in one step, m.
+    pub max_step_travel: f64,
     /// Rail-foot strain is recorded at these track positions.
     pub points: &'a [f64],
     /// Also record every wheel's contact force.
@@ -102,15 +102,23 @@ pub struct RunOutput {
 /// dt ≤ 1 ms, so e^(−λ·25) < 1e−16.
 const INFLUENCE_RADIUS: f64 = 25.0;
 
-/// Cached columns of B⁻¹, each kept only within `INFLUENCE_RADIUS` of its DOF.
+/// Cached columns of B⁻¹, indexed by DOF, each kept only within `INFLUENCE_RADIUS`
+/// of its DOF as (first row, values).
 struct ColumnCache {
-    cols: HashMap<usize, (usize, Vec<f64>)>,
+    cols: Vec<Option<(usize, Vec<f64>)>>,
     scratch: Vec<f64>,
 }
 
 impl ColumnCache {
+    fn new(n: usize) -> ColumnCache {
+        ColumnCache {
+            cols: vec![None; n],
+            scratch: vec![0.0; n],
+        }
+    }
+
     fn ensure(&mut self, j: usize, factor: &BandCholesky, track: &Track) {
-        if self.cols.contains_key(&j) {
+        if self.cols[j].is_some() {
             return;
         }
         let nodes = &track.mesh.nodes;
@@ -121,22 +129,22 @@ impl ColumnCache {
         b[lo..hi].iter_mut().for_each(|v| *v = 0.0);
         b[j] = 1.0;
         factor.solve_window(b, j, lo, hi);
-        self.cols.insert(j, (lo, b[lo..hi].to_vec()));
+        self.cols[j] = Some((lo, b[lo..hi].to_vec()));
     }
 
-    fn get(&self, i: usize, j: usize) -> f64 {
-        let (lo, col) = &self.cols[&j];
-        if i >= *lo && i - lo < col.len() {
-            col[i - lo]
-        } else {
-            0.0
+    fn col(&self, j: usize) -> (usize, &[f64]) {
+        match &self.cols[j] {
+            Some((lo, c)) => (*lo, c.as_slice()),
+            None => (0, &[]),
         }
     }
 
     /// Drops columns of DOFs behind position `x` (no wheel will come back to them).
     fn evict_behind(&mut self, track: &Track, x: f64) {
-        let nodes = &track.mesh.nodes;
-        self.cols.retain(|&j, _| nodes[j / 2] >= x);
+        let end = 2 * track.mesh.nodes.partition_point(|&p| p < x);
+        for c in &mut self.cols[..end] {
+            *c = None;
+        }
     }
 }
 
@@ -156,6 +164,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         ("duration", req.duration),
         ("output_rate", req.output_rate),
         ("dt_max", req.dt_max),
+        ("max_step_travel", req.max_step_travel),
     ] {
         if !(v.is_finite() && v > 0.0) {
             return Err(ModelError::Setting {
@@ -166,11 +175,13 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
     }
     let period = 1.0 / req.output_rate;
-    let substeps = (period / req.dt_max - 1e-9).ceil().max(1.0) as usize;
+    let kin = req.kinematics;
+    let top_speed = kin.speed.max(kin.speed_at(req.duration)).max(1e-9);
+    let dt_cap = req.dt_max.min(req.max_step_travel / top_speed);
+    let substeps = (period / dt_cap - 1e-9).ceil().max(1.0) as usize;
     let dt = period / substeps as f64;
     let samples = (req.duration * req.output_rate).floor() as usize + 1;
     let steps = (samples - 1) * substeps;
-    let kin = req.kinematics;
     let t_end = (samples - 1) as f64 * period;
     if kin.speed_at(t_end) <= 0.0 || kin.speed <= 0.0 {
         return Err(ModelError::Setting {
@@ -249,10 +260,9 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             .collect()
     };
 
-    let mut cache = ColumnCache {
-        cols: HashMap::new(),
-        scratch: vec![0.0; n],
-    };
+    let mut cache = ColumnCache::new(n);
+    let mass_full = FullBand::from_sym(&track.mass);
+    let damping_full = FullBand::from_sym(&track.damping);
     let mut out = RunOutput {
         strain: vec![Vec::with_capacity(samples); req.points.len()],
         contact: if req.record_contact {
@@ -275,11 +285,12 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
 
     let mut vhat = vec![0.0; n];
     let mut work = vec![0.0; n];
-    let mut rt = vec![0.0; n];
     let mut z = vec![0.0; n];
     let mut active = vec![true; nw];
-    let mut patches: Vec<(SparseVec, SparseVec)> = Vec::with_capacity(nw);
-    let mut h: Vec<SparseVec> = Vec::with_capacity(nw);
+    let mut patches: Vec<(SparseVec, SparseVec)> = vec![Default::default(); nw];
+    let mut h: Vec<SparseVec> = vec![SparseVec::default(); nw];
+    let mut xw = vec![0.0; nw];
+    let mut zg: Vec<(usize, Vec<f64>)> = vec![(0, Vec::new()); nw];
     let mut a_p = DMatrix::<f64>::zeros(nw, nw);
     let mut w_mat = DMatrix::<f64>::zeros(nw, nw);
     let mut rhs0 = DVector::<f64>::zeros(nw);
@@ -294,17 +305,18 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         let speed = kin.speed_at(t);
 
         // History terms: u̇ = c1·u + v̂, ü = c1·u̇ + â.
-        for i in 0..n {
+        // The whole rail is stepped. (Restricting the step to the rail near the wheels with
+        // the full factor is unstable at the window edges; see docs/model.md.)
+        let (lo, hi): (usize, usize) = (0, n);
+        let (wlo, whi) = (lo.saturating_sub(3), (hi + 3).min(n));
+        for i in wlo..whi {
             vhat[i] = (-4.0 * u[i] + u_prev[i]) / (2.0 * dt);
             let ahat = (-4.0 * v[i] + v_prev[i]) / (2.0 * dt);
             work[i] = c1 * vhat[i] + ahat;
         }
-        // r_t = −C·v̂ − M·(c1·v̂ + â)
-        track.mass.mul(&work, &mut rt);
-        rt.iter_mut().for_each(|x| *x = -*x);
-        track.damping.mul_add(-1.0, &vhat, &mut rt);
-        z.copy_from_slice(&rt);
-        factor.solve_in_place(&mut z);
+        // r_t = −M·(c1·v̂ + â) − C·v̂
+        FullBand::neg_mul2(&mass_full, &work, &damping_full, &vhat, &mut z, lo..hi);
+        factor.solve_window(&mut z, lo, lo, hi);
 
         // Vehicles.
         let mut vhat_v: Vec<DVector<f64>> = Vec::with_capacity(req.vehicles.len());
@@ -317,55 +329,73 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
 
         // Contact patches, their DOF columns of B⁻¹, and the wheel-force system.
-        patches.clear();
-        h.clear();
         for (k, &(vi, d, a)) in wheels.iter().enumerate() {
             let x = x0[a] + travel;
+            xw[k] = x;
             let c = &req.axles[a].contact;
-            let (g, dg) = track
-                .patch(x, c.segment)
+            let (g, dg) = &mut patches[k];
+            track
+                .patch_into(x, c.segment, g, dg)
                 .map_err(|_| ModelError::OffTrack {
                     axle: a + 1,
                     position: x,
                     time: t,
                 })?;
             s_w[k] = c.stiffness + c.damping * c1;
-            let mut hk = g.clone();
-            hk.val.iter_mut().for_each(|x| *x *= s_w[k]);
+            // h = s·g + C_c·V·∂g/∂x
+            let hk = &mut h[k];
+            hk.idx.clear();
+            hk.val.clear();
+            hk.idx.extend_from_slice(&g.idx);
+            hk.val.extend(g.val.iter().map(|v| v * s_w[k]));
             for (&i, &dv) in dg.idx.iter().zip(&dg.val) {
-                match hk.idx.iter().position(|&j| j == i) {
-                    Some(p) => hk.val[p] += c.damping * speed * dv,
-                    None => {
-                        hk.idx.push(i);
-                        hk.val.push(c.damping * speed * dv);
-                    }
-                }
+                hk.push(i, c.damping * speed * dv);
             }
             for &j in &g.idx {
                 cache.ensure(j, &factor, track);
             }
             y0[k] = q0[vi][d];
             rhs0[k] = hk.dot(&z) - s_w[k] * y0[k] + c.damping * (g.dot(&vhat) - vhat_v[vi][d]);
-            patches.push((g, dg));
-            h.push(hk);
+        }
+        // Z_v = B⁻¹g_v (dense over the columns' window), then W = HᵀZ (+ S·Y within a
+        // vehicle).
+        for (vj, (g, _)) in patches.iter().enumerate() {
+            let (zlo, zv) = &mut zg[vj];
+            let (mut a, mut b) = (usize::MAX, 0);
+            for &j in &g.idx {
+                let (clo, col) = cache.col(j);
+                a = a.min(clo);
+                b = b.max(clo + col.len());
+            }
+            *zlo = a;
+            zv.clear();
+            zv.resize(b.saturating_sub(a), 0.0);
+            for (&j, &gj) in g.idx.iter().zip(&g.val) {
+                let (clo, col) = cache.col(j);
+                for (zi, ci) in zv[clo - a..clo - a + col.len()].iter_mut().zip(col) {
+                    *zi += gj * ci;
+                }
+            }
         }
         for wi in 0..nw {
-            let xw = x0[wheels[wi].2] + travel;
             for vj in 0..nw {
-                let xv = x0[wheels[vj].2] + travel;
+                let (zlo, zv) = &zg[vj];
                 let mut acc = 0.0;
-                if (xw - xv).abs() <= INFLUENCE_RADIUS {
-                    let gv = &patches[vj].0;
+                if (xw[wi] - xw[vj]).abs() <= INFLUENCE_RADIUS {
                     for (&i, &hi) in h[wi].idx.iter().zip(&h[wi].val) {
-                        for (&j, &gj) in gv.idx.iter().zip(&gv.val) {
-                            acc += hi * gj * cache.get(i, j);
+                        if let Some(z) = i.checked_sub(*zlo).and_then(|r| zv.get(r)) {
+                            acc += hi * z;
                         }
                     }
                 }
-                if wheels[wi].0 == wheels[vj].0 {
-                    acc += s_w[wi] * vsteps[wheels[wi].0].y[(local[wi], local[vj])];
-                }
                 w_mat[(wi, vj)] = acc;
+            }
+        }
+        for wi in 0..nw {
+            for vj in 0..nw {
+                if wheels[wi].0 == wheels[vj].0 {
+                    w_mat[(wi, vj)] += s_w[wi] * vsteps[wheels[wi].0].y[(local[wi], local[vj])];
+                }
             }
         }
         // Active-set loop for the unilateral contact.
@@ -398,22 +428,17 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
 
         // New state: u = z − Σ P_v·B⁻¹g_v, q = q0 + D⁻¹E·P.
-        std::mem::swap(&mut u_prev, &mut u);
-        std::mem::swap(&mut v_prev, &mut v);
-        u.copy_from_slice(&z);
-        for (k, (g, _)) in patches.iter().enumerate() {
-            if p[k] == 0.0 {
-                continue;
-            }
-            for (&j, &gj) in g.idx.iter().zip(&g.val) {
-                let (lo, col) = &cache.cols[&j];
-                let s = p[k] * gj;
-                for (ui, ci) in u[*lo..*lo + col.len()].iter_mut().zip(col) {
-                    *ui -= s * ci;
+        u_prev[lo..hi].copy_from_slice(&u[lo..hi]);
+        v_prev[lo..hi].copy_from_slice(&v[lo..hi]);
+        u[lo..hi].copy_from_slice(&z[lo..hi]);
+        for (k, (zlo, zv)) in zg.iter().enumerate() {
+            if p[k] != 0.0 {
+                for (ui, zi) in u[*zlo..*zlo + zv.len()].iter_mut().zip(zv) {
+                    *ui -= p[k] * zi;
                 }
             }
         }
-        for i in 0..n {
+        for i in lo..hi {
             v[i] = c1 * u[i] + vhat[i];
         }
         for (vi, _) in req.vehicles.iter().enumerate() {
@@ -435,13 +460,13 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             }
         }
         if step % 64 == 0 {
-            let last = x0.iter().cloned().fold(f64::INFINITY, f64::min) + travel;
+            let last = xw.iter().cloned().fold(f64::INFINITY, f64::min);
             cache.evict_behind(track, last - 1.0);
         }
         if step % report_every == 0 {
             progress(step as f64 / steps as f64);
         }
-        if u[0].is_nan() {
+        if !p.iter().all(|f| f.is_finite()) {
             return Err(ModelError::Numeric(format!(
                 "solution diverged at t = {t} s"
             )));

@@ -46,6 +46,8 @@ pub struct SimulationSpec {
     pub rate: f64,
     /// Largest integration step, s.
     pub dt_max: f64,
+    /// Largest distance travelled in one integration step, m.
+    pub max_step_travel: f64,
     /// Butterworth cut-off f_n, Hz (Eq. 11); None: no filter.
     pub cutoff: Option<f64>,
     /// Table 6 disturbances (Eqs. 10, 12); None: none.
@@ -70,7 +72,8 @@ impl Default for SimulationSpec {
             lead: 8.15,
             tail: 2.4,
             rate: 1000.0,
-            dt_max: 2.5e-4,
+            dt_max: 5e-4,
+            max_step_travel: 0.005,
             cutoff: None,
             noise: None,
             seed: 1,
@@ -158,10 +161,20 @@ pub fn simulate(
         duration,
         output_rate: spec.rate,
         dt_max: spec.dt_max,
+        max_step_travel: spec.max_step_travel,
         points: &points,
         record_contact: false,
     };
-    let runs: Vec<RunOutput> = if spec.parallel {
+    // A symmetric train loads both rails alike: one run serves both.
+    let symmetric = train
+        .half_vehicles(Side::Left)
+        .iter()
+        .zip(train.half_vehicles(Side::Right))
+        .all(|(l, r)| l.load == r.load);
+    let runs: Vec<RunOutput> = if symmetric {
+        let left = run(&request(Side::Left), &mut |f| progress(f))?;
+        vec![left.clone(), left]
+    } else if spec.parallel {
         let (left, right) = std::thread::scope(|s| {
             let l = s.spawn(|| run(&request(Side::Left), &mut |f| progress(f)));
             let r = run(&request(Side::Right), &mut |_| {});

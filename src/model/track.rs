@@ -196,9 +196,9 @@ pub struct MeshParams {
 impl Default for MeshParams {
     fn default() -> Self {
         MeshParams {
-            coarse: 0.15,
+            coarse: 0.3,
             fine: 0.002,
-            fine_half_width: 0.01,
+            fine_half_width: 0.02,
             growth: 0.25,
         }
     }
@@ -405,8 +405,9 @@ impl SparseVec {
         }
     }
 
-    fn push(&mut self, i: usize, v: f64) {
-        if let Some(k) = self.idx.iter().position(|&j| j == i) {
+    /// Adds `v` at index `i` (merging with an existing entry).
+    pub fn push(&mut self, i: usize, v: f64) {
+        if let Some(k) = self.idx.iter().rposition(|&j| j == i) {
             self.val[k] += v;
         } else {
             self.idx.push(i);
@@ -490,6 +491,24 @@ impl Track {
     /// [x − β/2, x + β/2] (Eqs. 6–8), and its derivative with respect to x. The same
     /// vector gives the mean rail displacement under the segment, f = gᵀu (Eq. 6).
     pub fn patch(&self, x: f64, beta: f64) -> Result<(SparseVec, SparseVec), TrackError> {
+        let mut g = SparseVec::default();
+        let mut dg = SparseVec::default();
+        self.patch_into(x, beta, &mut g, &mut dg)?;
+        Ok((g, dg))
+    }
+
+    /// [`Track::patch`] into reused buffers.
+    pub fn patch_into(
+        &self,
+        x: f64,
+        beta: f64,
+        g: &mut SparseVec,
+        dg: &mut SparseVec,
+    ) -> Result<(), TrackError> {
+        g.idx.clear();
+        g.val.clear();
+        dg.idx.clear();
+        dg.val.clear();
         let nodes = &self.mesh.nodes;
         let (a, b) = (x - 0.5 * beta, x + 0.5 * beta);
         let (start, end) = (nodes[0], nodes[nodes.len() - 1]);
@@ -500,8 +519,6 @@ impl Track {
                 end,
             });
         }
-        let mut g = SparseVec::default();
-        let mut dg = SparseVec::default();
         let first = self.mesh.element_at(a).unwrap_or(0);
         let mut e = first;
         let mut last = first;
@@ -525,11 +542,11 @@ impl Track {
             let (x0, x1) = (nodes[el], nodes[el + 1]);
             let h = x1 - x0;
             let (n, _, _) = hermite(h, ((pos - x0) / h).clamp(0.0, 1.0));
-            for k in 0..4 {
-                dg.push(2 * el + k, sign * n[k] / beta);
+            for (k, nk) in n.iter().enumerate() {
+                dg.push(2 * el + k, sign * nk / beta);
             }
         }
-        Ok((g, dg))
+        Ok(())
     }
 
     /// Sparse functional giving the rail-foot strain ε = −y_f·∂²v/∂x² (Eq. 5) at x, in
@@ -541,8 +558,8 @@ impl Track {
         let mut add_element = |e: usize, xi: f64, w: f64| {
             let h = nodes[e + 1] - nodes[e];
             let (_, _, dd) = hermite(h, xi);
-            for k in 0..4 {
-                s.push(2 * e + k, -yf * w * dd[k]);
+            for (k, ddk) in dd.iter().enumerate() {
+                s.push(2 * e + k, -yf * w * ddk);
             }
         };
         match self.mesh.node_at(x) {

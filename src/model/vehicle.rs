@@ -435,6 +435,35 @@ impl HalfVehicle {
     }
 }
 
+/// The fictitious load of paper section 4.2 (Fig. 15, Table 8): one wheelset on a
+/// contact spring, pressing on the rail with a constant wheel load N_f.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FictitiousLoad {
+    /// Contact stiffness K_f, N/m.
+    pub stiffness: f64,
+    /// Contact damping C_f, N·s/m.
+    pub damping: f64,
+    /// Contact segment β_f, m.
+    pub segment: f64,
+    /// Wheelset mass m_wf (whole; the half model carries half), kg.
+    pub wheelset_mass: f64,
+    /// Wheel load N_f, N.
+    pub load: f64,
+}
+
+impl Default for FictitiousLoad {
+    fn default() -> Self {
+        FictitiousLoad {
+            stiffness: 1.0e8,
+            damping: 4.5e4,
+            segment: 0.01,
+            wheelset_mass: 2000.0,
+            load: 65_000.0,
+        }
+    }
+}
+
 /// The train built from its description: axles and, per rail side, half vehicles.
 #[derive(Debug, Clone)]
 pub struct Train {
@@ -521,6 +550,38 @@ impl Train {
             left,
             right,
         })
+    }
+
+    /// A one-axle "train" carrying the fictitious load, the same on both rails.
+    pub fn fictitious(f: &FictitiousLoad) -> Train {
+        let m = 0.5 * f.wheelset_mass;
+        let hv = HalfVehicle {
+            id: "fictitious".into(),
+            mass: DMatrix::from_element(1, 1, m),
+            stiffness: DMatrix::zeros(1, 1),
+            damping: DMatrix::zeros(1, 1),
+            // The wheel's weight plus the rest of N_f as a constant force.
+            load: DVector::from_element(1, -f.load),
+            wheel_dofs: vec![0],
+            axles: vec![0],
+        };
+        Train {
+            name: "fictitious load".into(),
+            axles: vec![Axle {
+                vehicle: 0,
+                behind_first: 0.0,
+                contact: ContactParams {
+                    stiffness: f.stiffness,
+                    damping: f.damping,
+                    segment: f.segment,
+                },
+            }],
+            vehicle_ids: vec![hv.id.clone()],
+            vehicle_masses: vec![f.load / GRAVITY],
+            max_masses: vec![None],
+            left: vec![hv.clone()],
+            right: vec![hv],
+        }
     }
 
     pub fn half_vehicles(&self, side: Side) -> &[HalfVehicle] {

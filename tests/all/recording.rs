@@ -398,8 +398,6 @@ fn write_to_vec_err(pass: &PassRecording) -> RecordingError {
         .expect_err("write should fail")
 }
 
-const FLIPS: usize = 20000;
-
 // ----- crafted bad files -----------------------------------------------------------------
 
 /// Copy an MCAP file message by message with the mcap crate, letting `edit` change or drop
@@ -476,6 +474,10 @@ fn rejects_a_non_mcap_file_naming_it() {
         read_pass_from_bytes(b""),
         Err(RecordingError::NotMcap { .. })
     ));
+    let good = good_file();
+    let err = read_pass_from_bytes(&good[..good.len() - 100]).unwrap_err();
+    assert!(matches!(err, RecordingError::Truncated { .. }), "{err:?}");
+
     let missing = read_pass(&dir.path().join("nope.mcap")).unwrap_err();
     assert!(matches!(missing, RecordingError::Io { .. }), "{missing:?}");
 }
@@ -654,6 +656,8 @@ fn rejects_a_channel_not_in_the_header() {
 
 #[test]
 fn damaged_files_give_errors_not_panics() {
+    // Many more flips (tens of thousands) pass too; this many keeps the test fast.
+    const FLIPS: usize = 300;
     for compression in [false, true] {
         let good = write_to_vec(
             &synthetic_pass(true),

@@ -64,6 +64,19 @@ impl SymBand {
         self.data[k] += v;
     }
 
+    /// The principal submatrix of rows and columns `lo..hi`.
+    pub fn sub(&self, lo: usize, hi: usize) -> SymBand {
+        let hi = hi.min(self.n);
+        let w = self.kd + 1;
+        let mut out = SymBand::zeros(hi - lo, self.kd);
+        for i in lo..hi {
+            for j in i.saturating_sub(self.kd).max(lo)..=i {
+                out.data[(i - lo) * w + self.kd - (i - j)] = self.data[i * w + self.kd - (i - j)];
+            }
+        }
+        out
+    }
+
     /// `a·self + b·other`, same shape.
     pub fn combine(&self, a: f64, other: &SymBand, b: f64) -> SymBand {
         assert_eq!((self.n, self.kd), (other.n, other.kd));

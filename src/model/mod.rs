@@ -4,6 +4,7 @@
 //! chain ([`measurement`]) and the whole simulated pass ([`simulate`]).
 
 pub mod banded;
+pub mod contact;
 pub mod integrator;
 pub mod measurement;
 pub mod simulate;

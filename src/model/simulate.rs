@@ -73,7 +73,7 @@ impl Default for SimulationSpec {
             tail: 2.4,
             rate: 1000.0,
             dt_max: 5e-4,
-            max_step_travel: 0.005,
+            max_step_travel: 0.01,
             cutoff: None,
             noise: None,
             seed: 1,

@@ -11,7 +11,7 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum LayoutError {
-    #[error("cannot read layout file {path}: {source}")]
+    #[error("cannot read layout file {path}")]
     Read {
         path: String,
         source: std::io::Error,

@@ -24,7 +24,7 @@ pub struct SimulateArgs {
     #[arg(long)]
     layout: PathBuf,
     /// Train speed, m/s (at the start of the run when --accel is given).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     speed: f64,
     /// Constant acceleration, m/s² (negative: braking).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]

@@ -84,7 +84,7 @@ impl ContactSystem {
         for k in 0..n {
             let piv = m[k * w + bw];
             let scale: f64 = m[k * w..(k + 1) * w].iter().map(|x| x.abs()).sum();
-            if !(piv.abs() > 1e-12 * scale) {
+            if piv.is_nan() || piv.abs() <= 1e-12 * scale {
                 return None;
             }
             for i in k + 1..(k + bw + 1).min(n) {

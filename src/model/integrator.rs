@@ -521,8 +521,8 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
                 s.push(f.dot(&u));
             }
             if req.record_contact {
-                for k in 0..nw {
-                    out.contact[k].push(p[k]);
+                for (c, &pk) in out.contact.iter_mut().zip(&p) {
+                    c.push(pk);
                 }
             }
         }

@@ -253,7 +253,8 @@ pub fn simulate(
             (-spec.speed + disc.sqrt()) / spec.accel
         }
     };
-    let to_ns = |t: f64| (spec.t0_ns as f64 + t * 1e9).round() as u64;
+    // Integer arithmetic: an f64 holds epoch nanoseconds only to 256 ns.
+    let to_ns = |t: f64| (spec.t0_ns as i128 + (t * 1e9).round() as i128).max(0) as u64;
     let times: Vec<f64> = measured.iter().map(|&x| passage(x)).collect();
     let message = TrainMessage {
         train_id: spec.pass_id.clone(),

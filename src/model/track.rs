@@ -268,11 +268,14 @@ impl Mesh {
                 steps.push(h);
                 x += h;
             }
-            // Drop a last sliver by merging it into its neighbour.
+            // Drop a last sliver by stretching the others, unless that would make an
+            // element longer than the coarse size.
             if steps.len() > 1 {
                 let overshoot = x - b;
-                let last = *steps.last().unwrap_or(&0.0);
-                if overshoot > 0.5 * last {
+                let last = steps[steps.len() - 1];
+                let rest: f64 = steps[..steps.len() - 1].iter().sum();
+                let longest = steps[..steps.len() - 1].iter().cloned().fold(0.0, f64::max);
+                if overshoot > 0.5 * last && longest * (b - a) / rest <= mesh.coarse * 1.001 {
                     steps.pop();
                 }
             }

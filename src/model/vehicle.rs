@@ -23,7 +23,7 @@ pub const GRAVITY: f64 = 9.81;
 
 #[derive(Debug, Error)]
 pub enum TrainError {
-    #[error("cannot read train file {path}: {source}")]
+    #[error("cannot read train file {path}")]
     Read {
         path: String,
         source: std::io::Error,

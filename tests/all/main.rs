@@ -1,6 +1,9 @@
 //! The single integration-test binary: one module per area, shared helpers in `common`.
 
+mod cli;
 mod common;
 mod dynamics;
+mod measurement;
 mod recording;
+mod simulate;
 mod statics;

@@ -1,0 +1,218 @@
+//! The `railwim` binary: a successful `simulate`, and clear errors (never panics) for bad
+//! train files and bad arguments.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use railwim::io::recording::read_pass;
+use railwim::pass::Side;
+
+use crate::common::fixture;
+
+const BENCHMARK: &str = "fixtures/trains/benchmark.toml";
+const TWO_POINT: &str = "fixtures/layouts/two-point.toml";
+
+/// Runs the binary from the crate root with `args`.
+fn railwim(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_railwim"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(args)
+        .output()
+        .expect("cannot run the railwim binary")
+}
+
+fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Asserts a failed run with a message on stderr that contains every one of `needles`.
+fn assert_fails_naming(out: &Output, needles: &[&str]) {
+    let err = stderr(out);
+    assert!(!out.status.success(), "expected failure; stderr:\n{err}");
+    assert!(
+        !err.contains("panicked"),
+        "the binary panicked instead of reporting an error:\n{err}"
+    );
+    // The message itself, not clap's usage summary (which lists every option).
+    let message = err.split("\nUsage:").next().unwrap_or_default();
+    for n in needles {
+        assert!(message.contains(n), "stderr does not name {n:?}:\n{err}");
+    }
+}
+
+/// A copy of the benchmark train with `from` replaced by `to` (which must occur once),
+/// written to `dir/name`.
+fn edited_benchmark(dir: &Path, name: &str, from: &str, to: &str) -> String {
+    let text = std::fs::read_to_string(fixture("trains/benchmark.toml")).unwrap();
+    assert_eq!(text.matches(from).count(), 1, "{from:?} in benchmark.toml");
+    let path = dir.join(name);
+    std::fs::write(&path, text.replace(from, to)).unwrap();
+    path.to_str().unwrap().to_string()
+}
+
+/// `simulate` with the two-point layout at 40 m/s, writing into `dir`.
+fn simulate_with_train(train: &str, dir: &Path) -> Output {
+    let out = dir.join("p.mcap");
+    railwim(&[
+        "simulate",
+        "--train",
+        train,
+        "--layout",
+        TWO_POINT,
+        "--speed",
+        "40",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
+#[test]
+fn simulate_writes_a_readable_recording_and_csv() {
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("p.mcap");
+    let csv = dir.path().join("csv");
+    let out = railwim(&[
+        "simulate",
+        "--train",
+        BENCHMARK,
+        "--layout",
+        TWO_POINT,
+        "--speed",
+        "40",
+        "--out",
+        mcap.to_str().unwrap(),
+        "--csv",
+        csv.to_str().unwrap(),
+    ]);
+    let err = stderr(&out);
+    assert!(out.status.success(), "simulate failed:\n{err}");
+    assert!(!err.contains("panicked"), "{err}");
+
+    let pass = read_pass(&mcap).expect("the written recording reads back");
+    assert_eq!(pass.channels.len(), 4);
+    assert_eq!(pass.train.axle_count(), 12);
+    assert_eq!(pass.train.speed_mps, 40.0);
+    assert_eq!(pass.truth.as_ref().expect("truth").axles.len(), 12);
+    let m1 = &pass.channel("m1", Side::Left).expect("m1 left").samples;
+    assert!(m1.len() > 1000);
+    assert!(m1.iter().cloned().fold(f64::NEG_INFINITY, f64::max) > 100.0);
+    assert!(
+        !dir.path().join("p.mcap.partial").exists(),
+        "partial file left behind"
+    );
+
+    for f in ["strain.csv", "axles.csv", "train.json"] {
+        let p = csv.join(f);
+        let meta = std::fs::metadata(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert!(meta.len() > 0, "{} is empty", p.display());
+    }
+    let strain = std::fs::read_to_string(csv.join("strain.csv")).unwrap();
+    let header = strain.lines().next().unwrap();
+    for col in ["time_s", "m1_left", "m1_right", "m2_left", "m2_right"] {
+        assert!(
+            header.contains(col),
+            "strain.csv header {header:?} lacks {col}"
+        );
+    }
+    assert_eq!(strain.lines().count(), 1 + m1.len());
+    let axles = std::fs::read_to_string(csv.join("axles.csv")).unwrap();
+    assert_eq!(axles.lines().count(), 1 + 12);
+}
+
+#[test]
+fn unknown_key_in_train_file_names_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = edited_benchmark(
+        dir.path(),
+        "typo.toml",
+        "body_mass = 84400.0",
+        "body_mas = 84400.0",
+    );
+    let out = simulate_with_train(&train, dir.path());
+    assert_fails_naming(&out, &["typo.toml", "body_mas"]);
+    assert!(!dir.path().join("p.mcap").exists());
+}
+
+#[test]
+fn unknown_vehicle_type_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = edited_benchmark(
+        dir.path(),
+        "unknown-type.toml",
+        "type = \"bogie_wagon\"",
+        "type = \"tank_wagon\"",
+    );
+    let out = simulate_with_train(&train, dir.path());
+    assert_fails_naming(&out, &["tank_wagon"]);
+}
+
+#[test]
+fn negative_mass_names_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = edited_benchmark(
+        dir.path(),
+        "negative.toml",
+        "body_mass = 12400.0",
+        "body_mass = -12400.0",
+    );
+    let out = simulate_with_train(&train, dir.path());
+    assert_fails_naming(&out, &["two_axle_wagon", "body_mass"]);
+}
+
+#[test]
+fn missing_train_file_names_the_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-train.toml");
+    let out = simulate_with_train(missing.to_str().unwrap(), dir.path());
+    assert_fails_naming(&out, &[missing.to_str().unwrap()]);
+}
+
+#[test]
+fn io_error_cause_is_printed_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-train.toml");
+    let out = simulate_with_train(missing.to_str().unwrap(), dir.path());
+    let err = stderr(&out);
+    assert!(!out.status.success());
+    let cause = std::fs::read(&missing).unwrap_err().to_string();
+    assert_eq!(
+        err.matches(&cause).count(),
+        1,
+        "the cause {cause:?} should appear once:\n{err}"
+    );
+}
+
+/// `simulate` of the benchmark with the speed given as `speed_args`.
+fn simulate_with_speed(speed_args: &[&str], out: &Path) -> Output {
+    let mut args = vec!["simulate", "--train", BENCHMARK, "--layout", TWO_POINT];
+    args.extend_from_slice(speed_args);
+    args.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    railwim(&args)
+}
+
+#[test]
+fn bad_speed_is_rejected_with_a_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("p.mcap");
+    for args in [
+        &["--speed", "abc"][..],
+        &["--speed", "0"],
+        &["--speed", "nan"],
+        &["--speed", "inf"],
+        &["--speed=-3"],
+    ] {
+        let out = simulate_with_speed(args, &mcap);
+        assert_fails_naming(&out, &["speed"]);
+        assert!(!mcap.exists(), "{args:?} wrote a recording");
+    }
+}
+
+#[test]
+fn negative_speed_as_separate_argument_names_speed() {
+    // `--speed -3`, the way most users type it (and the way `--accel -1` is accepted).
+    let dir = tempfile::tempdir().unwrap();
+    let mcap = dir.path().join("p.mcap");
+    let out = simulate_with_speed(&["--speed", "-3"], &mcap);
+    assert_fails_naming(&out, &["speed"]);
+    assert!(!mcap.exists());
+}

@@ -138,8 +138,36 @@ impl SymBand {
                 }
             }
         }
-        let inv_diag = (0..n).map(|i| 1.0 / l[i * w + kd]).collect();
-        Ok(BandCholesky { n, kd, l, inv_diag })
+        let inv_diag: Vec<f64> = (0..n).map(|i| 1.0 / l[i * w + kd]).collect();
+        // For kd = 3, rows and columns pre-scaled by the inverse diagonal, so that each
+        // step of the substitution recurrences is one fused multiply-add on its chain.
+        let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+        if kd == 3 {
+            fwd = vec![0.0; 4 * n];
+            bwd = vec![0.0; 4 * n];
+            for i in 0..n {
+                let d = inv_diag[i];
+                for k in 0..3 {
+                    fwd[4 * i + k] = d * l[i * w + k];
+                }
+                fwd[4 * i + 3] = d;
+                // Column i below the diagonal: L(i+1,i), L(i+2,i), L(i+3,i).
+                for m in 1..=3 {
+                    if i + m < n {
+                        bwd[4 * i + m - 1] = d * l[(i + m) * w + kd - m];
+                    }
+                }
+                bwd[4 * i + 3] = d;
+            }
+        }
+        Ok(BandCholesky {
+            n,
+            kd,
+            l,
+            inv_diag,
+            fwd,
+            bwd,
+        })
     }
 }
 
@@ -259,6 +287,10 @@ pub struct BandCholesky {
     kd: usize,
     l: Vec<f64>,
     inv_diag: Vec<f64>,
+    /// kd = 3 only: row i = [L(i,i−3), L(i,i−2), L(i,i−1), 1] / L(i,i).
+    fwd: Vec<f64>,
+    /// kd = 3 only: [L(i+1,i), L(i+2,i), L(i+3,i), 1] / L(i,i).
+    bwd: Vec<f64>,
 }
 
 impl BandCholesky {
@@ -312,26 +344,27 @@ impl BandCholesky {
     /// [`BandCholesky::solve_window`] for half-bandwidth 3 (the Hermite rail), with the
     /// recurrences unrolled.
     fn solve_window_kd3(&self, b: &mut [f64], first: usize, lo: usize, hi: usize) {
-        let l = &self.l;
-        let d = &self.inv_diag;
-        // Row i of L is l[4i..4i+4] = [L(i,i−3), L(i,i−2), L(i,i−1), L(i,i)].
+        // Forward: y[i] = (b[i] − Σ L(i,i−k)·y[i−k]) / L(i,i), with y = 0 before `first`.
         let (mut y1, mut y2, mut y3) = (0.0, 0.0, 0.0); // y[i−1], y[i−2], y[i−3]
-        for i in first..hi {
-            let r = &l[4 * i..4 * i + 4];
-            let yi = (b[i] - r[0] * y3 - r[1] * y2 - r[2] * y1) * d[i];
-            b[i] = yi;
+        for (bi, r) in b[first..hi]
+            .iter_mut()
+            .zip(self.fwd[4 * first..4 * hi].chunks_exact(4))
+        {
+            let yi = r[3] * *bi - r[0] * y3 - r[1] * y2 - r[2] * y1;
+            *bi = yi;
             y3 = y2;
             y2 = y1;
             y1 = yi;
         }
-        // x[i] = (y[i] − L(i+1,i)x[i+1] − L(i+2,i)x[i+2] − L(i+3,i)x[i+3]) / L(i,i)
+        // Backward: x[i] = (y[i] − Σ L(i+k,i)·x[i+k]) / L(i,i), with x = 0 from `hi` on.
         let (mut x1, mut x2, mut x3) = (0.0, 0.0, 0.0); // x[i+1], x[i+2], x[i+3]
-        for i in (lo..hi).rev() {
-            let l1 = if i + 1 < hi { l[4 * (i + 1) + 2] } else { 0.0 };
-            let l2 = if i + 2 < hi { l[4 * (i + 2) + 1] } else { 0.0 };
-            let l3 = if i + 3 < hi { l[4 * (i + 3)] } else { 0.0 };
-            let xi = (b[i] - l1 * x1 - l2 * x2 - l3 * x3) * d[i];
-            b[i] = xi;
+        for (bi, c) in b[lo..hi]
+            .iter_mut()
+            .zip(self.bwd[4 * lo..4 * hi].chunks_exact(4))
+            .rev()
+        {
+            let xi = c[3] * *bi - c[0] * x1 - c[1] * x2 - c[2] * x3;
+            *bi = xi;
             x3 = x2;
             x2 = x1;
             x1 = xi;

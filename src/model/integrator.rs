@@ -98,15 +98,19 @@ pub struct RunOutput {
     pub steps: usize,
 }
 
-/// Distance beyond which the one-step influence of a load on the rail is below rounding:
-/// the effective matrix's Green's function decays like e^(−λx) with λ ≥ 1.5 m⁻¹ for
-/// dt ≤ 1 ms, so e^(−λ·25) < 1e−16.
-const INFLUENCE_RADIUS: f64 = 25.0;
+/// Radius of the cached columns of B⁻¹ and of the wheel-to-wheel coupling in one step.
+/// The effective matrix's Green's function decays like e^(−λx) with λ ≈ 1.7–1.9 m⁻¹
+/// for dt ≤ 0.5 ms (measured: 6·10⁻⁸ of its peak at 9 m, 2·10⁻¹⁶ at 20 m). Truncating a
+/// column leaves a step in u at its edge, and the strain functional's 2 mm stencil
+/// amplifies a step by 1/h²: at 12 m that showed as 0.05 µε spikes in the gauge signal;
+/// at 20 m the step is about 10⁻¹⁹ m and invisible.
+const INFLUENCE_RADIUS: f64 = 20.0;
 
 /// The part of the rail that is stepped: DOFs `lo..hi`, with the Cholesky factor of the
-/// effective matrix restricted to them. Outside, the rail is at rest (zero), which is
-/// exact to about 1e−7 relative (measured) beyond `MARGIN` from every wheel: the far field is clamped,
-/// a consistent homogeneous Dirichlet condition, so the windowed scheme stays stable.
+/// effective matrix restricted to them. Outside, the rail is clamped at rest, a
+/// consistent homogeneous Dirichlet condition, so the windowed scheme stays stable.
+/// With `MARGIN` = 40 m the gauge strain agrees with a full-track run to 1.3·10⁻⁴ µε
+/// (7·10⁻⁷ of the peak; measured on the benchmark train at 15 m/s).
 struct RailWindow {
     lo: usize,
     hi: usize,
@@ -115,7 +119,7 @@ struct RailWindow {
 
 impl RailWindow {
     /// Margin kept between the wheels and the window edges, m.
-    const MARGIN: f64 = INFLUENCE_RADIUS + 15.0;
+    const MARGIN: f64 = 40.0;
     /// Extra length given to a new window so that it moves only now and then, m.
     const SLACK: f64 = 20.0;
 

@@ -309,6 +309,16 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         let y = e.transpose() * &g;
         vsteps.push(VehicleStep { chol, g, y });
     }
+    // Wheels are numbered vehicle by vehicle: the first wheel of each vehicle.
+    let first_wheel: Vec<usize> = req
+        .vehicles
+        .iter()
+        .scan(0, |acc, veh| {
+            let f = *acc;
+            *acc += veh.wheel_dofs.len();
+            Some(f)
+        })
+        .collect();
     // Index of each wheel within its vehicle.
     let local: Vec<usize> = {
         let mut c = vec![0usize; req.vehicles.len()];
@@ -403,8 +413,9 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         for (vi, veh) in req.vehicles.iter().enumerate() {
             let vh = (&q[vi] * -4.0 + &q_prev[vi]) / (2.0 * dt);
             let ah = (&qd[vi] * -4.0 + &qd_prev[vi]) / (2.0 * dt);
-            let r = &veh.load - &veh.damping * &vh - &veh.mass * (&vh * c1 + ah);
-            q0[vi] = vsteps[vi].chol.solve(&r);
+            let mut r = &veh.load - &veh.damping * &vh - &veh.mass * (&vh * c1 + ah);
+            vsteps[vi].chol.solve_mut(&mut r);
+            q0[vi] = r;
             vhat_v.push(vh);
         }
 
@@ -513,8 +524,8 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             v[i] = c1 * u[i] + vhat[i];
         }
         for (vi, _) in req.vehicles.iter().enumerate() {
-            let idx: Vec<usize> = (0..nw).filter(|&k| wheels[k].0 == vi).collect();
-            let pv = DVector::from_fn(idx.len(), |i, _| p[idx[i]]);
+            let (first, count) = (first_wheel[vi], req.vehicles[vi].wheel_dofs.len());
+            let pv = DVector::from_column_slice(&p[first..first + count]);
             let qn = &q0[vi] + &vsteps[vi].g * pv;
             let qdn = &qn * c1 + &vhat_v[vi];
             q_prev[vi] = std::mem::replace(&mut q[vi], qn);

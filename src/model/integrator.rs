@@ -279,11 +279,9 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         .combine(1.0, &track.damping, c1)
         .combine(1.0, &track.mass, c1 * c1);
     let nodes = &track.mesh.nodes;
-    let span = |travel: f64| {
-        let lo = x0.iter().cloned().fold(f64::INFINITY, f64::min);
-        let hi = x0.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        (lo + travel, hi + travel)
-    };
+    let x0_min = x0.iter().cloned().fold(f64::INFINITY, f64::min);
+    let x0_max = x0.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let span = |travel: f64| (x0_min + travel, x0_max + travel);
     let (xmin, xmax) = span(0.0);
     let mut win = RailWindow::around(&b_eff, nodes, xmin, xmax)?;
     clamp_outside(
@@ -320,16 +318,11 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         })
         .collect();
     // Index of each wheel within its vehicle.
-    let local: Vec<usize> = {
-        let mut c = vec![0usize; req.vehicles.len()];
-        wheels
-            .iter()
-            .map(|&(vi, _, _)| {
-                c[vi] += 1;
-                c[vi] - 1
-            })
-            .collect()
-    };
+    let local: Vec<usize> = wheels
+        .iter()
+        .enumerate()
+        .map(|(k, &(vi, _, _))| k - first_wheel[vi])
+        .collect();
 
     let mut cache = ColumnCache::new(n);
     let mass_full = FullBand::from_sym(&track.mass);

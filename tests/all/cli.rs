@@ -120,43 +120,38 @@ fn simulate_writes_a_readable_recording_and_csv() {
 }
 
 #[test]
-fn unknown_key_in_train_file_names_file_and_key() {
-    let dir = tempfile::tempdir().unwrap();
-    let train = edited_benchmark(
-        dir.path(),
-        "typo.toml",
-        "body_mass = 84400.0",
-        "body_mas = 84400.0",
-    );
-    let out = simulate_with_train(&train, dir.path());
-    assert_fails_naming(&out, &["typo.toml", "body_mas"]);
-    assert!(!dir.path().join("p.mcap").exists());
-}
-
-#[test]
-fn unknown_vehicle_type_is_named() {
-    let dir = tempfile::tempdir().unwrap();
-    let train = edited_benchmark(
-        dir.path(),
-        "unknown-type.toml",
-        "type = \"bogie_wagon\"",
-        "type = \"tank_wagon\"",
-    );
-    let out = simulate_with_train(&train, dir.path());
-    assert_fails_naming(&out, &["tank_wagon"]);
-}
-
-#[test]
-fn negative_mass_names_the_field() {
-    let dir = tempfile::tempdir().unwrap();
-    let train = edited_benchmark(
-        dir.path(),
-        "negative.toml",
-        "body_mass = 12400.0",
-        "body_mass = -12400.0",
-    );
-    let out = simulate_with_train(&train, dir.path());
-    assert_fails_naming(&out, &["two_axle_wagon", "body_mass"]);
+fn malformed_train_files_name_file_key_type_and_field() {
+    // (file name, text to replace, replacement, what the error must name)
+    let cases: [(&str, &str, &str, &[&str]); 3] = [
+        (
+            "typo.toml",
+            "body_mass = 84400.0",
+            "body_mas = 84400.0",
+            &["typo.toml", "body_mas"],
+        ),
+        (
+            "unknown-type.toml",
+            "type = \"bogie_wagon\"",
+            "type = \"tank_wagon\"",
+            &["tank_wagon"],
+        ),
+        (
+            "negative.toml",
+            "body_mass = 12400.0",
+            "body_mass = -12400.0",
+            &["two_axle_wagon", "body_mass"],
+        ),
+    ];
+    for (name, from, to, names) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        let train = edited_benchmark(dir.path(), name, from, to);
+        let out = simulate_with_train(&train, dir.path());
+        assert_fails_naming(&out, names);
+        assert!(
+            !dir.path().join("p.mcap").exists(),
+            "{name}: wrote a recording"
+        );
+    }
 }
 
 #[test]

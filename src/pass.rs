@@ -74,7 +74,8 @@ pub enum Direction {
 pub struct TrainMessage {
     /// Train identifier assigned by the station or the interlocking.
     pub train_id: String,
-    /// Mean train speed through the site, m/s (positive).
+    /// Train speed measured at the reference position as the first axle passes, m/s
+    /// (positive). Trains that change speed also carry `axle_speeds_mps`.
     pub speed_mps: f64,
     pub direction: Direction,
     /// Track position of the reference point (wheel detector), m.

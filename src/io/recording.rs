@@ -88,7 +88,7 @@ pub const TRAIN_SCHEMA: &str = r#"{
     "station": { "type": "string", "description": "Station identifier." },
     "pass_id": { "type": "string", "description": "Pass identifier, unique at the station." },
     "train_id": { "type": "string", "description": "Train identifier." },
-    "speed_mps": { "type": "number", "exclusiveMinimum": 0, "description": "Mean train speed through the site, m/s." },
+    "speed_mps": { "type": "number", "exclusiveMinimum": 0, "description": "Train speed at the reference position as the first axle passes, m/s." },
     "direction": { "enum": ["up", "down"], "description": "up = towards increasing track position." },
     "reference_position_m": { "type": "number", "description": "Track position of the wheel detector, m." },
     "first_axle_time_ns": { "type": "integer", "minimum": 0, "description": "Time the first axle passes the reference position, ns since the Unix epoch." },

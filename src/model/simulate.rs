@@ -258,7 +258,8 @@ pub fn simulate(
     let times: Vec<f64> = measured.iter().map(|&x| passage(x)).collect();
     let message = TrainMessage {
         train_id: spec.pass_id.clone(),
-        speed_mps: spec.speed,
+        // What the detector measures: the first axle's speed as it passes.
+        speed_mps: kin.speed_at(times[0]),
         direction: Direction::Up,
         reference_position_m: det,
         first_axle_time_ns: to_ns(times[0]),

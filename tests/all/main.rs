@@ -5,5 +5,6 @@ mod common;
 mod dynamics;
 mod measurement;
 mod recording;
+mod scale;
 mod simulate;
 mod statics;

@@ -51,7 +51,8 @@ pub struct StrainChannel {
 impl StrainChannel {
     /// Time of sample `k`, ns since the Unix epoch.
     pub fn sample_time_ns(&self, k: usize) -> u64 {
-        self.start_ns + ((k as f64) * 1e9 / self.sample_rate_hz).round() as u64
+        self.start_ns
+            .saturating_add(((k as f64) * 1e9 / self.sample_rate_hz).round() as u64)
     }
 }
 

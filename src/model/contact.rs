@@ -4,8 +4,10 @@
 //! one per wheel (Eqs. 8–9): (I + HᵀB⁻¹G + S·Y)·P = b. Wheels interact through the rail
 //! only within a few decay lengths and through their own vehicle, so in train order the
 //! matrix is banded. It is stored as a band and solved by Gaussian elimination without
-//! pivoting (the matrix is the identity plus a diagonally dominant flexibility), with a
-//! pivot check. Loss of contact is a unilateral constraint handled by an active set.
+//! pivoting: the matrix is the identity plus a flexibility whose diagonal dominates in
+//! practice (the convective term makes it slightly non-symmetric), and a pivot check
+//! turns a vanishing pivot into an error. Loss of contact is a unilateral constraint
+//! handled by an active set.
 
 /// A square banded matrix, `bw` sub- and super-diagonals, for the contact forces.
 #[derive(Debug, Clone)]
@@ -29,10 +31,6 @@ impl ContactSystem {
             work: vec![0.0; n * w],
             rhs: vec![0.0; n],
         }
-    }
-
-    pub fn bandwidth(&self) -> usize {
-        self.bw
     }
 
     /// Columns of row `i` inside the band.

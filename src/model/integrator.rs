@@ -50,17 +50,16 @@ impl Kinematics {
         self.speed + self.accel * t
     }
 
-    /// First time at which the train has travelled `distance` (None if it never does).
+    /// Time at which the train has travelled `distance` (negative: before t = 0, on the
+    /// same kinematics), or None if it never gets there (it stops first, or never moves).
     pub fn time_to_travel(&self, distance: f64) -> Option<f64> {
-        if self.accel.abs() < 1e-12 {
-            return (self.speed > 0.0).then(|| distance / self.speed);
-        }
         let disc = self.speed * self.speed + 2.0 * self.accel * distance;
         if disc < 0.0 {
             return None;
         }
-        let t = (-self.speed + disc.sqrt()) / self.accel;
-        (t >= 0.0).then_some(t)
+        // 2d / (v + √(v² + 2ad)): the stable root, valid for any acceleration.
+        let den = self.speed + disc.sqrt();
+        (den > 0.0).then(|| 2.0 * distance / den)
     }
 }
 
@@ -97,6 +96,10 @@ pub struct RunOutput {
     pub dt: f64,
     pub steps: usize,
 }
+
+/// Limits that keep absurd settings from exhausting memory or time.
+const MAX_SAMPLES: usize = 100_000_000;
+const MAX_STEPS: usize = 1_000_000_000;
 
 /// Radius of the cached columns of B⁻¹ and of the wheel-to-wheel coupling in one step.
 /// The effective matrix's Green's function decays like e^(−λx) with λ ≈ 1.7–1.9 m⁻¹
@@ -231,7 +234,16 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
     let dt_cap = req.dt_max.min(req.max_step_travel / top_speed);
     let substeps = (period / dt_cap - 1e-9).ceil().max(1.0) as usize;
     let dt = period / substeps as f64;
-    let samples = (req.duration * req.output_rate).floor() as usize + 1;
+    let samples_f = (req.duration * req.output_rate).floor() + 1.0;
+    let steps_f = (samples_f - 1.0) * substeps as f64;
+    if samples_f > MAX_SAMPLES as f64 || steps_f > MAX_STEPS as f64 {
+        return Err(ModelError::Setting {
+            field: "duration",
+            value: req.duration,
+            why: "the run would need more than 10⁸ output samples or 10⁹ integration steps",
+        });
+    }
+    let samples = samples_f as usize;
     let steps = (samples - 1) * substeps;
     let t_end = (samples - 1) as f64 * period;
     if kin.speed_at(t_end) <= 0.0 || kin.speed <= 0.0 {
@@ -480,6 +492,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             }
         }
         // Active-set loop for the unilateral contact.
+        let mut settled = false;
         for _ in 0..=nw {
             w_mat
                 .solve(&active, rhs0.as_slice(), &mut p)
@@ -498,8 +511,14 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
                 }
             }
             if !changed {
+                settled = true;
                 break;
             }
+        }
+        if !settled {
+            return Err(ModelError::Numeric(format!(
+                "the wheel contact set did not settle at t = {t} s"
+            )));
         }
 
         // New state: u = z − Σ P_v·B⁻¹g_v, q = q0 + D⁻¹E·P.

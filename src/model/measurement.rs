@@ -4,8 +4,9 @@
 //!
 //! The filter's digital form is the bilinear transform that `scipy.signal.butter(2, Wn)`
 //! returns, applied in direct form II transposed like `scipy.signal.lfilter`. Random
-//! disturbances come from ChaCha8 streams seeded explicitly, one stream per quantity, so
-//! the same seed always gives the same pass whatever the order of the channels.
+//! disturbances come from ChaCha8 streams seeded explicitly, one stream per quantity (the
+//! axle positions, and each channel by its index in the layout), so the same seed and
+//! layout always give the same pass.
 
 use rand_chacha::rand_core::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -242,20 +242,19 @@ pub fn simulate(
         .map(|(a, e)| x0 - a.behind_first + e)
         .collect();
     let det = layout.detector_position;
-    let passage = |x_axle0: f64| -> f64 {
-        // Time at which an axle starting at x_axle0 passes the detector (extrapolated
-        // backwards with the same kinematics when it is already past at t = 0).
-        let d = det - x_axle0;
-        if spec.accel.abs() < 1e-12 {
-            d / spec.speed
-        } else {
-            let disc = (spec.speed * spec.speed + 2.0 * spec.accel * d).max(0.0);
-            (-spec.speed + disc.sqrt()) / spec.accel
-        }
-    };
+    // Time at which each axle passes the detector (extrapolated backwards with the same
+    // kinematics when it is already past at t = 0).
+    let times: Vec<f64> = measured
+        .iter()
+        .map(|&x| kin.time_to_travel(det - x))
+        .collect::<Option<_>>()
+        .ok_or(ModelError::Setting {
+            field: "accel",
+            value: spec.accel,
+            why: "an axle never reaches the wheel detector",
+        })?;
     // Integer arithmetic: an f64 holds epoch nanoseconds only to 256 ns.
     let to_ns = |t: f64| (spec.t0_ns as i128 + (t * 1e9).round() as i128).max(0) as u64;
-    let times: Vec<f64> = measured.iter().map(|&x| passage(x)).collect();
     let message = TrainMessage {
         train_id: spec.pass_id.clone(),
         // What the detector measures: the first axle's speed as it passes.

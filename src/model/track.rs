@@ -23,6 +23,12 @@ pub enum TrackError {
     OutsideTrack { position: f64, start: f64, end: f64 },
 }
 
+/// Longest track the model accepts, in sleepers (60 km at 0.6 m).
+pub const MAX_SLEEPERS: usize = 100_000;
+
+/// Most DOFs a mesh may have.
+pub const MAX_DOFS: usize = 4_000_000;
+
 /// Rail and sleeper–ballast parameters: paper Tables 1 and 2.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -143,6 +149,13 @@ impl TrackParams {
                 why: "must be a non-zero finite number",
             });
         }
+        if self.sleepers > MAX_SLEEPERS {
+            return Err(TrackError::Invalid {
+                field: "sleepers",
+                value: self.sleepers as f64,
+                why: "more than 100,000 sleepers: the train or layout positions are absurd",
+            });
+        }
         if self.sleepers < 3 {
             return Err(TrackError::Invalid {
                 field: "sleepers",
@@ -161,18 +174,19 @@ impl TrackParams {
     }
 
     /// The same track, extended by whole sleepers on the sleeper grid so that it covers
-    /// `from..to` (never shortened).
+    /// `from..to` (never shortened). Callers check the result with [`TrackParams::validate`],
+    /// which bounds the track length.
     pub fn covering(&self, from: f64, to: f64) -> TrackParams {
         let l = self.sleeper_spacing;
         let mut t = self.clone();
         if from < t.start {
-            let extra = ((t.start - from) / l).ceil() as usize;
+            let extra = ((t.start - from) / l).ceil().min(MAX_SLEEPERS as f64) as usize;
             t.start -= extra as f64 * l;
-            t.sleepers += extra;
+            t.sleepers = t.sleepers.saturating_add(extra);
         }
         if to > t.end() {
-            let extra = ((to - t.end()) / l).ceil() as usize;
-            t.sleepers += extra;
+            let extra = ((to - t.end()) / l).ceil().min(MAX_SLEEPERS as f64) as usize;
+            t.sleepers = t.sleepers.saturating_add(extra);
         }
         t
     }
@@ -213,8 +227,7 @@ pub struct Mesh {
 }
 
 impl Mesh {
-    /// Builds the mesh. `points` are the measure points (refined); `extra` are further
-    /// positions that must be nodes (e.g. a static load) and are refined like points.
+    /// Builds the mesh; `points` (the measure points) become refined nodes.
     pub fn build(
         track: &TrackParams,
         mesh: &MeshParams,
@@ -233,7 +246,27 @@ impl Mesh {
                 });
             }
         }
+        track.validate()?;
+        if mesh.fine > mesh.coarse {
+            return Err(TrackError::Invalid {
+                field: "mesh.fine",
+                value: mesh.fine,
+                why: "must not exceed mesh.coarse",
+            });
+        }
         let (start, end) = (track.start, track.end());
+        // A rough element count, to refuse meshes that cannot fit in memory.
+        let coarse_elems = (end - start) / mesh.coarse;
+        let fine_elems = points.len() as f64
+            * (2.0 * mesh.fine_half_width / mesh.fine
+                + 2.0 / mesh.growth * (mesh.coarse / mesh.fine).ln());
+        if 2.0 * (coarse_elems + fine_elems) > MAX_DOFS as f64 {
+            return Err(TrackError::Invalid {
+                field: "mesh.fine",
+                value: mesh.fine,
+                why: "the mesh would exceed 4 million DOFs",
+            });
+        }
         for &p in points {
             if !(p > start && p < end) {
                 return Err(TrackError::OutsideTrack {
@@ -311,7 +344,8 @@ impl Mesh {
         self.nodes.len() - 1
     }
 
-    /// Index of the element containing x (the left one at a node), if on the mesh.
+    /// Index of the element containing x (at an interior node, the element to its right),
+    /// if on the mesh.
     pub fn element_at(&self, x: f64) -> Option<usize> {
         let n = self.nodes.len();
         if !(x >= self.nodes[0] && x <= self.nodes[n - 1]) {

@@ -231,6 +231,11 @@ impl TrainSpec {
             nonneg(t.primary.damping, "primary.damping")?;
             nonneg(t.front_overhang, "front_overhang")?;
             nonneg(t.rear_overhang, "rear_overhang")?;
+            if let Some(m) = t.max_mass {
+                if !(m.is_finite() && m > 0.0) {
+                    return Err(self.invalid(format!("{} = {m} must be positive", f("max_mass"))));
+                }
+            }
             if let Some(c) = &t.contact {
                 check_contact(c, &f("contact")).map_err(|m| self.invalid(m))?;
             }
@@ -247,11 +252,17 @@ impl TrainSpec {
                     if b.centres.iter().any(|c| !c.is_finite()) {
                         return Err(self.invalid(format!("{} must be finite", f("bogies.centres"))));
                     }
+                    if !distinct_at_least_two(&b.centres) {
+                        return Err(self.invalid(format!(
+                            "{} needs at least two distinct positions to carry the carbody",
+                            f("bogies.centres")
+                        )));
+                    }
                 }
                 (None, Some(a)) => {
-                    if a.len() < 2 || a.iter().any(|c| !c.is_finite()) {
+                    if a.iter().any(|c| !c.is_finite()) || !distinct_at_least_two(a) {
                         return Err(self.invalid(format!(
-                            "{} needs at least two finite positions",
+                            "{} needs at least two distinct finite positions",
                             f("axle_positions")
                         )));
                     }
@@ -278,10 +289,18 @@ impl TrainSpec {
             if v.count == 0 {
                 return Err(self.invalid(format!("vehicles[{k}].count must be at least 1")));
             }
+            if let Some(m) = v.max_mass {
+                if !(m.is_finite() && m > 0.0) {
+                    return Err(
+                        self.invalid(format!("vehicles[{k}].max_mass = {m} must be positive"))
+                    );
+                }
+            }
             if let Some(p) = &v.payload {
                 if !(p.mass.is_finite()
                     && p.mass >= 0.0
                     && p.offset.is_finite()
+                    && p.inertia.is_finite()
                     && p.inertia >= 0.0)
                 {
                     return Err(self.invalid(format!(
@@ -335,6 +354,10 @@ impl TrainSpec {
         }
         out
     }
+}
+
+fn distinct_at_least_two(x: &[f64]) -> bool {
+    x.iter().any(|a| x.iter().any(|b| (a - b).abs() > 1e-6))
 }
 
 fn check_contact(c: &ContactParams, field: &str) -> Result<(), String> {
@@ -410,7 +433,7 @@ impl HalfVehicle {
 
     /// Static wheel loads (N, positive pressing on the rail) with every wheel on a rigid
     /// support: the vehicle's own statics, independent of the track.
-    pub fn rigid_support_loads(&self) -> Vec<f64> {
+    pub fn rigid_support_loads(&self) -> Option<Vec<f64>> {
         let n = self.n_dofs();
         let free: Vec<usize> = (0..n).filter(|d| !self.wheel_dofs.contains(d)).collect();
         let kff = DMatrix::from_fn(free.len(), free.len(), |i, j| {
@@ -421,7 +444,8 @@ impl HalfVehicle {
             .lu()
             .solve(&ff)
             .unwrap_or_else(|| DVector::zeros(free.len()));
-        self.wheel_dofs
+        let loads = self
+            .wheel_dofs
             .iter()
             .map(|&w| {
                 // Reaction R = K_wf q_f − f_w is what the support must push up with.
@@ -431,7 +455,8 @@ impl HalfVehicle {
                 }
                 r
             })
-            .collect()
+            .collect::<Vec<f64>>();
+        loads.iter().all(|q| q.is_finite()).then_some(loads)
     }
 }
 
@@ -526,7 +551,14 @@ impl Train {
                 Some(LeftShare::All(s)) => vec![*s; offsets.len()],
                 Some(LeftShare::PerAxle(s)) => s.clone(),
             };
-            let q = sym.rigid_support_loads();
+            let q = sym
+                .rigid_support_loads()
+                .ok_or_else(|| TrainError::Invalid {
+                    train: spec.name.clone(),
+                    message: format!(
+                        "vehicle {id} is not held by its wheels (singular suspension)"
+                    ),
+                })?;
             for (side, out) in [(Side::Left, &mut left), (Side::Right, &mut right)] {
                 let mut hv = sym.clone();
                 for (k, &w) in hv.wheel_dofs.clone().iter().enumerate() {
@@ -600,7 +632,13 @@ impl Train {
     pub fn static_wheel_loads(&self, side: Side) -> Vec<f64> {
         let mut out = vec![0.0; self.axles.len()];
         for hv in self.half_vehicles(side) {
-            for (k, q) in hv.rigid_support_loads().into_iter().enumerate() {
+            // Built vehicles are held by their wheels (checked in `Train::build`).
+            for (k, q) in hv
+                .rigid_support_loads()
+                .unwrap_or_default()
+                .into_iter()
+                .enumerate()
+            {
                 out[hv.axles[k]] = q;
             }
         }

@@ -442,6 +442,7 @@ left_share = 0.6
 fn setting_error(spec: &SimulationSpec) -> &'static str {
     match simulate(&benchmark_train(), &layout("two-point"), spec, &|_| {}) {
         Err(ModelError::Setting { field, .. }) => field,
+        Err(ModelError::Track(railwim::model::track::TrackError::Invalid { field, .. })) => field,
         Err(e) => panic!("expected a setting error, got {e}"),
         Ok(_) => panic!("simulation accepted {spec:?}"),
     }
@@ -482,6 +483,41 @@ fn bad_settings_are_errors() {
                 ..base.clone()
             },
             "rate",
+        ),
+        (
+            "a speed so low the run would never end",
+            SimulationSpec {
+                speed: 1e-300,
+                ..base.clone()
+            },
+            "duration",
+        ),
+        (
+            "a step so short the run would never end",
+            SimulationSpec {
+                dt_max: 1e-300,
+                ..base.clone()
+            },
+            "duration",
+        ),
+        (
+            "a start position far off any real track",
+            SimulationSpec {
+                first_axle: Some(-1e20),
+                ..base.clone()
+            },
+            "sleepers",
+        ),
+        (
+            "a gauge mesh too fine for memory",
+            SimulationSpec {
+                mesh: railwim::model::track::MeshParams {
+                    fine: 1e-12,
+                    ..Default::default()
+                },
+                ..base.clone()
+            },
+            "mesh.fine",
         ),
         (
             "cutoff at Nyquist",

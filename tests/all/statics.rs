@@ -154,3 +154,23 @@ fn benchmark_static_wheel_loads_match_table_4() {
         assert!(rel_err(*f, *n) < 1e-3, "axle {}: {f} vs {n}", k + 1);
     }
 }
+
+#[test]
+fn a_vehicle_its_wheels_cannot_hold_is_refused_naming_the_field() {
+    let text = std::fs::read_to_string(fixture("trains/benchmark.toml")).unwrap();
+    // The bogie wagon on a single bogie: its carbody pitch would be unrestrained.
+    let one_bogie = text.replace("centres = [7.9, -7.9]", "centres = [7.9]");
+    let err = railwim::model::vehicle::TrainSpec::from_toml_str(&one_bogie, "one-bogie.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("bogie_wagon.bogies.centres"), "{err}");
+    // Two axles at the same place: the same problem for a two-axle wagon.
+    let same = text.replace(
+        "axle_positions = [4.5, -4.5]",
+        "axle_positions = [4.5, 4.5]",
+    );
+    let err = railwim::model::vehicle::TrainSpec::from_toml_str(&same, "same.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("two_axle_wagon.axle_positions"), "{err}");
+}

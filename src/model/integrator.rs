@@ -214,19 +214,17 @@ struct VehicleStep {
 pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput, ModelError> {
     let track = req.track;
     let n = track.n_dofs();
-    for (field, v) in [
+    if let Some((field, value)) = crate::model::first_non_positive(&[
         ("duration", req.duration),
         ("output_rate", req.output_rate),
         ("dt_max", req.dt_max),
         ("max_step_travel", req.max_step_travel),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            return Err(ModelError::Setting {
-                field,
-                value: v,
-                why: "must be a positive finite number",
-            });
-        }
+    ]) {
+        return Err(ModelError::Setting {
+            field,
+            value,
+            why: crate::model::NOT_POSITIVE,
+        });
     }
     let period = 1.0 / req.output_rate;
     let kin = req.kinematics;

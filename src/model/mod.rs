@@ -35,3 +35,14 @@ pub enum ModelError {
     #[error("numerical failure: {0}")]
     Numeric(String),
 }
+
+/// Reason given for a setting that must be a positive finite number.
+pub(crate) const NOT_POSITIVE: &str = "must be a positive finite number";
+
+/// The first of `fields` whose value is not a positive finite number.
+pub(crate) fn first_non_positive(fields: &[(&'static str, f64)]) -> Option<(&'static str, f64)> {
+    fields
+        .iter()
+        .copied()
+        .find(|(_, v)| !(v.is_finite() && *v > 0.0))
+}

@@ -102,18 +102,16 @@ pub fn simulate(
     spec: &SimulationSpec,
     progress: &(dyn Fn(f64) + Sync),
 ) -> Result<SimulatedPass, ModelError> {
-    for (field, v) in [
+    if let Some((field, value)) = crate::model::first_non_positive(&[
         ("speed", spec.speed),
         ("rate", spec.rate),
         ("dt_max", spec.dt_max),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            return Err(ModelError::Setting {
-                field,
-                value: v,
-                why: "must be a positive finite number",
-            });
-        }
+    ]) {
+        return Err(ModelError::Setting {
+            field,
+            value,
+            why: crate::model::NOT_POSITIVE,
+        });
     }
     if !spec.accel.is_finite() {
         return Err(ModelError::Setting {

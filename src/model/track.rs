@@ -118,14 +118,12 @@ impl TrackParams {
             ("sleeper_stiffness", self.sleeper_stiffness),
             ("sleeper_spacing", self.sleeper_spacing),
         ];
-        for (field, value) in positive {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(TrackError::Invalid {
-                    field,
-                    value,
-                    why: "must be a positive finite number",
-                });
-            }
+        if let Some((field, value)) = crate::model::first_non_positive(&positive) {
+            return Err(TrackError::Invalid {
+                field,
+                value,
+                why: crate::model::NOT_POSITIVE,
+            });
         }
         let non_negative = [
             ("rayleigh_alpha", self.rayleigh_alpha),
@@ -233,18 +231,16 @@ impl Mesh {
         mesh: &MeshParams,
         points: &[f64],
     ) -> Result<Mesh, TrackError> {
-        for (field, value) in [
+        if let Some((field, value)) = crate::model::first_non_positive(&[
             ("mesh.coarse", mesh.coarse),
             ("mesh.fine", mesh.fine),
             ("mesh.growth", mesh.growth),
-        ] {
-            if !(value.is_finite() && value > 0.0) {
-                return Err(TrackError::Invalid {
-                    field,
-                    value,
-                    why: "must be a positive finite number",
-                });
-            }
+        ]) {
+            return Err(TrackError::Invalid {
+                field,
+                value,
+                why: crate::model::NOT_POSITIVE,
+            });
         }
         track.validate()?;
         if mesh.fine > mesh.coarse {

@@ -3,8 +3,11 @@
 use std::path::PathBuf;
 
 use railwim::layout::Layout;
+use railwim::model::integrator::{run, Kinematics, RunRequest};
 use railwim::model::track::{Mesh, MeshParams, SparseVec, Track, TrackParams};
 use railwim::model::vehicle::TrainSpec;
+use railwim::model::vehicle::{FictitiousLoad, Train};
+use railwim::pass::Side;
 
 pub fn fixture(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -39,4 +42,36 @@ pub fn track_with(params: &TrackParams, mesh: &MeshParams, points: &[f64]) -> Tr
 
 pub fn rel_err(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs()
+}
+
+/// Rail-foot strain (strain, not µε) at `point` under the Table 8 fictitious load starting
+/// at `start` and running at `speed` for `duration`, sampled at `rate` with steps of at
+/// most `dt_max` (the travel per step is not limited further).
+pub fn fictitious_strain(
+    track: &Track,
+    point: f64,
+    start: f64,
+    speed: f64,
+    duration: f64,
+    rate: f64,
+    dt_max: f64,
+) -> Vec<f64> {
+    let train = Train::fictitious(&FictitiousLoad::default());
+    let req = RunRequest {
+        track,
+        vehicles: train.half_vehicles(Side::Left),
+        axles: &train.axles,
+        kinematics: Kinematics {
+            first_axle: start,
+            speed,
+            accel: 0.0,
+        },
+        duration,
+        output_rate: rate,
+        dt_max,
+        max_step_travel: 1.0,
+        points: &[point],
+        record_contact: false,
+    };
+    run(&req, &mut |_| {}).expect("run").strain.swap_remove(0)
 }

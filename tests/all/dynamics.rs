@@ -3,10 +3,7 @@
 
 use std::time::Instant;
 
-use railwim::model::integrator::{run, Kinematics, RunRequest};
 use railwim::model::track::{MeshParams, TrackParams};
-use railwim::model::vehicle::{FictitiousLoad, Train};
-use railwim::pass::Side;
 
 use crate::common::*;
 
@@ -18,27 +15,18 @@ pub fn fictitious_peak(speed: f64, mesh: &MeshParams, dt_max: f64) -> (f64, f64)
 pub fn fictitious_peak_from(speed: f64, mesh: &MeshParams, dt_max: f64, lead: f64) -> (f64, f64) {
     let params = TrackParams::default();
     let track = track_with(&params, mesh, &[60.3]);
-    let train = Train::fictitious(&FictitiousLoad::default());
     let start = 60.3 - lead;
-    let req = RunRequest {
-        track: &track,
-        vehicles: train.half_vehicles(Side::Left),
-        axles: &train.axles,
-        kinematics: Kinematics {
-            first_axle: start,
-            speed,
-            accel: 0.0,
-        },
-        duration: (lead + 4.0) / speed,
-        output_rate: 1.0 / dt_max,
-        dt_max,
-        max_step_travel: 1.0,
-        points: &[60.3],
-        record_contact: false,
-    };
     let t = Instant::now();
-    let out = run(&req, &mut |_| {}).expect("run");
-    let peak = refined_peak(&out.strain[0]) * 1e6;
+    let strain = fictitious_strain(
+        &track,
+        60.3,
+        start,
+        speed,
+        (lead + 4.0) / speed,
+        1.0 / dt_max,
+        dt_max,
+    );
+    let peak = refined_peak(&strain) * 1e6;
     (peak, t.elapsed().as_secs_f64())
 }
 

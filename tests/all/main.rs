@@ -1,5 +1,6 @@
 //! The single integration-test binary: one module per area, shared helpers in `common`.
 
+mod basis;
 mod cli;
 mod common;
 mod dynamics;

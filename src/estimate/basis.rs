@@ -1,0 +1,270 @@
+//! The basis bank of paper section 4.2: elementary functions from a single fictitious
+//! load moving over the track model, precomputed on a grid of speeds.
+//!
+//! The elementary function depends on speed (Rayleigh damping lowers and delays the peak
+//! as the speed rises), so the bank holds one simulation per grid speed, stored as strain
+//! against the load's position relative to each measure point, x_f − x_m. At estimate
+//! time it is interpolated to each axle's speed and position, so no simulation runs on
+//! the hot path. The parameters the bank was built with are hashed, so that a station can
+//! tell a bank that does not match its configuration.
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::model::integrator::{run, Kinematics, RunRequest};
+use crate::model::track::{Mesh, MeshParams, Track, TrackParams};
+use crate::model::vehicle::{FictitiousLoad, Train};
+use crate::model::ModelError;
+use crate::pass::Side;
+
+#[derive(Debug, Error)]
+pub enum BasisError {
+    #[error("basis parameter `{field}` = {value} is invalid: {why}")]
+    Invalid {
+        field: &'static str,
+        value: f64,
+        why: &'static str,
+    },
+    #[error("simulating the fictitious load at {speed} m/s: {source}")]
+    Model {
+        speed: f64,
+        #[source]
+        source: ModelError,
+    },
+    #[error("speed {speed} m/s is outside the basis bank ({min} to {max} m/s)")]
+    SpeedOutOfRange { speed: f64, min: f64, max: f64 },
+}
+
+/// Everything a bank depends on (the station's tuning parameters among them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BasisParams {
+    /// Track model; its sleeper mass, stiffness and damping (m_t, K_t, C_t) are tuning
+    /// parameters (Table 9).
+    pub track: TrackParams,
+    /// The fictitious load (Table 8); K_f, C_f and m_wf are tuning parameters.
+    pub fictitious: FictitiousLoad,
+    pub mesh: MeshParams,
+    /// Lowest and highest speed of the grid, m/s.
+    pub speed_min: f64,
+    pub speed_max: f64,
+    /// Number of grid speeds (uniform).
+    pub speeds: usize,
+    /// Position step of the stored functions, m.
+    pub spacing: f64,
+    /// Extent stored before and after each measure point, m.
+    pub before: f64,
+    pub after: f64,
+    /// Largest integration step, s, and largest travel per step, m.
+    pub dt_max: f64,
+    pub max_step_travel: f64,
+}
+
+impl Default for BasisParams {
+    fn default() -> Self {
+        BasisParams {
+            track: TrackParams::default(),
+            fictitious: FictitiousLoad::default(),
+            mesh: MeshParams::default(),
+            speed_min: 1.0,
+            speed_max: 60.0,
+            speeds: 60,
+            spacing: 0.005,
+            before: 6.0,
+            after: 6.0,
+            // The basis is built once, so it affords a finer step than a pass: 0.1 ms
+            // keeps the time-discretisation error of the peak near 0.002 %.
+            dt_max: 1e-4,
+            max_step_travel: 0.01,
+        }
+    }
+}
+
+impl BasisParams {
+    fn validate(&self) -> Result<(), BasisError> {
+        if let Some((field, value)) = crate::model::first_non_positive(&[
+            ("speed_min", self.speed_min),
+            ("spacing", self.spacing),
+            ("before", self.before),
+            ("after", self.after),
+            ("dt_max", self.dt_max),
+            ("max_step_travel", self.max_step_travel),
+        ]) {
+            return Err(BasisError::Invalid {
+                field,
+                value,
+                why: crate::model::NOT_POSITIVE,
+            });
+        }
+        if !(self.speed_max.is_finite() && self.speed_max >= self.speed_min) {
+            return Err(BasisError::Invalid {
+                field: "speed_max",
+                value: self.speed_max,
+                why: "must be finite and at least speed_min",
+            });
+        }
+        if self.speeds < 2 && self.speed_max > self.speed_min {
+            return Err(BasisError::Invalid {
+                field: "speeds",
+                value: self.speeds as f64,
+                why: "a speed range needs at least two grid speeds",
+            });
+        }
+        if self.speeds == 0 {
+            return Err(BasisError::Invalid {
+                field: "speeds",
+                value: 0.0,
+                why: "at least one grid speed is needed",
+            });
+        }
+        Ok(())
+    }
+
+    /// The grid speeds.
+    pub fn speed_grid(&self) -> Vec<f64> {
+        if self.speeds <= 1 {
+            return vec![self.speed_min];
+        }
+        let step = (self.speed_max - self.speed_min) / (self.speeds - 1) as f64;
+        (0..self.speeds)
+            .map(|k| self.speed_min + k as f64 * step)
+            .collect()
+    }
+}
+
+/// Elementary functions: strain at each measure point under the fictitious load N_f,
+/// against the load's position relative to the point, for every grid speed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BasisBank {
+    pub params: BasisParams,
+    /// Measure point positions, m.
+    pub points: Vec<f64>,
+    pub speeds: Vec<f64>,
+    /// Number of stored positions per function: x_f − x_m = −before + k·spacing.
+    pub len: usize,
+    /// Strain in µε under N_f, indexed `[(speed·points + point)·len + k]`.
+    pub strain: Vec<f64>,
+    /// FNV-1a hash of the parameters and points.
+    pub hash: u64,
+}
+
+/// Distance run before the first stored position, so that the start-up transient has
+/// died away (m).
+const LEAD: f64 = 8.0;
+
+impl BasisBank {
+    /// Simulates the fictitious load once per grid speed.
+    pub fn build(
+        params: &BasisParams,
+        points: &[f64],
+        progress: &(dyn Fn(f64) + Sync),
+    ) -> Result<BasisBank, BasisError> {
+        params.validate()?;
+        let speeds = params.speed_grid();
+        let len = ((params.before + params.after) / params.spacing).round() as usize + 1;
+        let p_min = points.iter().cloned().fold(f64::INFINITY, f64::min);
+        let p_max = points.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let start = p_min - params.before - LEAD;
+        let end = p_max + params.after;
+        let track_params = params.track.covering(start - 10.0, end + 10.0);
+        let model = |speed: f64, e: ModelError| BasisError::Model { speed, source: e };
+        let mesh = Mesh::build(&track_params, &params.mesh, points)
+            .map_err(|e| model(params.speed_min, e.into()))?;
+        let track =
+            Track::assemble(&track_params, mesh).map_err(|e| model(params.speed_min, e.into()))?;
+        let train = Train::fictitious(&params.fictitious);
+        let mut strain = Vec::with_capacity(speeds.len() * points.len() * len);
+        for (si, &v) in speeds.iter().enumerate() {
+            // Samples every `spacing` of travel: the load sits at start + k·spacing.
+            let req = RunRequest {
+                track: &track,
+                vehicles: train.half_vehicles(Side::Left),
+                axles: &train.axles,
+                kinematics: Kinematics {
+                    first_axle: start,
+                    speed: v,
+                    accel: 0.0,
+                },
+                duration: (end - start) / v,
+                output_rate: v / params.spacing,
+                dt_max: params.dt_max,
+                max_step_travel: params.max_step_travel,
+                points,
+                record_contact: false,
+            };
+            let out = run(&req, &mut |_| {}).map_err(|e| model(v, e))?;
+            for (pi, &p) in points.iter().enumerate() {
+                let series = &out.strain[pi];
+                for k in 0..len {
+                    // Load position for stored sample k, as a fractional sample index.
+                    let x = p - params.before + k as f64 * params.spacing;
+                    let f = (x - start) / params.spacing;
+                    strain.push(1e6 * lerp_at(series, f));
+                }
+            }
+            progress((si + 1) as f64 / speeds.len() as f64);
+        }
+        Ok(BasisBank {
+            params: params.clone(),
+            points: points.to_vec(),
+            speeds,
+            len,
+            strain,
+            hash: parameter_hash(params, points),
+        })
+    }
+
+    fn function(&self, speed_index: usize, point: usize) -> &[f64] {
+        let o = (speed_index * self.points.len() + point) * self.len;
+        &self.strain[o..o + self.len]
+    }
+
+    /// Strain (µε under N_f) at measure point `point` when the load is at `rel` metres
+    /// past it, travelling at `speed`: linear in speed between grid speeds, linear in
+    /// position between stored samples, zero outside the stored extent.
+    pub fn eval(&self, point: usize, speed: f64, rel: f64) -> Result<f64, BasisError> {
+        let (lo, hi) = (self.speeds[0], self.speeds[self.speeds.len() - 1]);
+        if !(speed >= lo - 1e-9 && speed <= hi + 1e-9) {
+            return Err(BasisError::SpeedOutOfRange {
+                speed,
+                min: lo,
+                max: hi,
+            });
+        }
+        let f = (rel + self.params.before) / self.params.spacing;
+        if self.speeds.len() == 1 {
+            return Ok(lerp_at(self.function(0, point), f));
+        }
+        let step = (hi - lo) / (self.speeds.len() - 1) as f64;
+        let s = ((speed - lo) / step).clamp(0.0, (self.speeds.len() - 1) as f64);
+        let i = (s.floor() as usize).min(self.speeds.len() - 2);
+        let w = s - i as f64;
+        let a = lerp_at(self.function(i, point), f);
+        let b = lerp_at(self.function(i + 1, point), f);
+        Ok((1.0 - w) * a + w * b)
+    }
+}
+
+/// Linear interpolation of `x` at fractional index `f` (zero outside).
+fn lerp_at(x: &[f64], f: f64) -> f64 {
+    if x.is_empty() || f.is_nan() || f < 0.0 || f > (x.len() - 1) as f64 {
+        return 0.0;
+    }
+    let i = (f.floor() as usize).min(x.len().saturating_sub(2));
+    let w = f - i as f64;
+    if i + 1 >= x.len() {
+        return x[i];
+    }
+    (1.0 - w) * x[i] + w * x[i + 1]
+}
+
+/// FNV-1a over the canonical JSON of the parameters and the points.
+pub fn parameter_hash(params: &BasisParams, points: &[f64]) -> u64 {
+    let text = serde_json::to_string(&(params, points)).unwrap_or_default();
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}

@@ -1,5 +1,6 @@
 //! The command line: raw arguments become one validated configuration per subcommand.
 
+mod basis;
 mod simulate;
 
 use std::process::ExitCode;
@@ -18,6 +19,9 @@ enum Command {
     /// Simulate an instrumented train pass with the physical model and write it as a pass
     /// recording (MCAP).
     Simulate(simulate::SimulateArgs),
+    /// The basis bank of elementary functions (paper section 4.2).
+    #[command(subcommand)]
+    Basis(basis::BasisCommand),
 }
 
 /// Runs the command line; errors are printed with their causes and give exit code 1.
@@ -25,6 +29,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Simulate(args) => simulate::run(args),
+        Command::Basis(cmd) => basis::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

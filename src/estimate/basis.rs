@@ -268,3 +268,203 @@ pub fn parameter_hash(params: &BasisParams, points: &[f64]) -> u64 {
     }
     h
 }
+
+/// Errors reading, writing or matching a stored bank.
+#[derive(Debug, Error)]
+pub enum BankFileError {
+    #[error("cannot {action} basis bank {path}: {source}")]
+    Io {
+        action: &'static str,
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path} is not a railwim basis bank (bad magic or version)")]
+    NotABank { path: String },
+    #[error("basis bank {path} is corrupt: {why}")]
+    Corrupt { path: String, why: String },
+    #[error(
+        "basis bank does not match the configuration: `{parameter}` is {bank} in the bank \
+         but {config} in the configuration; rebuild it with `railwim basis build`"
+    )]
+    Mismatch {
+        parameter: String,
+        bank: String,
+        config: String,
+    },
+}
+
+/// File magic and version of the bank format: the magic, a little-endian u64 header
+/// length, the JSON header, then the strain values as little-endian f64.
+const MAGIC: &[u8; 8] = b"RWBASIS1";
+
+#[derive(Serialize, Deserialize)]
+struct BankHeader {
+    params: BasisParams,
+    points: Vec<f64>,
+    speeds: Vec<f64>,
+    len: usize,
+    hash: u64,
+}
+
+impl BasisBank {
+    /// Writes the bank (to `<path>.partial`, then renamed into place).
+    pub fn save(&self, path: &std::path::Path) -> Result<(), BankFileError> {
+        use std::io::Write;
+        let io = |action, source| BankFileError::Io {
+            action,
+            path: path.display().to_string(),
+            source,
+        };
+        let header = serde_json::to_vec(&BankHeader {
+            params: self.params.clone(),
+            points: self.points.clone(),
+            speeds: self.speeds.clone(),
+            len: self.len,
+            hash: self.hash,
+        })
+        .map_err(|e| io("encode", std::io::Error::other(e)))?;
+        let mut bytes = Vec::with_capacity(16 + header.len() + 8 * self.strain.len());
+        bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
+        bytes.extend_from_slice(&header);
+        for v in &self.strain {
+            bytes.extend_from_slice(&v.to_le_bytes());
+        }
+        let mut tmp = path.as_os_str().to_owned();
+        tmp.push(".partial");
+        let tmp = std::path::PathBuf::from(tmp);
+        let mut f = std::fs::File::create(&tmp).map_err(|e| io("create", e))?;
+        f.write_all(&bytes).map_err(|e| io("write", e))?;
+        f.sync_all().map_err(|e| io("sync", e))?;
+        std::fs::rename(&tmp, path).map_err(|e| io("rename", e))
+    }
+
+    /// Reads a bank written by [`BasisBank::save`], checking its structure and hash.
+    pub fn load(path: &std::path::Path) -> Result<BasisBank, BankFileError> {
+        let p = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|source| BankFileError::Io {
+            action: "read",
+            path: p.clone(),
+            source,
+        })?;
+        let corrupt = |why: String| BankFileError::Corrupt {
+            path: p.clone(),
+            why,
+        };
+        if bytes.len() < 16 || &bytes[..8] != MAGIC {
+            return Err(BankFileError::NotABank { path: p.clone() });
+        }
+        let mut n = [0u8; 8];
+        n.copy_from_slice(&bytes[8..16]);
+        let hlen = u64::from_le_bytes(n);
+        let body = 16u64
+            .checked_add(hlen)
+            .filter(|&e| e <= bytes.len() as u64)
+            .ok_or_else(|| corrupt(format!("header length {hlen} exceeds the file")))?
+            as usize;
+        let h: BankHeader = serde_json::from_slice(&bytes[16..body])
+            .map_err(|e| corrupt(format!("header: {e}")))?;
+        let count = h
+            .speeds
+            .len()
+            .checked_mul(h.points.len())
+            .and_then(|c| c.checked_mul(h.len))
+            .ok_or_else(|| corrupt("sizes overflow".into()))?;
+        if (bytes.len() - body) != 8 * count {
+            return Err(corrupt(format!(
+                "{} bytes of strain data, expected {} ({} speeds × {} points × {} samples)",
+                bytes.len() - body,
+                8 * count,
+                h.speeds.len(),
+                h.points.len(),
+                h.len
+            )));
+        }
+        if h.hash != parameter_hash(&h.params, &h.points) {
+            return Err(corrupt(
+                "the parameter hash does not match the header".into(),
+            ));
+        }
+        if h.speeds != h.params.speed_grid() {
+            return Err(corrupt(
+                "the speeds do not match the parameters' grid".into(),
+            ));
+        }
+        let strain = bytes[body..]
+            .chunks_exact(8)
+            .map(|c| {
+                let mut b = [0u8; 8];
+                b.copy_from_slice(c);
+                f64::from_le_bytes(b)
+            })
+            .collect::<Vec<f64>>();
+        if let Some(k) = strain.iter().position(|v| !v.is_finite()) {
+            return Err(corrupt(format!("strain value {k} is not finite")));
+        }
+        Ok(BasisBank {
+            params: h.params,
+            points: h.points,
+            speeds: h.speeds,
+            len: h.len,
+            strain,
+            hash: h.hash,
+        })
+    }
+
+    /// Checks that the bank was built for `params` and `points`; on a mismatch names the
+    /// first parameter that differs.
+    pub fn check(&self, params: &BasisParams, points: &[f64]) -> Result<(), BankFileError> {
+        if self.hash == parameter_hash(params, points) {
+            return Ok(());
+        }
+        if self.points != points {
+            return Err(BankFileError::Mismatch {
+                parameter: "measure point positions".into(),
+                bank: format!("{:?}", self.points),
+                config: format!("{points:?}"),
+            });
+        }
+        let (a, b) = (
+            serde_json::to_value(&self.params).unwrap_or_default(),
+            serde_json::to_value(params).unwrap_or_default(),
+        );
+        let (parameter, bank, config) = first_difference("", &a, &b)
+            .unwrap_or_else(|| ("parameters".into(), "?".into(), "?".into()));
+        Err(BankFileError::Mismatch {
+            parameter,
+            bank,
+            config,
+        })
+    }
+}
+
+/// The first differing leaf of two JSON values, as (dotted path, left, right).
+fn first_difference(
+    path: &str,
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+) -> Option<(String, String, String)> {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            for (k, va) in x {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                match y.get(k) {
+                    Some(vb) => {
+                        if let Some(d) = first_difference(&p, va, vb) {
+                            return Some(d);
+                        }
+                    }
+                    None => return Some((p, va.to_string(), "absent".into())),
+                }
+            }
+            None
+        }
+        _ if a != b => Some((path.to_string(), a.to_string(), b.to_string())),
+        _ => None,
+    }
+}

@@ -1,11 +1,17 @@
 //! The basis bank: elementary functions of the fictitious load against direct simulation.
 
-use railwim::estimate::basis::{parameter_hash, BasisBank, BasisParams};
+use railwim::estimate::basis::{parameter_hash, BankFileError, BasisBank, BasisParams};
 use railwim::model::track::{Mesh, Track};
 
 use crate::common::fictitious_strain;
 
-fn small_bank() -> BasisBank {
+/// One small bank shared by the tests (built once).
+fn small_bank() -> &'static BasisBank {
+    static BANK: std::sync::OnceLock<BasisBank> = std::sync::OnceLock::new();
+    BANK.get_or_init(build_small_bank)
+}
+
+fn build_small_bank() -> BasisBank {
     let params = BasisParams {
         speed_min: 10.0,
         speed_max: 20.0,
@@ -90,4 +96,53 @@ fn hash_tracks_every_parameter_and_point() {
     q.fictitious.damping += 1.0;
     assert_ne!(h, parameter_hash(&q, &[60.3, 65.1]));
     assert_ne!(h, parameter_hash(&p, &[60.3, 65.7]));
+}
+
+#[test]
+fn bank_file_round_trips_and_refuses_damage_and_other_parameters() {
+    let bank = small_bank();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bank.rwb");
+    bank.save(&path).unwrap();
+    let back = BasisBank::load(&path).unwrap();
+    assert_eq!(&back, bank);
+    // Same parameters: accepted. A different tuning parameter: refused, naming it.
+    back.check(&bank.params, &bank.points).unwrap();
+    let mut other = bank.params.clone();
+    other.track.sleeper_stiffness = 5.5e7;
+    match back.check(&other, &bank.points) {
+        Err(BankFileError::Mismatch { parameter, .. }) => {
+            assert_eq!(parameter, "track.sleeper_stiffness")
+        }
+        r => panic!("expected a mismatch, got {r:?}"),
+    }
+    let err = back
+        .check(&bank.params, &[60.3, 65.7])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("measure point positions"), "{err}");
+    // Damage: a truncated file, a flipped header byte, something else entirely.
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.rwb");
+    std::fs::write(&cut, &bytes[..bytes.len() - 8]).unwrap();
+    assert!(matches!(
+        BasisBank::load(&cut),
+        Err(BankFileError::Corrupt { .. })
+    ));
+    let mut flipped = bytes.clone();
+    let at = 16 + 20;
+    flipped[at] ^= 0x01;
+    let f = dir.path().join("flipped.rwb");
+    std::fs::write(&f, &flipped).unwrap();
+    assert!(BasisBank::load(&f).is_err());
+    let other_file = dir.path().join("other.rwb");
+    std::fs::write(&other_file, b"PAR1 not a bank").unwrap();
+    assert!(matches!(
+        BasisBank::load(&other_file),
+        Err(BankFileError::NotABank { .. })
+    ));
+    assert!(matches!(
+        BasisBank::load(&dir.path().join("missing.rwb")),
+        Err(BankFileError::Io { .. })
+    ));
 }

@@ -211,3 +211,25 @@ fn negative_speed_as_separate_argument_names_speed() {
     assert_fails_naming(&out, &["speed"]);
     assert!(!mcap.exists());
 }
+
+#[test]
+fn basis_build_writes_a_bank_that_loads_and_names_a_bad_speed_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("bank.rwb");
+    let out = out_path.to_str().unwrap();
+    let ok = railwim(&[
+        "basis", "build", "--layout", TWO_POINT, "--speeds", "10:20:2", "--out", out,
+    ]);
+    assert!(ok.status.success(), "{}", stderr(&ok));
+    let bank = railwim::estimate::basis::BasisBank::load(&out_path).unwrap();
+    assert_eq!(bank.speeds, vec![10.0, 20.0]);
+    assert_eq!(bank.points, vec![60.3, 65.1]);
+    let bad = railwim(&[
+        "basis", "build", "--layout", TWO_POINT, "--speeds", "10:x:2", "--out", out,
+    ]);
+    assert_fails_naming(&bad, &["--speeds", "10:x:2"]);
+    let bad = railwim(&[
+        "basis", "build", "--layout", TWO_POINT, "--speeds", "20:10:3", "--out", out,
+    ]);
+    assert_fails_naming(&bad, &["speed_max"]);
+}

@@ -1,0 +1,98 @@
+//! `railwim basis build`: precompute the basis bank for a station layout.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::estimate::basis::{BasisBank, BasisParams};
+use crate::layout::Layout;
+
+#[derive(Debug, Subcommand)]
+pub enum BasisCommand {
+    /// Simulate the fictitious load on a grid of speeds and write the bank.
+    Build(BuildArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BuildArgs {
+    /// Station layout (TOML): the measure points the bank is built for.
+    #[arg(long)]
+    layout: PathBuf,
+    /// Basis parameters (TOML with the fields of `BasisParams`; default: the paper's).
+    #[arg(long)]
+    params: Option<PathBuf>,
+    /// Speed grid as MIN:MAX:COUNT in m/s, overriding the parameters' grid.
+    #[arg(long)]
+    speeds: Option<String>,
+    /// The bank file to write.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run(cmd: BasisCommand) -> Result<()> {
+    match cmd {
+        BasisCommand::Build(a) => build(a),
+    }
+}
+
+fn build(a: BuildArgs) -> Result<()> {
+    let layout = Layout::load(&a.layout)?;
+    let mut params = match &a.params {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read basis parameters {}", p.display()))?;
+            toml::from_str::<BasisParams>(&text)
+                .with_context(|| format!("basis parameters {}", p.display()))?
+        }
+        None => BasisParams::default(),
+    };
+    if let Some(grid) = &a.speeds {
+        let parts: Vec<&str> = grid.split(':').collect();
+        let parsed = match parts.as_slice() {
+            [lo, hi, n] => lo
+                .parse::<f64>()
+                .ok()
+                .zip(hi.parse::<f64>().ok())
+                .zip(n.parse::<usize>().ok()),
+            _ => None,
+        };
+        let Some(((lo, hi), n)) = parsed else {
+            bail!("--speeds `{grid}`: expected MIN:MAX:COUNT, e.g. 1:60:60");
+        };
+        params.speed_min = lo;
+        params.speed_max = hi;
+        params.speeds = n;
+    }
+    let bar = if std::io::stderr().is_terminal() {
+        let b = ProgressBar::new(1000);
+        b.set_style(
+            ProgressStyle::with_template("basis bank [{bar:40}] {percent}% eta {eta}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let started = Instant::now();
+    let bank = BasisBank::build(&params, &layout.positions(), &|f| {
+        bar.set_position((f * 1000.0) as u64)
+    })?;
+    bar.finish_and_clear();
+    bank.save(&a.out)?;
+    eprintln!(
+        "basis bank: {} speeds ({}–{} m/s) × {} points × {} samples, hash {:016x}, built in {:.1} s -> {}",
+        bank.speeds.len(),
+        params.speed_min,
+        params.speed_max,
+        bank.points.len(),
+        bank.len,
+        bank.hash,
+        started.elapsed().as_secs_f64(),
+        a.out.display()
+    );
+    Ok(())
+}

@@ -4,6 +4,7 @@ mod basis;
 mod cli;
 mod common;
 mod dynamics;
+mod estimate;
 mod measurement;
 mod recording;
 mod scale;

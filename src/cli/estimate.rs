@@ -17,10 +17,12 @@ use crate::pass::PassRecording;
 pub struct EstimateArgs {
     /// The pass recording (MCAP) to weigh.
     pass: PathBuf,
-    /// Estimation configuration (TOML with `[estimator]` and `[basis]`; default: the
-    /// embedded `config/estimator.toml`).
+    /// Estimation configuration (TOML with `[estimator]` and `[basis]`, and optionally a
+    /// station's `[[layout.points]]` gains; default: the embedded
+    /// `config/estimator.toml`). Repeat it to lay files over each other, e.g. a
+    /// calibration fragment from `railwim calibrate` last.
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Method, overriding the configuration.
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
@@ -58,7 +60,7 @@ struct Output<'a> {
 }
 
 pub fn run(a: EstimateArgs) -> Result<()> {
-    let mut config = super::estimation_config(a.config.as_deref())?;
+    let mut config = super::estimation_configs(&a.config)?;
     if let Some(m) = a.method {
         config.estimator.method = match m {
             MethodArg::Paper => Method::Paper,
@@ -69,7 +71,10 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     if let Some(fc) = a.cutoff {
         config.estimator.cutoff_hz = Some(fc);
     }
-    let pass = read_pass(&a.pass)?;
+    let mut pass = read_pass(&a.pass)?;
+    if let Some(layout) = &config.layout {
+        super::calibrate_channels(&mut pass, layout, &a.pass)?;
+    }
     if config.estimator.cutoff_hz.is_none() && config.estimator.method != Method::Paper {
         if let Some(fc) = simulated_cutoff(&pass) {
             eprintln!(
@@ -82,7 +87,7 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     let bank = match &a.bank {
         Some(p) => {
             let bank = BasisBank::load(p)?;
-            if a.config.is_some() {
+            if !a.config.is_empty() {
                 bank.check(&config.basis, &bank.points)
                     .with_context(|| format!("basis bank {}", p.display()))?;
             }

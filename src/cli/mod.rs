@@ -1,6 +1,7 @@
 //! The command line: raw arguments become one validated configuration per subcommand.
 
 mod basis;
+mod calibrate;
 mod campaign;
 mod estimate;
 mod replay;
@@ -36,6 +37,9 @@ enum Command {
     /// Run the station: strain and axle messages in over Zenoh, loads and alarms out over
     /// Zenoh, recordings, a durable store and HTTP (`--demo` for simulated traffic).
     Serve(serve::ServeArgs),
+    /// Commissioning: fit the elementary model, the cut-off and the channel gains on
+    /// passes of a train with known wheel loads; write a configuration fragment.
+    Calibrate(calibrate::CalibrateArgs),
     /// Publish a pass recording on a station's Zenoh keys as its amplifiers would.
     Replay(replay::ReplayArgs),
     /// Write the JSON Schemas of the station's Zenoh and HTTP payloads and its OpenAPI
@@ -63,14 +67,57 @@ pub(crate) fn progress_bar(message: &str) -> indicatif::ProgressBar {
 pub(crate) fn estimation_config(
     path: Option<&std::path::Path>,
 ) -> anyhow::Result<crate::estimate::EstimationConfig> {
+    estimation_configs(path.as_slice())
+}
+
+/// Estimation configuration files laid one over the other, or the embedded default.
+pub(crate) fn estimation_configs<P: AsRef<std::path::Path>>(
+    paths: &[P],
+) -> anyhow::Result<crate::estimate::EstimationConfig> {
     use anyhow::Context;
-    let Some(p) = path else {
+    if paths.is_empty() {
         return Ok(crate::estimate::EstimationConfig::default());
-    };
-    let text = std::fs::read_to_string(p)
-        .with_context(|| format!("cannot read configuration {}", p.display()))?;
-    crate::estimate::EstimationConfig::from_toml_str(&text, &p.display().to_string())
-        .map_err(anyhow::Error::msg)
+    }
+    let mut texts = Vec::new();
+    for p in paths {
+        let p = p.as_ref();
+        let text = std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read configuration {}", p.display()))?;
+        texts.push((text, p.display().to_string()));
+    }
+    let layers: Vec<(&str, &str)> = texts
+        .iter()
+        .map(|(t, o)| (t.as_str(), o.as_str()))
+        .collect();
+    crate::estimate::EstimationConfig::from_layers(&layers).map_err(anyhow::Error::msg)
+}
+
+/// Applies a layout's channel calibration, µε = gain · (raw − zero), to a recording's
+/// samples by point id; a channel whose point the layout lacks is an error.
+pub(crate) fn calibrate_channels(
+    pass: &mut crate::pass::PassRecording,
+    layout: &crate::station::config::LayoutSection,
+    origin: &std::path::Path,
+) -> anyhow::Result<()> {
+    for c in &mut pass.channels {
+        let Some(p) = layout.points.iter().find(|p| p.id == c.point) else {
+            anyhow::bail!(
+                "{}: channel {}/{} has no measure point `{}` in the configuration's [[layout.points]]",
+                origin.display(),
+                c.point,
+                c.side,
+                c.point
+            );
+        };
+        let cal = match c.side {
+            crate::pass::Side::Left => p.left,
+            crate::pass::Side::Right => p.right,
+        };
+        c.samples
+            .iter_mut()
+            .for_each(|v| *v = cal.gain * (*v - cal.zero));
+    }
+    Ok(())
 }
 
 /// Parses a grid argument MIN:MAX:COUNT.
@@ -142,6 +189,7 @@ pub fn main() -> ExitCode {
         Command::Estimate(args) => estimate::run(args),
         Command::Campaign(args) => campaign::run(args),
         Command::Serve(args) => serve::run(args),
+        Command::Calibrate(args) => calibrate::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Schemas(args) => schemas::run(args),
     };

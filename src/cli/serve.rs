@@ -19,9 +19,10 @@ pub enum LogFormat {
 
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// Station configuration (TOML); default: the embedded config/station.toml.
+    /// Station configuration (TOML); default: the embedded config/station.toml. Repeat
+    /// it to lay files over each other, e.g. the fragment `railwim calibrate` wrote last.
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Run the built-in traffic generator: simulated trains on the station's own keys.
     #[arg(long)]
     demo: bool,
@@ -87,7 +88,7 @@ pub fn station_bank(
 
 pub fn run(a: ServeArgs) -> Result<()> {
     init_logging(a.log_format);
-    let config = StationConfig::load(a.config.as_deref(), std::env::vars())?;
+    let config = StationConfig::load_files(&a.config, std::env::vars())?;
     let data_dir = PathBuf::from(&config.data.dir);
     std::fs::create_dir_all(&data_dir)
         .with_context(|| format!("data directory {} (data.dir)", data_dir.display()))?;

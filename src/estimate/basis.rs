@@ -152,6 +152,9 @@ pub struct BasisBank {
 /// died away (m).
 const LEAD: f64 = 8.0;
 
+/// Track modelled beyond the load's run at either end, m.
+const TRACK_MARGIN: f64 = 10.0;
+
 impl BasisBank {
     /// Simulates the fictitious load once per grid speed.
     pub fn build(
@@ -160,13 +163,36 @@ impl BasisBank {
         progress: &(dyn Fn(f64) + Sync),
     ) -> Result<BasisBank, BasisError> {
         params.validate()?;
-        let speeds = params.speed_grid();
+        Self::build_on(params, points, params.speed_grid(), progress)
+    }
+
+    /// Simulates the fictitious load at `speeds` only: consecutive speeds of the
+    /// parameters' grid (uniformly spaced, as [`PointBasis`] interpolates), e.g. the few
+    /// grid speeds around a calibration pass. Its `hash` is that of the full bank.
+    pub fn build_on(
+        params: &BasisParams,
+        points: &[f64],
+        speeds: Vec<f64>,
+        progress: &(dyn Fn(f64) + Sync),
+    ) -> Result<BasisBank, BasisError> {
+        params.validate()?;
+        if speeds.is_empty() || speeds.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+            return Err(BasisError::Invalid {
+                field: "speeds",
+                value: speeds.first().copied().unwrap_or(0.0),
+                why: "a bank needs at least one positive speed",
+            });
+        }
         let len = ((params.before + params.after) / params.spacing).round() as usize + 1;
         let p_min = points.iter().cloned().fold(f64::INFINITY, f64::min);
         let p_max = points.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let start = p_min - params.before - LEAD;
         let end = p_max + params.after;
-        let track_params = params.track.covering(start - 10.0, end + 10.0);
+        // 10 m of track either side of the load's run: beyond that the rail's response is
+        // below 1e-5 of the peak, and the shorter model builds the bank ~2.5× faster.
+        let track_params = params
+            .track
+            .spanning(start - TRACK_MARGIN, end + TRACK_MARGIN);
         let model = |speed: f64, e: ModelError| BasisError::Model { speed, source: e };
         let mesh = Mesh::build(&track_params, &params.mesh, points)
             .map_err(|e| model(params.speed_min, e.into()))?;

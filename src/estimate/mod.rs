@@ -9,6 +9,7 @@
 
 pub mod assembly;
 pub mod basis;
+pub mod calibrate;
 pub mod fit;
 pub mod grouping;
 pub mod normal;
@@ -173,6 +174,14 @@ impl Default for EstimatorConfig {
 pub struct EstimationConfig {
     pub estimator: EstimatorConfig,
     pub basis: basis::BasisParams,
+    /// A station layout's channel calibration (µε = gain · (raw − zero) per point and
+    /// side), applied to a recording's samples by point id: a station's recordings hold
+    /// the raw samples. Absent: the samples are µε already.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layout: Option<crate::station::config::LayoutSection>,
+    /// The record of a calibration fragment (`railwim calibrate`), when one is given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<calibrate::CalibrationRecord>,
 }
 
 impl EstimationConfig {
@@ -182,6 +191,24 @@ impl EstimationConfig {
     /// Parses a configuration file's text; errors name the origin and the key.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<EstimationConfig, String> {
         toml::from_str(text).map_err(|e| format!("{origin}: {e}"))
+    }
+
+    /// Several files (text, origin), each laid over the ones before, table by table
+    /// (e.g. `config/estimator.toml` then a calibration fragment).
+    pub fn from_layers(layers: &[(&str, &str)]) -> Result<EstimationConfig, String> {
+        let mut value = toml::Table::new();
+        for (text, origin) in layers {
+            let t: toml::Table = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
+            crate::station::config::merge_tables(&mut value, t);
+        }
+        let origin = layers
+            .iter()
+            .map(|(_, o)| *o)
+            .collect::<Vec<_>>()
+            .join(" + ");
+        toml::Value::Table(value)
+            .try_into()
+            .map_err(|e: toml::de::Error| format!("{origin}: {e}"))
     }
 }
 

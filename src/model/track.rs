@@ -61,6 +61,44 @@ pub struct TrackParams {
     pub sleepers: usize,
     /// How the sleepers support the rail.
     pub support: Support,
+    /// Scatter of the sleepers about the nominal m_t, K_t, C_t: each sleeper's stiffness
+    /// and damping are scaled by independent factors drawn uniformly in [1 − s, 1 + s]
+    /// (a real track: "sleepers differ"). 0 (the default) is the paper's uniform track.
+    /// Discrete support only, as are `weak_sleepers`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sleeper_scatter: f64,
+    /// Seed of that scatter; the factors depend on the sleeper's place on the sleeper
+    /// grid (its position / spacing), not on where the modelled track starts.
+    #[serde(default, skip_serializing_if = "is_zero_u64")]
+    pub scatter_seed: u64,
+    /// Sleepers whose support differs from the rest (a hanging or a stiffened sleeper).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub weak_sleepers: Vec<WeakSleeper>,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
+fn is_zero_u64(x: &u64) -> bool {
+    *x == 0
+}
+
+/// One sleeper with its own support, on top of any scatter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WeakSleeper {
+    /// Position of the sleeper, m (the nearest sleeper of the grid is taken).
+    pub position: f64,
+    /// Factor on its stiffness K_t (e.g. 0.2 for a hanging sleeper).
+    pub stiffness_factor: f64,
+    /// Factor on its damping C_t.
+    #[serde(default = "one")]
+    pub damping_factor: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// Support of the rail.
@@ -91,6 +129,9 @@ impl Default for TrackParams {
             start: 0.0,
             sleepers: 201,
             support: Support::Discrete,
+            sleeper_scatter: 0.0,
+            scatter_seed: 0,
+            weak_sleepers: Vec::new(),
         }
     }
 }
@@ -161,6 +202,28 @@ impl TrackParams {
                 why: "at least 3 sleepers are needed",
             });
         }
+        if !(self.sleeper_scatter.is_finite() && (0.0..1.0).contains(&self.sleeper_scatter)) {
+            return Err(TrackError::Invalid {
+                field: "sleeper_scatter",
+                value: self.sleeper_scatter,
+                why: "must lie in [0, 1)",
+            });
+        }
+        for w in &self.weak_sleepers {
+            for (field, value) in [
+                ("weak_sleepers.position", w.position),
+                ("weak_sleepers.stiffness_factor", w.stiffness_factor),
+                ("weak_sleepers.damping_factor", w.damping_factor),
+            ] {
+                if !value.is_finite() || (field != "weak_sleepers.position" && value < 0.0) {
+                    return Err(TrackError::Invalid {
+                        field,
+                        value,
+                        why: "must be finite (factors non-negative)",
+                    });
+                }
+            }
+        }
         if !self.start.is_finite() {
             return Err(TrackError::Invalid {
                 field: "start",
@@ -169,6 +232,47 @@ impl TrackParams {
             });
         }
         Ok(())
+    }
+
+    /// Stiffness and damping factors of the sleeper at `x` (a grid position): the scatter
+    /// then any weak sleeper there. (1, 1) on the paper's uniform track.
+    pub fn sleeper_factors(&self, x: f64) -> (f64, f64) {
+        let l = self.sleeper_spacing;
+        let grid = (x / l).round() as i64;
+        let (mut k, mut c) = (1.0, 1.0);
+        if self.sleeper_scatter > 0.0 {
+            let s = self.sleeper_scatter;
+            k *= 1.0 + s * unit_draw(self.scatter_seed, grid, 0);
+            c *= 1.0 + s * unit_draw(self.scatter_seed, grid, 1);
+        }
+        for w in &self.weak_sleepers {
+            if (w.position / l).round() as i64 == grid {
+                k *= w.stiffness_factor;
+                c *= w.damping_factor;
+            }
+        }
+        (k, c)
+    }
+
+    /// The stretch of this track that covers `from..to` with whole sleepers of its grid
+    /// (shortened where the track is longer, extended where it is shorter). A model of
+    /// a few metres needs no more: the rail's deflection under a load decays within a
+    /// few metres on its foundation.
+    pub fn spanning(&self, from: f64, to: f64) -> TrackParams {
+        let l = self.sleeper_spacing;
+        let mut t = self.clone();
+        if from > t.start {
+            let drop = ((from - t.start) / l).floor() as usize;
+            let drop = drop.min(t.sleepers.saturating_sub(3));
+            t.start += drop as f64 * l;
+            t.sleepers -= drop;
+        }
+        if to < t.end() {
+            let drop = ((t.end() - to) / l).floor() as usize;
+            let drop = drop.min(t.sleepers.saturating_sub(3));
+            t.sleepers -= drop;
+        }
+        t.covering(from, to)
     }
 
     /// The same track, extended by whole sleepers on the sleeper grid so that it covers
@@ -188,6 +292,18 @@ impl TrackParams {
         }
         t
     }
+}
+
+/// A reproducible draw in [−1, 1] for sleeper `grid`, stream `which` (SplitMix64 of the
+/// seed and the sleeper's grid index).
+fn unit_draw(seed: u64, grid: i64, which: u64) -> f64 {
+    let mut z = seed
+        .wrapping_add((grid as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(which.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    2.0 * ((z >> 11) as f64 / (1u64 << 53) as f64) - 1.0
 }
 
 /// How the rail is discretised.
@@ -502,9 +618,10 @@ impl Track {
         if params.support == Support::Discrete {
             for &node in &mesh.sleeper_nodes {
                 let d = 2 * node;
+                let (fk, fc) = params.sleeper_factors(mesh.nodes[node]);
                 mass.add(d, d, params.sleeper_mass);
-                stiffness.add(d, d, params.sleeper_stiffness);
-                damping.add(d, d, params.sleeper_damping);
+                stiffness.add(d, d, fk * params.sleeper_stiffness);
+                damping.add(d, d, fc * params.sleeper_damping);
             }
         }
         Ok(Track {

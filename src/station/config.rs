@@ -14,6 +14,7 @@ use thiserror::Error;
 
 use super::alarms::AlarmConfig;
 use crate::estimate::basis::BasisParams;
+use crate::estimate::calibrate::CalibrationRecord;
 use crate::estimate::EstimatorConfig;
 use crate::layout::{Layout, MeasurePoint};
 use crate::pass::Side;
@@ -47,6 +48,10 @@ pub struct StationConfig {
     pub data: DataSection,
     pub http: HttpSection,
     pub demo: DemoSection,
+    /// What `railwim calibrate` fitted, when and on which passes (present in the
+    /// fragment it writes; the fitted values themselves are in their own sections).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<CalibrationRecord>,
 }
 
 /// The built-in traffic generator of `railwim serve --demo`.
@@ -254,11 +259,16 @@ impl Default for StationConfig {
             data: DataSection::default(),
             http: HttpSection::default(),
             demo: DemoSection::default(),
+            calibration: None,
         }
     }
 }
 
 /// Overlays `over` on `base`: tables merge key by key, anything else replaces.
+pub fn merge_tables(base: &mut toml::Table, over: toml::Table) {
+    merge(base, over)
+}
+
 fn merge(base: &mut toml::Table, over: toml::Table) {
     for (k, v) in over {
         match (base.get_mut(&k), v) {
@@ -283,17 +293,30 @@ impl StationConfig {
         path: Option<&Path>,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<StationConfig, ConfigError> {
-        let (text, origin) = match path {
-            Some(p) => (
-                std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
-                    path: p.display().to_string(),
-                    source,
-                })?,
-                p.display().to_string(),
-            ),
-            None => (Self::DEFAULT_TOML.to_string(), "(embedded default)".into()),
-        };
-        Self::from_toml_str(&text, &origin, env)
+        Self::load_files(path.as_slice(), env)
+    }
+
+    /// Reads `paths` in order, each laid over the ones before (e.g. the station file,
+    /// then the fragment `railwim calibrate` wrote), over the embedded default; then the
+    /// overrides in `env`, then validation.
+    pub fn load_files<P: AsRef<Path>>(
+        paths: &[P],
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<StationConfig, ConfigError> {
+        let mut layers = Vec::with_capacity(paths.len());
+        for p in paths {
+            let p = p.as_ref();
+            let text = std::fs::read_to_string(p).map_err(|source| ConfigError::Read {
+                path: p.display().to_string(),
+                source,
+            })?;
+            layers.push((text, p.display().to_string()));
+        }
+        let layers: Vec<(&str, &str)> = layers
+            .iter()
+            .map(|(t, o)| (t.as_str(), o.as_str()))
+            .collect();
+        Self::from_layers(&layers, env)
     }
 
     /// Parses configuration text, applies the environment overrides and validates.
@@ -302,16 +325,36 @@ impl StationConfig {
         origin: &str,
         env: impl IntoIterator<Item = (String, String)>,
     ) -> Result<StationConfig, ConfigError> {
-        let given: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            origin: origin.into(),
-            message: e.to_string(),
-        })?;
-        // Every key missing from the file takes the embedded default's value (tables
+        Self::from_layers(&[(text, origin)], env)
+    }
+
+    /// [`StationConfig::from_toml_str`] for several files (text, origin), later over earlier.
+    pub fn from_layers(
+        layers: &[(&str, &str)],
+        env: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<StationConfig, ConfigError> {
+        // Every key missing from the files takes the embedded default's value (tables
         // merge key by key, arrays and values replace), so that "defaults to the value
         // shown" holds for every key of config/station.toml.
         let mut value: toml::Table =
             toml::from_str(Self::DEFAULT_TOML).expect("the embedded configuration parses");
-        merge(&mut value, given);
+        for (text, origin) in layers {
+            let given: toml::Table = toml::from_str(text).map_err(|e| ConfigError::Parse {
+                origin: origin.to_string(),
+                message: e.to_string(),
+            })?;
+            merge(&mut value, given);
+        }
+        let origin = if layers.is_empty() {
+            "(embedded default)".to_string()
+        } else {
+            layers
+                .iter()
+                .map(|(_, o)| *o)
+                .collect::<Vec<_>>()
+                .join(" + ")
+        };
+        let origin = origin.as_str();
         let mut applied: Vec<String> = Vec::new();
         for (var, raw) in env {
             let Some(path) = var.strip_prefix(ENV_PREFIX) else {

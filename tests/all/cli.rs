@@ -13,7 +13,7 @@ const BENCHMARK: &str = "fixtures/trains/benchmark.toml";
 const TWO_POINT: &str = "fixtures/layouts/two-point.toml";
 
 /// Runs the binary from the crate root with `args`.
-fn railwim(args: &[&str]) -> Output {
+pub fn railwim(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_railwim"))
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .args(args)
@@ -21,12 +21,12 @@ fn railwim(args: &[&str]) -> Output {
         .expect("cannot run the railwim binary")
 }
 
-fn stderr(out: &Output) -> String {
+pub fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
 /// Asserts a failed run with a message on stderr that contains every one of `needles`.
-fn assert_fails_naming(out: &Output, needles: &[&str]) {
+pub fn assert_fails_naming(out: &Output, needles: &[&str]) {
     let err = stderr(out);
     assert!(!out.status.success(), "expected failure; stderr:\n{err}");
     assert!(

@@ -2,6 +2,7 @@
 
 mod alarms;
 mod basis;
+mod calibrate;
 mod campaign;
 mod cli;
 mod common;

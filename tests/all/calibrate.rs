@@ -1,0 +1,364 @@
+//! Commissioning: calibration on a known train over a track that is not the nominal one.
+
+use railwim::estimate::basis::{BasisBank, BasisParams};
+use railwim::estimate::calibrate::{
+    apply_sensitivities, calibrate, CalibrationSettings, KnownTrain, ReferencePass,
+};
+use railwim::estimate::{estimate, EstimatorConfig};
+use railwim::model::simulate::{simulate, SimulationSpec};
+use railwim::model::track::{TrackParams, WeakSleeper};
+use railwim::model::vehicle::TrainSpec;
+use railwim::pass::PassRecording;
+
+use crate::common::*;
+
+/// The "true" track: sleepers scattered ±20 %, one weak sleeper between the points.
+fn real_track() -> TrackParams {
+    TrackParams {
+        sleeper_scatter: 0.2,
+        scatter_seed: 7,
+        weak_sleepers: vec![WeakSleeper {
+            position: 61.2,
+            stiffness_factor: 0.3,
+            damping_factor: 0.5,
+        }],
+        ..TrackParams::default()
+    }
+}
+
+fn train(name: &str) -> TrainSpec {
+    TrainSpec::load(&fixture(&format!("trains/{name}.toml"))).expect("train")
+}
+
+fn pass_on(track: &TrackParams, train: &TrainSpec, speed: f64, accel: f64) -> PassRecording {
+    simulate(
+        train,
+        &layout("two-point"),
+        &SimulationSpec {
+            track: track.clone(),
+            speed,
+            accel,
+            cutoff: Some(20.0),
+            ..SimulationSpec::default()
+        },
+        &|_| {},
+    )
+    .expect("simulate")
+    .recording
+}
+
+fn max_error(bank: &BasisBank, pass: &PassRecording, cutoff: Option<f64>) -> f64 {
+    let est = estimate(
+        bank,
+        pass,
+        &EstimatorConfig {
+            cutoff_hz: cutoff,
+            ..EstimatorConfig::default()
+        },
+    )
+    .expect("estimate");
+    let truth = pass.truth.as_ref().unwrap();
+    est.axles
+        .iter()
+        .zip(&truth.axles)
+        .map(|(a, t)| (a.wheel_load_n - t.mean_wheel_load_n()).abs() / t.mean_wheel_load_n())
+        .fold(0.0, f64::max)
+}
+
+/// A bank of `basis` at the grid speeds around `v` (the station's interpolation).
+fn bank_around(basis: &BasisParams, v: f64) -> BasisBank {
+    BasisBank::build(
+        &BasisParams {
+            speed_min: v.floor() - 1.0,
+            speed_max: v.floor() + 2.0,
+            speeds: 4,
+            ..basis.clone()
+        },
+        &layout("two-point").positions(),
+        &|_| {},
+    )
+    .expect("bank")
+}
+
+fn station_basis() -> BasisParams {
+    BasisParams {
+        speed_min: 5.0,
+        speed_max: 35.0,
+        speeds: 31,
+        ..BasisParams::default()
+    }
+}
+
+fn chain() -> EstimatorConfig {
+    EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    }
+}
+
+#[test]
+fn one_known_pass_at_one_speed_calibrates_a_perturbed_track_for_other_speeds_and_loads() {
+    let track = real_track();
+    let reference = pass_on(&track, &benchmark_train(), 12.0, 0.0);
+    let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
+    let started = std::time::Instant::now();
+    let cal = calibrate(
+        &[ReferencePass {
+            name: "benchmark at 12 m/s".into(),
+            pass: &reference,
+            known: &known,
+        }],
+        &station_basis(),
+        &chain(),
+        &CalibrationSettings::default(),
+        &|m| println!("{m}"),
+    )
+    .expect("calibrates");
+    println!(
+        "calibration: {:.1} s, {} iterations, residual {:.3} µε",
+        started.elapsed().as_secs_f64(),
+        cal.iterations,
+        cal.residual_rms_ue
+    );
+    let r = &cal.passes[0];
+    println!(
+        "reference: max |e| {:.3} % before, {:.3} % after",
+        100.0 * r.max_error_before,
+        100.0 * r.max_error_after
+    );
+    assert!(r.max_error_before > 0.02, "{r:?}");
+    assert!(r.max_error_after <= 0.005, "{r:?}");
+    let after_config = EstimatorConfig {
+        cutoff_hz: cal.cutoff_hz,
+        ..chain()
+    };
+    for (name, v) in [("unbalanced-wagon", 25.0), ("overloaded-wagon", 18.0)] {
+        let pass = pass_on(&track, &train(name), v, 0.0);
+        let before = max_error(&bank_around(&station_basis(), v), &pass, Some(20.0));
+        let corrected = apply_sensitivities(&pass, &cal.gains);
+        let after = max_error(
+            &bank_around(&cal.basis, v),
+            &corrected,
+            after_config.cutoff_hz,
+        );
+        println!(
+            "{name} at {v} m/s: max |e| {:.3} % before, {:.3} % after",
+            100.0 * before,
+            100.0 * after
+        );
+        let oracle = max_error(
+            &bank_around(
+                &BasisParams {
+                    track: track.clone(),
+                    ..station_basis()
+                },
+                v,
+            ),
+            &pass,
+            Some(20.0),
+        );
+        println!(
+            "  (a basis on the true track itself: {:.3} %)",
+            100.0 * oracle
+        );
+        assert!(before > 0.02, "{name}: {before}");
+        assert!(
+            after <= 0.005,
+            "{name} at {v} m/s: {} % after calibration",
+            100.0 * after
+        );
+    }
+}
+
+#[test]
+fn channel_gains_of_three_percent_are_recovered() {
+    // A track of the model's family but not the nominal one, and gain errors per channel.
+    let track = TrackParams {
+        sleeper_stiffness: 6.0e7,
+        sleeper_damping: 2.0e5,
+        ..TrackParams::default()
+    };
+    let mut reference = pass_on(&track, &benchmark_train(), 14.0, 0.0);
+    let errors = [("m1", 0.03), ("m1", -0.03), ("m2", -0.02), ("m2", 0.03)];
+    for (c, (point, g)) in reference.channels.iter_mut().zip(errors) {
+        assert_eq!(c.point, point);
+        c.samples.iter_mut().for_each(|v| *v *= 1.0 + g);
+    }
+    let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
+    let cal = calibrate(
+        &[ReferencePass {
+            name: "gains".into(),
+            pass: &reference,
+            known: &known,
+        }],
+        &station_basis(),
+        &chain(),
+        &CalibrationSettings {
+            local_sleepers_m: 0.0,
+            ..CalibrationSettings::default()
+        },
+        &|m| println!("{m}"),
+    )
+    .expect("calibrates");
+    for (g, (_, e)) in cal.gains.iter().zip(errors) {
+        println!(
+            "{}.{}: applied {:+.2} %, recovered {:+.3} % ± {:.3} %",
+            g.point,
+            g.side,
+            100.0 * e,
+            100.0 * (g.sensitivity - 1.0),
+            100.0 * g.u
+        );
+        assert!(
+            (g.sensitivity - (1.0 + e)).abs() <= 0.003,
+            "{}.{}: {} for {}",
+            g.point,
+            g.side,
+            g.sensitivity,
+            1.0 + e
+        );
+    }
+    let k = cal
+        .parameters
+        .iter()
+        .find(|p| p.key == "basis.track.sleeper_stiffness")
+        .unwrap();
+    println!("K_t {:.4e} ± {:.2e} (true 6e7)", k.value, k.u);
+    assert!((k.value / 6.0e7 - 1.0).abs() < 0.02, "{k:?}");
+}
+
+mod command {
+    use railwim::estimate::calibrate::KnownTrain;
+    use railwim::io::recording::read_pass;
+    use railwim::station::config::StationConfig;
+
+    use crate::cli::{assert_fails_naming, railwim, stderr};
+    use crate::common::fixture;
+
+    const PASS: &str = "fixtures/passes/benchmark.mcap";
+
+    fn known(dir: &std::path::Path, drop_axle: bool) -> String {
+        let pass = read_pass(&fixture("passes/benchmark.mcap")).unwrap();
+        let mut k = KnownTrain::from_truth(&pass, 0.002).expect("the fixture has its truth");
+        if drop_axle {
+            k.axles.pop();
+        }
+        let path = dir.join(if drop_axle {
+            "short.toml"
+        } else {
+            "known.toml"
+        });
+        std::fs::write(&path, k.to_toml()).unwrap();
+        path.to_str().unwrap().to_string()
+    }
+
+    #[test]
+    fn calibrate_writes_a_fragment_that_serve_and_estimate_take() {
+        let dir = tempfile::tempdir().unwrap();
+        let loads = known(dir.path(), false);
+        let out = dir.path().join("calibrated.toml");
+        let run = railwim(&[
+            "calibrate",
+            "--pass",
+            PASS,
+            "--loads",
+            &loads,
+            "--out",
+            out.to_str().unwrap(),
+            "--local-sleepers",
+            "0",
+        ]);
+        println!("{}", String::from_utf8_lossy(&run.stdout));
+        assert!(run.status.success(), "{}", stderr(&run));
+        let stdout = String::from_utf8_lossy(&run.stdout);
+        for needle in [
+            "basis.track.sleeper_stiffness",
+            "estimator.cutoff_hz",
+            "m1.left",
+            "max|e| before",
+            "correlations",
+        ] {
+            assert!(stdout.contains(needle), "report lacks {needle}:\n{stdout}");
+        }
+        // serve's loader takes it after the (embedded) station file, and keeps the record.
+        let config = StationConfig::load_files(&[&out], std::iter::empty()).expect("loads");
+        let record = config.calibration.expect("the record");
+        assert_eq!(record.passes, vec![PASS.to_string()]);
+        assert!(
+            record.at.starts_with("20") && record.at.ends_with('Z'),
+            "{}",
+            record.at
+        );
+        assert_eq!(record.gains.len(), 4);
+        assert!(config
+            .layout
+            .points
+            .iter()
+            .all(|p| (p.left.gain - 1.0).abs() < 0.05));
+        // estimate weighs with it.
+        let est = railwim(&[
+            "estimate",
+            PASS,
+            "--config",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(est.status.success(), "{}", stderr(&est));
+        let v: serde_json::Value = serde_json::from_slice(&est.stdout).unwrap();
+        assert!(v["e_max"].as_f64().unwrap() < 0.05, "{v}");
+    }
+
+    #[test]
+    fn calibrate_refuses_bad_references_naming_the_problem() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("c.toml");
+        let out = out.to_str().unwrap();
+        let short = known(dir.path(), true);
+        let run = railwim(&["calibrate", "--pass", PASS, "--loads", &short, "--out", out]);
+        assert_fails_naming(&run, &[PASS, "12 axles", "list 11"]);
+        let loads = known(dir.path(), false);
+        let slow = dir.path().join("slow.toml");
+        std::fs::write(
+            &slow,
+            "[basis]\nspeed_min = 1.0\nspeed_max = 10.0\nspeeds = 10\n",
+        )
+        .unwrap();
+        let run = railwim(&[
+            "calibrate",
+            "--config",
+            slow.to_str().unwrap(),
+            "--pass",
+            PASS,
+            "--loads",
+            &loads,
+            "--out",
+            out,
+        ]);
+        assert_fails_naming(&run, &[PASS, "outside the basis bank", "basis.speed_max"]);
+        let run = railwim(&[
+            "calibrate",
+            "--pass",
+            PASS,
+            "--loads",
+            &loads,
+            "--out",
+            out,
+            "--max-iterations",
+            "1",
+            "--local-sleepers",
+            "0",
+        ]);
+        assert_fails_naming(&run, &["did not converge in 1 iterations"]);
+        let run = railwim(&[
+            "calibrate",
+            "--pass",
+            PASS,
+            "--loads",
+            "nowhere.toml",
+            "--out",
+            out,
+        ]);
+        assert_fails_naming(&run, &["nowhere.toml"]);
+        assert!(!std::path::Path::new(out).exists());
+    }
+}

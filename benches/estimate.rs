@@ -96,6 +96,7 @@ fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
             axle_distances_m: d.clone(),
             axle_times_ns: Some(d.iter().map(|x| first + (x / SPEED * 1e9) as u64).collect()),
             axle_speeds_mps: Some(vec![SPEED; n]),
+            vehicles: None,
         },
         truth: None,
     }

@@ -112,6 +112,19 @@ pub struct TrainMessage {
     /// Optional: each axle's speed at the reference position, m/s.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub axle_speeds_mps: Option<Vec<f64>>,
+    /// Optional: vehicles the interlocking or an RFID reader identified, by class (a
+    /// reference vehicle of the station's `[drift]` section is then recognised by name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicles: Option<Vec<VehicleTag>>,
+}
+
+/// A vehicle named in the axle message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct VehicleTag {
+    /// 1-based first axle of the vehicle in running order.
+    pub first_axle: usize,
+    /// Class or identity, e.g. "BR-193".
+    pub class: String,
 }
 
 impl TrainMessage {

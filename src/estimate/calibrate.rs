@@ -125,6 +125,12 @@ pub struct KnownTrain {
     #[serde(default)]
     pub scale_uncertainty: f64,
     pub axles: Vec<KnownAxle>,
+    /// Optional: the reference's measured geometry, each axle's distance behind the
+    /// first, m. Given, it replaces the message's distances and detector times (only the
+    /// train's position as a whole is then unknown); otherwise every axle's position in
+    /// the message is a nuisance unknown.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axle_distances_m: Option<Vec<f64>>,
 }
 
 fn default_wheel_uncertainty() -> f64 {
@@ -160,6 +166,15 @@ impl KnownTrain {
                 }
             }
         }
+        if let Some(d) = &k.axle_distances_m {
+            let increasing = d.windows(2).all(|w| w[1] > w[0]);
+            if d.len() != k.axles.len() || d.first() != Some(&0.0) || !increasing {
+                return Err(bad(format!(
+                    "`axle_distances_m` must give {} increasing distances starting at 0",
+                    k.axles.len()
+                )));
+            }
+        }
         for (field, v) in [
             ("wheel_uncertainty", k.wheel_uncertainty),
             ("scale_uncertainty", k.scale_uncertainty),
@@ -188,6 +203,7 @@ impl KnownTrain {
                     right_kn: a.right_n / 1e3,
                 })
                 .collect(),
+            axle_distances_m: None,
         })
     }
 
@@ -355,6 +371,10 @@ pub struct CalibrationSettings {
     pub max_parameter_uncertainty: f64,
     /// Refuse when two parameters without prior correlate more than this.
     pub max_correlation: f64,
+    /// Standard uncertainty of each axle's position in the reference's axle message, m:
+    /// the positions are nuisance unknowns with this prior (Table 6's ±5 mm uniform
+    /// with a 1 mm bias is about 3 mm).
+    pub position_uncertainty_m: f64,
     /// Lowest noise assumed for the strain weights, µε: below it the residual is the
     /// model's own error, not noise, and the priors keep their say.
     pub noise_floor_ue: f64,
@@ -378,6 +398,7 @@ impl Default for CalibrationSettings {
             max_parameter_uncertainty: 0.25,
             max_correlation: 0.995,
             noise_floor_ue: 1.0,
+            position_uncertainty_m: 0.003,
             local_sleepers_m: 1.5,
             local_damping: true,
         }
@@ -518,6 +539,8 @@ fn needed_speeds(
 /// A reference pass prepared for the fit.
 struct Run {
     traj: Vec<AxleTrajectory>,
+    /// Each axle's position unknown (all 0 when the geometry is known).
+    shift_map: Vec<usize>,
     /// Track span over which the axles' speeds matter, m.
     span: (f64, f64),
     /// Block length of the fit, samples.
@@ -546,6 +569,8 @@ struct State {
     eta: Vec<Vec<[f64; 2]>>,
     /// Common load scale s.
     scale: f64,
+    /// Axle-position error of the message per pass and axle, m (along travel).
+    shift: Vec<Vec<f64>>,
 }
 
 /// A converged round: state, model, residual, Jacobian, iterations.
@@ -557,6 +582,7 @@ struct Index {
     gain0: usize,
     offset0: Vec<usize>,
     load0: Vec<usize>,
+    shift0: Vec<usize>,
     scale: Option<usize>,
     n: usize,
 }
@@ -639,15 +665,31 @@ impl<'a> Problem<'a> {
             .collect()
     }
 
-    fn model(&self, bank: &BasisBank, cutoff: Option<f64>) -> Result<Model<'a>, CalibrationError> {
+    /// The columns of every pass with each axle moved `shifts[pass][axle]` metres ahead
+    /// along its travel (the axle-position errors of the message).
+    fn model(
+        &self,
+        bank: &BasisBank,
+        cutoff: Option<f64>,
+        shifts: &[Vec<f64>],
+    ) -> Result<Model<'a>, CalibrationError> {
         let mut per_pass = Vec::with_capacity(self.passes.len());
-        for (rp, run) in self.passes.iter().zip(&self.runs) {
+        for ((rp, run), shift) in self.passes.iter().zip(&self.runs).zip(shifts) {
             let err = |source| CalibrationError::Pass {
                 pass: rp.name.clone(),
                 source,
             };
+            let traj: Vec<AxleTrajectory> = run
+                .traj
+                .iter()
+                .zip(&run.shift_map)
+                .map(|(t, &k)| AxleTrajectory {
+                    x_ref: t.x_ref + t.dir * shift[k],
+                    ..*t
+                })
+                .collect();
             let signals = point_signals(bank, rp.pass).map_err(err)?;
-            let cols = columns(bank, &signals, &run.traj, cutoff).map_err(err)?;
+            let cols = columns(bank, &signals, &traj, cutoff).map_err(err)?;
             per_pass.push(block_means(signals, cols, run.q));
         }
         Ok(Model { per_pass })
@@ -713,6 +755,13 @@ impl<'a> Problem<'a> {
                 out.extend(e.iter().map(|v| v / self.wheel_u[r]));
             }
         }
+        for shift in &st.shift {
+            out.extend(
+                shift
+                    .iter()
+                    .map(|v| v / self.settings.position_uncertainty_m),
+            );
+        }
         if self.index.scale.is_some() {
             out.push(st.scale / self.scale_u);
         }
@@ -733,7 +782,7 @@ impl<'a> Problem<'a> {
     ) -> Result<(Model<'a>, Vec<f64>), CalibrationError> {
         let (params, cutoff) = self.params(st);
         let bank = self.bank(&params)?;
-        let model = self.model(&bank, cutoff)?;
+        let model = self.model(&bank, cutoff, &st.shift)?;
         let r = self.residual(st, &model, weights);
         Ok((model, r))
     }
@@ -767,22 +816,30 @@ impl<'a> Problem<'a> {
         for (k, bank) in banks.iter().enumerate() {
             let mut s = st.clone();
             s.tuning[k] += h;
-            let m = self.model(bank, cutoff)?;
+            let m = self.model(bank, cutoff, &st.shift)?;
             let rk = self.residual(&s, &m, weights);
             for row in 0..rows {
                 j[(row, k)] = (rk[row] - r0[row]) / h;
             }
         }
+        let bank = self.bank(&params)?;
         if let Some(ci) = self.index.cutoff {
             let mut s = st.clone();
             s.cutoff += h;
-            let bank = self.bank(&params)?;
-            let m = self.model(&bank, self.params(&s).1)?;
+            let m = self.model(&bank, self.params(&s).1, &st.shift)?;
             let rk = self.residual(&s, &m, weights);
             for row in 0..rows {
                 j[(row, ci)] = (rk[row] - r0[row]) / h;
             }
         }
+        // Axle positions: every axle moved by hx at once, each column its own axle's.
+        let hx = 1e-4;
+        let moved: Vec<Vec<f64>> = st
+            .shift
+            .iter()
+            .map(|s| s.iter().map(|v| v + hx).collect())
+            .collect();
+        let shifted = self.model(&bank, cutoff, &moved)?;
         // Gains, offsets, loads: analytic, on the strain rows.
         let nf = self.basis0.fictitious.load;
         let mut row = 0;
@@ -811,6 +868,24 @@ impl<'a> Problem<'a> {
                                 j[(row + b, col)] = -w * k * nk / nf * v;
                             }
                         }
+                        // d/dshift: (moved column − column) / hx, scaled by the load.
+                        let ni = nk * (1.0 + st.eta[r][i][side]);
+                        let f = -w * k * ni / nf / hx;
+                        let col = self.index.shift0[r] + self.runs[r].shift_map[i];
+                        for (kk, v) in seg.values.iter().enumerate() {
+                            let b = seg.first + kk;
+                            if b < m.len() {
+                                j[(row + b, col)] -= f * v;
+                            }
+                        }
+                        if let Some(moved) = &shifted.per_pass[r].1.segments[p][i] {
+                            for (kk, v) in moved.values.iter().enumerate() {
+                                let b = moved.first + kk;
+                                if b < m.len() {
+                                    j[(row + b, col)] += f * v;
+                                }
+                            }
+                        }
                     }
                     row += m.len();
                 }
@@ -830,6 +905,12 @@ impl<'a> Problem<'a> {
                     j[(row, self.index.load0[r] + 2 * i + side)] = 1.0 / self.wheel_u[r];
                     row += 1;
                 }
+            }
+        }
+        for (r, shift) in st.shift.iter().enumerate() {
+            for i in 0..shift.len() {
+                j[(row, self.index.shift0[r] + i)] = 1.0 / self.settings.position_uncertainty_m;
+                row += 1;
             }
         }
         if let Some(si) = self.index.scale {
@@ -862,6 +943,11 @@ impl<'a> Problem<'a> {
                 for side in 0..2 {
                     e[side] = (e[side] + d[self.index.load0[r] + 2 * i + side]).max(-0.9);
                 }
+            }
+        }
+        for (r, shift) in s.shift.iter_mut().enumerate() {
+            for (i, v) in shift.iter_mut().enumerate() {
+                *v += d[self.index.shift0[r] + i];
             }
         }
         if let Some(si) = self.index.scale {
@@ -1053,8 +1139,23 @@ pub fn calibrate(
                 known: rp.known.axles.len(),
             });
         }
+        // With the reference's geometry known, its distances replace the message's and
+        // the train moves as one (one position unknown); else each axle has its own.
+        let (msg_used, shift_map) = match &rp.known.axle_distances_m {
+            Some(d) => {
+                let mut m = msg.clone();
+                m.axle_distances_m = d.clone();
+                m.axle_times_ns = None;
+                m.axle_speeds_mps = None;
+                (std::borrow::Cow::Owned(m), vec![0; d.len()])
+            }
+            None => (
+                std::borrow::Cow::Borrowed(msg),
+                (0..msg.axle_count()).collect(),
+            ),
+        };
         let traj =
-            trajectories(msg, estimator.timing).map_err(|source| CalibrationError::Pass {
+            trajectories(&msg_used, estimator.timing).map_err(|source| CalibrationError::Pass {
                 pass: rp.name.clone(),
                 source,
             })?;
@@ -1074,6 +1175,7 @@ pub fn calibrate(
             .collect();
         runs.push(Run {
             traj,
+            shift_map,
             span,
             q: 1,
             known,
@@ -1143,6 +1245,11 @@ pub fn calibrate(
         load0.push(n);
         n += 2 * rp.known.axles.len();
     }
+    let mut shift0 = Vec::new();
+    for run in &runs {
+        shift0.push(n);
+        n += run.shift_map.iter().max().map_or(0, |m| m + 1);
+    }
     let scale_u = passes
         .iter()
         .map(|p| p.known.scale_uncertainty)
@@ -1166,6 +1273,7 @@ pub fn calibrate(
             gain0,
             offset0,
             load0,
+            shift0,
             scale,
             n,
         },
@@ -1186,6 +1294,11 @@ pub fn calibrate(
             .map(|r| vec![[0.0; 2]; r.known.len()])
             .collect(),
         scale: 0.0,
+        shift: problem
+            .runs
+            .iter()
+            .map(|r| vec![0.0; r.shift_map.iter().max().map_or(0, |m| m + 1)])
+            .collect(),
     };
     progress(&format!(
         "{} reference pass(es), {} channels, basis at {} grid speed(s) {:.1}–{:.1} m/s",
@@ -1373,7 +1486,7 @@ pub fn calibrate(
     // Before and after, per pass: weigh with the estimator, and the known-load residual.
     let bank0 = problem.bank(basis)?;
     let bank1 = problem.bank(&params)?;
-    let model0 = problem.model(&bank0, estimator.cutoff_hz)?;
+    let model0 = problem.model(&bank0, estimator.cutoff_hz, &start.shift)?;
     let mut reports = Vec::new();
     let mut after_config = estimator.clone();
     after_config.cutoff_hz = cutoff;

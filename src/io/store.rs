@@ -79,6 +79,15 @@ const MIGRATIONS: &[&str] = &[
         alarm TEXT NOT NULL
     );
     CREATE INDEX alarms_time ON alarms(time_ns);",
+    // 2: the channels' sensitivities followed on reference vehicles.
+    "CREATE TABLE drift (
+        point TEXT NOT NULL,
+        side TEXT NOT NULL,
+        sensitivity REAL NOT NULL,
+        observations INTEGER NOT NULL,
+        updated_ns INTEGER NOT NULL,
+        PRIMARY KEY (point, side)
+    );",
 ];
 
 /// One line of `GET /passes`.
@@ -360,6 +369,37 @@ impl Store {
             .conn
             .query_row("SELECT COUNT(*) FROM alarms", [], |r| r.get(0))?;
         Ok((passes as u64, alarms as u64))
+    }
+
+    /// Every channel's tracked sensitivity: (point, side, sensitivity, observations).
+    pub fn drift(&self) -> Result<Vec<(String, String, f64, u64)>, StoreError> {
+        let mut stmt = self.conn.prepare(
+            "SELECT point, side, sensitivity, observations FROM drift ORDER BY point, side",
+        )?;
+        let rows = stmt.query_map([], |r| {
+            Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get::<_, i64>(3)? as u64))
+        })?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// Stores the channels' new sensitivities (one transaction), counting the observation.
+    pub fn save_drift(
+        &mut self,
+        updates: &[crate::station::drift::DriftUpdate],
+        time_ns: u64,
+    ) -> Result<(), StoreError> {
+        let tx = self.conn.transaction()?;
+        for u in updates {
+            tx.execute(
+                "INSERT INTO drift (point, side, sensitivity, observations, updated_ns)
+                 VALUES (?1, ?2, ?3, 1, ?4)
+                 ON CONFLICT(point, side) DO UPDATE SET sensitivity = ?3,
+                   observations = observations + 1, updated_ns = ?4",
+                rusqlite::params![u.point, u.side.as_str(), u.after, clamp_i64(time_ns)],
+            )?;
+        }
+        tx.commit()?;
+        Ok(())
     }
 
     /// The recording files the store refers to, with their pass ids.

@@ -368,6 +368,7 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
         axle_distances_m: measured.iter().map(|x| measured[0] - x).collect(),
         axle_times_ns: Some(times.iter().map(|&t| to_ns(t)).collect()),
         axle_speeds_mps: Some(times.iter().map(|&t| kin.speed_at(t)).collect()),
+        vehicles: None,
     };
 
     let left = train.static_wheel_loads(Side::Left);

@@ -116,6 +116,15 @@ pub enum Alarm {
         side: Side,
         fault: SensorFault,
     },
+    /// A channel's sensitivity, followed on reference vehicles, has drifted beyond the
+    /// limit: the loads are still corrected for it (with `drift.apply`), but the chain
+    /// needs checking and the station recalibrating.
+    GainDrift {
+        point: String,
+        side: Side,
+        sensitivity: f64,
+        limit: f64,
+    },
 }
 
 /// What is wrong with a channel.

@@ -48,6 +48,7 @@ pub struct StationConfig {
     pub data: DataSection,
     pub http: HttpSection,
     pub demo: DemoSection,
+    pub drift: super::drift::DriftConfig,
     /// What `railwim calibrate` fitted, when and on which passes (present in the
     /// fragment it writes; the fitted values themselves are in their own sections).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -259,6 +260,7 @@ impl Default for StationConfig {
             data: DataSection::default(),
             http: HttpSection::default(),
             demo: DemoSection::default(),
+            drift: super::drift::DriftConfig::default(),
             calibration: None,
         }
     }
@@ -471,6 +473,9 @@ impl StationConfig {
                 return Err(invalid(key, format!("= {v} must be positive")));
             }
         }
+        self.drift
+            .validate()
+            .map_err(|(key, message)| invalid(&key, message))?;
         if self.http.bind.parse::<std::net::SocketAddr>().is_err() {
             return Err(invalid(
                 "http.bind",

@@ -105,6 +105,15 @@ pub enum Event<'a> {
     },
     /// Recordings deleted by the retention rule.
     RecordingsExpired { files: usize, bytes: u64 },
+    /// A channel's tracked sensitivity moved on a reference vehicle.
+    GainDrift {
+        pass_id: &'a str,
+        point: &'a str,
+        side: &'a str,
+        observed: f64,
+        before: f64,
+        after: f64,
+    },
 }
 
 impl Event<'_> {
@@ -219,6 +228,21 @@ impl Event<'_> {
                 info!(files, bytes, "recordings expired");
                 m.add("railwim_recordings_expired_total", &[], files as u64);
             }
+            Event::GainDrift {
+                pass_id,
+                point,
+                side,
+                observed,
+                before,
+                after,
+            } => {
+                info!(
+                    pass_id,
+                    point, side, observed, before, after, "channel sensitivity followed"
+                );
+                let channel = format!("{point}/{side}");
+                m.add("railwim_drift_updates_total", &[("channel", &channel)], 1);
+            }
         }
     }
 }
@@ -239,6 +263,7 @@ const HELP: &[(&str, &str, &str)] = &[
     ("railwim_recording_bytes_total", "counter", "Bytes of pass recordings written."),
     ("railwim_recordings_expired_total", "counter", "Recordings deleted by retention."),
     ("railwim_output_failures_total", "counter", "Failures to store, record or publish, by output."),
+    ("railwim_drift_updates_total", "counter", "Channel sensitivities followed on reference vehicles, by channel."),
     ("railwim_estimate_seconds", "histogram", "Time to weigh a pass."),
     ("railwim_pass_latency_seconds", "histogram", "From a pass's window end (its last axle the close margin past the last measure point) on the station clock to its result published."),
     ("railwim_open_passes", "gauge", "Passes waiting for samples."),

@@ -1,11 +1,13 @@
 //! The station: its configuration ([`config`]), the ingest of each strain channel
 //! ([`ingest`]), pass assembly from channel histories and axle messages ([`passes`]),
-//! and what turns weighed passes into operator information ([`alarms`]); the service
-//! loop follows with `railwim serve`.
+//! what turns weighed passes into operator information ([`alarms`]), the channels' gain
+//! drift followed on reference vehicles ([`drift`]); the service loop follows with
+//! `railwim serve`.
 
 pub mod alarms;
 pub mod config;
 pub mod demo;
+pub mod drift;
 pub mod events;
 pub mod health;
 pub mod ingest;

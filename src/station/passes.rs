@@ -468,6 +468,7 @@ impl PassAssembler {
             axle_distances_m: Vec::new(),
             axle_times_ns: None,
             axle_speeds_mps: None,
+            vehicles: None,
         });
         let recording = PassRecording {
             station: self.station.clone(),

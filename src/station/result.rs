@@ -90,6 +90,12 @@ pub struct PassResult {
     /// Why the pass was not weighed.
     pub not_weighed: Option<String>,
     pub alarms: Vec<Alarm>,
+    /// Reference vehicles recognised in the train (`[drift]`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub references: Vec<crate::station::drift::Recognised>,
+    /// The channels' tracked sensitivities this pass updated.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub drift: Vec<crate::station::drift::DriftUpdate>,
     /// File name of the pass recording under the recordings directory (served at
     /// `GET /passes/{id}/recording`); absent until written or once expired.
     pub recording: Option<String>,
@@ -117,6 +123,7 @@ impl Alarm {
             Alarm::VehicleOverMass { .. } => "vehicle-over-mass",
             Alarm::Unreliable { .. } => "unreliable",
             Alarm::SensorFault { .. } => "sensor-fault",
+            Alarm::GainDrift { .. } => "gain-drift",
         }
     }
 }

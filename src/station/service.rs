@@ -24,6 +24,7 @@ use zenoh::sample::Sample;
 use zenoh::Session;
 
 use super::config::StationConfig;
+use super::drift::{self, DriftUpdate, Sensitivities};
 use super::events::{Event, Metrics, RejectReason};
 use super::health::channel_faults;
 use super::passes::{AssembledPass, AssemblyError, PassAssembler, PassFlag};
@@ -106,6 +107,8 @@ pub struct Shared {
     channels: Vec<ChannelInfo>,
     channel_status: Mutex<Vec<ChannelStatus>>,
     open_passes: Mutex<usize>,
+    /// Each channel's sensitivity followed on reference vehicles (1 when never seen).
+    pub drift: Mutex<Sensitivities>,
 }
 
 /// Station clock, ns since the Unix epoch.
@@ -190,6 +193,15 @@ pub async fn run(
     let recordings = res.data_dir.join(RECORDINGS_DIR);
     std::fs::create_dir_all(&recordings).map_err(data_err(&recordings))?;
     let store = Store::open(&res.data_dir.join(STORE_FILE))?;
+    let mut tracked = Sensitivities::new();
+    for (point, side, s, _) in store.drift()? {
+        let side = if side == "left" {
+            Side::Left
+        } else {
+            Side::Right
+        };
+        tracked.insert((point, side), s);
+    }
     let mut assembler = PassAssembler::new(&config, config.station.max_pass_s);
     assembler.set_next_number(store.next_pass_number(&config.station.id)?);
     let (lo, hi) = res.bank.speed_range();
@@ -231,6 +243,7 @@ pub async fn run(
         channels,
         channel_status: Mutex::new(channel_status),
         open_passes: Mutex::new(0),
+        drift: Mutex::new(tracked),
         config,
     });
     let session = res.session;
@@ -502,6 +515,7 @@ pub fn weigh_pass(
     bank: &BasisBank,
     p: &AssembledPass,
     closed_ns: u64,
+    tracked: &Sensitivities,
 ) -> (PassResult, f64) {
     let faults = channel_faults(p, &config.alarms);
     let mut excluded: Vec<String> = faults.iter().map(|f| f.point.clone()).collect();
@@ -523,6 +537,7 @@ pub fn weigh_pass(
         })
         .collect();
     let started = Instant::now();
+    let mut estimated: Option<crate::pass::PassRecording> = None;
     let no_signal = p
         .flags
         .iter()
@@ -540,19 +555,46 @@ pub fn weigh_pass(
             Some("every measure point has a faulty channel".to_string()),
         )
     } else {
-        let rec = if excluded.is_empty() {
+        let mut rec = if excluded.is_empty() {
             std::borrow::Cow::Borrowed(&p.recording)
         } else {
             std::borrow::Cow::Owned(p.recording.at_points(&healthy))
         };
+        if config.drift.enabled && config.drift.apply {
+            drift::correct(rec.to_mut(), tracked);
+        }
         match estimate(bank, &rec, &config.estimator) {
-            Ok(e) => (Some(e), None),
+            Ok(e) => {
+                estimated = Some(rec.into_owned());
+                (Some(e), None)
+            }
             Err(e) => (None, Some(e.to_string())),
         }
     };
     let estimate_s = started.elapsed().as_secs_f64();
     if let Some(e) = &estimate {
         alarms.extend(config.alarms.check(e, &[]));
+    }
+    // Reference vehicles: the channels' sensitivities followed on a clean fit.
+    let mut references = Vec::new();
+    let mut updates: Vec<DriftUpdate> = Vec::new();
+    if let (Some(e), Some(rec)) = (&estimate, &estimated) {
+        if config.drift.enabled && !config.drift.references.is_empty() {
+            references = drift::recognise(&rec.train, &config.drift);
+            if !references.is_empty() && e.flags.is_empty() {
+                updates = drift::track(config, bank, rec, &references, tracked);
+                for u in &updates {
+                    if (u.after - 1.0).abs() > config.drift.alarm_limit {
+                        alarms.push(Alarm::GainDrift {
+                            point: u.point.clone(),
+                            side: u.side,
+                            sensitivity: u.after,
+                            limit: config.drift.alarm_limit,
+                        });
+                    }
+                }
+            }
+        }
     }
     let status = match &estimate {
         None => PassStatus::NotWeighed,
@@ -567,6 +609,8 @@ pub fn weigh_pass(
         estimate,
         not_weighed,
         alarms,
+        references,
+        drift: updates,
         ..unweighed(config, p, closed_ns, String::new())
     };
     (result, estimate_s)
@@ -589,6 +633,8 @@ fn unweighed(config: &StationConfig, p: &AssembledPass, closed_ns: u64, why: Str
         estimate: None,
         not_weighed: Some(why),
         alarms: Vec::new(),
+        references: Vec::new(),
+        drift: Vec::new(),
         recording: Some(recording_file(&p.recording.pass_id)),
     }
 }
@@ -610,9 +656,11 @@ async fn weigh(
         let (sh, bk) = (shared.clone(), bank.clone());
         let p = Arc::new(p);
         let held = p.clone();
-        let weighed =
-            tokio::task::spawn_blocking(move || weigh_pass(&sh.config, &bk, &held, closed_ns))
-                .await;
+        let tracked = shared.drift.lock().map(|d| d.clone()).unwrap_or_default();
+        let weighed = tokio::task::spawn_blocking(move || {
+            weigh_pass(&sh.config, &bk, &held, closed_ns, &tracked)
+        })
+        .await;
         // Even a failure inside the estimator leaves the pass stored, published, recorded.
         let (result, estimate_s) = weighed.unwrap_or_else(|e| {
             let why = format!("the estimator failed: {e}");
@@ -626,6 +674,35 @@ async fn weigh(
                 reason: why,
             }
             .emit(m);
+        }
+        // The followed sensitivities: in memory for the next pass, logged, then stored.
+        if !result.drift.is_empty() {
+            if let Ok(mut d) = shared.drift.lock() {
+                for u in &result.drift {
+                    d.insert((u.point.clone(), u.side), u.after);
+                }
+            }
+            for u in &result.drift {
+                Event::GainDrift {
+                    pass_id: &id,
+                    point: &u.point,
+                    side: u.side.as_str(),
+                    observed: u.observed,
+                    before: u.before,
+                    after: u.after,
+                }
+                .emit(m);
+            }
+            let updates = result.drift.clone();
+            let t = result.closed_ns;
+            if let Err(e) = shared.with_store(move |s| s.save_drift(&updates, t)).await {
+                Event::OutputFailed {
+                    what: "store",
+                    pass_id: &id,
+                    error: &e.to_string(),
+                }
+                .emit(m);
+            }
         }
         // Durable first: a published result is in the store.
         let stored = result.clone();

@@ -96,24 +96,51 @@ fn chain() -> EstimatorConfig {
     }
 }
 
-#[test]
-fn one_known_pass_at_one_speed_calibrates_a_perturbed_track_for_other_speeds_and_loads() {
-    let track = real_track();
-    let reference = pass_on(&track, &benchmark_train(), 12.0, 0.0);
-    let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
-    let started = std::time::Instant::now();
-    let cal = calibrate(
+fn noisy_pass_on(track: &TrackParams, train: &TrainSpec, speed: f64, seed: u64) -> PassRecording {
+    simulate(
+        train,
+        &layout("two-point"),
+        &SimulationSpec {
+            track: track.clone(),
+            speed,
+            cutoff: Some(20.0),
+            noise: Some(railwim::model::measurement::Disturbances::default()),
+            seed,
+            ..SimulationSpec::default()
+        },
+        &|_| {},
+    )
+    .expect("simulate")
+    .recording
+}
+
+/// Calibrates on one reference pass with the default settings.
+fn calibrate_on(
+    name: &str,
+    reference: &PassRecording,
+    known: &KnownTrain,
+) -> railwim::estimate::calibrate::Calibration {
+    calibrate(
         &[ReferencePass {
-            name: "benchmark at 12 m/s".into(),
-            pass: &reference,
-            known: &known,
+            name: name.into(),
+            pass: reference,
+            known,
         }],
         &station_basis(),
         &chain(),
         &CalibrationSettings::default(),
         &|m| println!("{m}"),
     )
-    .expect("calibrates");
+    .expect("calibrates")
+}
+
+#[test]
+fn one_known_pass_at_one_speed_calibrates_a_perturbed_track_for_other_speeds_and_loads() {
+    let track = real_track();
+    let reference = pass_on(&track, &benchmark_train(), 12.0, 0.0);
+    let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
+    let started = std::time::Instant::now();
+    let cal = calibrate_on("benchmark at 12 m/s", &reference, &known);
     println!(
         "calibration: {:.1} s, {} iterations, residual {:.3} µε",
         started.elapsed().as_secs_f64(),
@@ -237,32 +264,44 @@ mod command {
 
     const PASS: &str = "fixtures/passes/benchmark.mcap";
 
-    fn known(dir: &std::path::Path, drop_axle: bool) -> String {
-        let pass = read_pass(&fixture("passes/benchmark.mcap")).unwrap();
+    /// The loads of a fixture pass's truth, written to `dir` (one axle short if asked).
+    fn known_of(dir: &std::path::Path, name: &str, drop_axle: bool) -> String {
+        let pass = read_pass(&fixture(&format!("passes/{name}.mcap"))).unwrap();
         let mut k = KnownTrain::from_truth(&pass, 0.002).expect("the fixture has its truth");
         if drop_axle {
             k.axles.pop();
         }
-        let path = dir.join(if drop_axle {
-            "short.toml"
-        } else {
-            "known.toml"
-        });
+        let path = dir.join(format!(
+            "{name}-{}.toml",
+            if drop_axle { "short" } else { "known" }
+        ));
         std::fs::write(&path, k.to_toml()).unwrap();
         path.to_str().unwrap().to_string()
+    }
+
+    fn known(dir: &std::path::Path, drop_axle: bool) -> String {
+        known_of(dir, "benchmark", drop_axle)
     }
 
     #[test]
     fn calibrate_writes_a_fragment_that_serve_and_estimate_take() {
         let dir = tempfile::tempdir().unwrap();
-        let loads = known(dir.path(), false);
+        // Two reference passes, two trains, two speeds (12 and 15 m/s), fitted jointly.
+        let (a, b) = (
+            known_of(dir.path(), "unbalanced-wagon", false),
+            known_of(dir.path(), "overloaded-wagon", false),
+        );
         let out = dir.path().join("calibrated.toml");
         let run = railwim(&[
             "calibrate",
             "--pass",
-            PASS,
+            "fixtures/passes/unbalanced-wagon.mcap",
+            "--pass",
+            "fixtures/passes/overloaded-wagon.mcap",
             "--loads",
-            &loads,
+            &a,
+            "--loads",
+            &b,
             "--out",
             out.to_str().unwrap(),
             "--local-sleepers",
@@ -283,7 +322,8 @@ mod command {
         // serve's loader takes it after the (embedded) station file, and keeps the record.
         let config = StationConfig::load_files(&[&out], std::iter::empty()).expect("loads");
         let record = config.calibration.expect("the record");
-        assert_eq!(record.passes, vec![PASS.to_string()]);
+        assert_eq!(record.passes.len(), 2);
+        assert_eq!(record.reports.len(), 2);
         assert!(
             record.at.starts_with("20") && record.at.ends_with('Z'),
             "{}",
@@ -361,4 +401,60 @@ mod command {
         assert_fails_naming(&run, &["nowhere.toml"]);
         assert!(!std::path::Path::new(out).exists());
     }
+}
+
+#[test]
+fn with_table_6_noise_a_calibrated_perturbed_track_weighs_as_well_as_the_nominal_one() {
+    let track = real_track();
+    let reference = noisy_pass_on(&track, &benchmark_train(), 12.0, 11);
+    let mut known = KnownTrain::from_truth(&reference, 0.001).unwrap();
+    // The reference's measured geometry: the message's axle positions carry Table 6's
+    // errors, the vehicle's own spacings do not.
+    let axles = &reference.truth.as_ref().unwrap().axles;
+    known.axle_distances_m = Some(
+        axles
+            .iter()
+            .map(|a| axles[0].initial_position_m - a.initial_position_m)
+            .collect(),
+    );
+    let cal = calibrate_on("noisy benchmark at 12 m/s", &reference, &known);
+    let v = 25.0;
+    let (nominal_bank, calibrated_bank) =
+        (bank_around(&station_basis(), v), bank_around(&cal.basis, v));
+    let wagon = train("unbalanced-wagon");
+    let (mut on_nominal, mut uncalibrated, mut calibrated) = (0.0, 0.0, 0.0);
+    let seeds = [1, 2, 3];
+    for seed in seeds {
+        let nominal = noisy_pass_on(&TrackParams::default(), &wagon, v, seed);
+        let real = noisy_pass_on(&track, &wagon, v, seed);
+        let e_nominal = max_error(&nominal_bank, &nominal, Some(20.0));
+        let e_before = max_error(&nominal_bank, &real, Some(20.0));
+        let e_after = max_error(
+            &calibrated_bank,
+            &apply_sensitivities(&real, &cal.gains),
+            cal.cutoff_hz,
+        );
+        println!(
+            "seed {seed}: nominal track {:.3} %, perturbed track {:.3} % before, {:.3} % after calibration",
+            100.0 * e_nominal,
+            100.0 * e_before,
+            100.0 * e_after
+        );
+        on_nominal += e_nominal / seeds.len() as f64;
+        uncalibrated += e_before / seeds.len() as f64;
+        calibrated += e_after / seeds.len() as f64;
+    }
+    println!(
+        "mean max |e|: nominal track {:.3} %, perturbed {:.3} % before, {:.3} % after",
+        100.0 * on_nominal,
+        100.0 * uncalibrated,
+        100.0 * calibrated
+    );
+    assert!(uncalibrated > on_nominal + 0.01);
+    // The same noise draws on both tracks: the calibrated station is no worse than the
+    // nominal one, within the spread of three draws.
+    assert!(
+        calibrated <= 1.15 * on_nominal + 0.001,
+        "{calibrated} vs {on_nominal}"
+    );
 }

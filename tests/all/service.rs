@@ -835,3 +835,85 @@ fn retention_deletes_the_oldest_recordings_beyond_the_size_limit() {
     let gone = service::expired_recordings(dir.path(), 1.0, 0);
     assert_eq!(gone, vec![("demo-0".to_string(), 1)]);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_reference_locomotive_in_traffic_follows_a_drifting_gain_and_raises_the_alarm() {
+    use railwim::estimate::calibrate::KnownAxle;
+    use railwim::station::drift::ReferenceVehicle;
+    let dir = tempfile::tempdir().unwrap();
+    let pass = fixture_pass("unbalanced-wagon");
+    let truth = pass.truth.clone().expect("simulated");
+    let mut config = test_config();
+    config.drift.references = vec![ReferenceVehicle {
+        class: "BoBo".into(),
+        axle_spacings_m: vec![2.6, 7.8, 2.6],
+        axles: truth.axles[..4]
+            .iter()
+            .map(|a| KnownAxle {
+                left_kn: a.left_n / 1e3,
+                right_kn: a.right_n / 1e3,
+            })
+            .collect(),
+    }];
+    config.drift.alarm_limit = 0.003;
+    // The chain of m1's left channel reads 3 % high.
+    config.layout.points[0].left.gain = 1.03;
+    let station = Station::start(config.clone(), dir.path()).await;
+    let client = station.client().await;
+    let mut clock = 0;
+    let mut results = Vec::new();
+    for _ in 0..2 {
+        let (r, _) = replay_and_wait(&client, &pass, ReplayOptions::default(), &mut clock).await;
+        results.push(r);
+    }
+    let (r1, r2) = (&results[0], &results[1]);
+    assert_eq!(r1.references.len(), 1, "{:?}", r1.references);
+    assert_eq!(
+        (r1.references[0].class.as_str(), r1.references[0].first_axle),
+        ("BoBo", 1)
+    );
+    assert_eq!(r1.drift.len(), 4, "{:?}", r1.drift);
+    for u in &r1.drift {
+        println!("{u:?}");
+        if (u.point.as_str(), u.side) == ("m1", Side::Left) {
+            assert!((u.observed - 1.03).abs() < 0.01, "{u:?}");
+            assert!((u.after - 1.002).abs() < 1e-12, "bounded step: {u:?}");
+        } else {
+            assert!((u.observed - 1.0).abs() < 0.01, "{u:?}");
+            assert!((u.after - 1.0).abs() <= 0.001 + 1e-12, "{u:?}");
+        }
+    }
+    assert!(!r1
+        .alarms
+        .iter()
+        .any(|a| matches!(a, Alarm::GainDrift { .. })));
+    let m1l = r2
+        .drift
+        .iter()
+        .find(|u| (u.point.as_str(), u.side) == ("m1", Side::Left))
+        .expect("m1 left followed again");
+    assert!((m1l.before - 1.002).abs() < 1e-12, "{m1l:?}");
+    assert!((m1l.after - 1.002 * 1.002).abs() < 1e-9, "{m1l:?}");
+    assert!(
+        r2.alarms.iter().any(
+            |a| matches!(a, Alarm::GainDrift { point, side: Side::Left, .. } if point == "m1")
+        ),
+        "{:?}",
+        r2.alarms
+    );
+    assert_eq!(
+        station
+            .metric("railwim_drift_updates_total", "channel=\"m1/left\"")
+            .await,
+        2.0
+    );
+    station.stop().await;
+    // Kept across restarts.
+    let store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
+    let kept = store.drift().unwrap();
+    let row = kept.iter().find(|r| r.0 == "m1" && r.1 == "left").unwrap();
+    assert!(
+        (row.2 - 1.002 * 1.002).abs() < 1e-9 && row.3 == 2,
+        "{row:?}"
+    );
+}

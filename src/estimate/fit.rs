@@ -342,8 +342,66 @@ impl FitSetup<'_> {
     }
 }
 
-/// Weighs one pass with the basis bank and the estimator configuration.
+/// Weighs one pass with the basis bank and the estimator configuration. With
+/// `refine_positions` (not for the paper's method), the strain signals then correct each
+/// axle's position in the message (see [`super::crosscheck`]) and the pass is weighed
+/// again; a
+/// correction beyond `max_position_mismatch_m` flags the pass.
 pub fn estimate(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<PassEstimate, EstimateError> {
+    let mut est = estimate_once(bank, pass, config)?;
+    if config.method == Method::Paper || !config.refine_positions {
+        return Ok(est);
+    }
+    let n = est.axles.len();
+    let speeds: Vec<f64> = pass
+        .train
+        .axle_speeds_mps
+        .clone()
+        .filter(|v| v.len() == n)
+        .unwrap_or_else(|| vec![pass.train.speed_mps; n]);
+    // Up to three rounds: each re-linearises about the corrected positions, so a large
+    // error (a misplaced detector) is followed as well as the detector's small ones.
+    let mut total = vec![0.0; n];
+    let mut moved = pass.clone();
+    for _ in 0..3 {
+        let Ok(shifts) = super::crosscheck::axle_shifts(bank, &moved, config, &est) else {
+            break;
+        };
+        let largest = shifts.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        for (t, d) in total.iter_mut().zip(&shifts) {
+            *t += d;
+        }
+        moved.train = super::crosscheck::moved_message(&pass.train, &total, &speeds);
+        match estimate_once(bank, &moved, config) {
+            Ok(e) => est = e,
+            Err(_) => break,
+        }
+        if largest < 5e-4 {
+            break;
+        }
+    }
+    if let Some((i, t)) = total
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+    {
+        if t.is_nan() || t.abs() > config.max_position_mismatch_m {
+            est.flags.push(Flag::DetectorMismatch {
+                axle: i + 1,
+                shift_m: *t,
+                limit_m: config.max_position_mismatch_m,
+            });
+        }
+    }
+    est.position_corrections_m = total;
+    Ok(est)
+}
+
+fn estimate_once(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimatorConfig,
@@ -505,6 +563,7 @@ pub fn estimate(
         },
         axles,
         flags,
+        position_corrections_m: Vec::new(),
     })
 }
 
@@ -575,6 +634,8 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
         ("max_relative_residual", c.max_relative_residual),
         ("max_local_residual_ratio", c.max_local_residual_ratio),
         ("residual_floor_ue", c.residual_floor_ue),
+        ("max_position_mismatch_m", c.max_position_mismatch_m),
+        ("position_uncertainty_m", c.position_uncertainty_m),
     ] {
         if !(v.is_finite() && v > 0.0) {
             return bad(field, v, "must be positive");

@@ -5,11 +5,14 @@
 //! the axle message into axle motions; [`assembly`] builds the sparse columns of A;
 //! [`normal`] solves the banded normal equations; [`fit`] runs a method and reports
 //! loads, uncertainties and fit quality; [`grouping`] groups axles into bogies and
-//! vehicles; [`paper`] is the paper's dense least-squares solve, kept as the baseline.
+//! vehicles; [`paper`] is the paper's dense least-squares solve, kept as the baseline;
+//! [`crosscheck`] corrects the message's axle positions from the strain; [`calibrate`]
+//! tunes the elementary model on a known train.
 
 pub mod assembly;
 pub mod basis;
 pub mod calibrate;
+pub mod crosscheck;
 pub mod fit;
 pub mod grouping;
 pub mod normal;
@@ -146,6 +149,13 @@ pub struct EstimatorConfig {
     /// An axle whose wheel load is below this is flagged (a phantom axle or a wrong
     /// axle message), N.
     pub min_wheel_load_n: f64,
+    /// Correct each axle's position in the message from the strain signals.
+    pub refine_positions: bool,
+    /// Flag a pass whose strain and detector disagree on an axle by more than this, m.
+    pub max_position_mismatch_m: f64,
+    /// Standard uncertainty of the detector's axle positions, m: the prior of the
+    /// correction.
+    pub position_uncertainty_m: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -163,6 +173,9 @@ impl Default for EstimatorConfig {
             max_local_residual_ratio: 2.5,
             residual_floor_ue: 1.0,
             min_wheel_load_n: 5000.0,
+            refine_positions: true,
+            max_position_mismatch_m: 0.05,
+            position_uncertainty_m: 0.003,
         }
     }
 }
@@ -289,6 +302,13 @@ pub enum Flag {
     },
     /// An axle load below the plausible minimum: a phantom axle in the message.
     ImplausibleLoad { axle: usize, wheel_load_n: f64 },
+    /// The strain signals put an axle further from where the axle message does than
+    /// `max_position_mismatch_m`: a wrong detector position, speed or axle list.
+    DetectorMismatch {
+        axle: usize,
+        shift_m: f64,
+        limit_m: f64,
+    },
 }
 
 /// The result of weighing one pass.
@@ -306,6 +326,10 @@ pub struct PassEstimate {
     pub train_mass_t: f64,
     pub fit: FitQuality,
     pub flags: Vec<Flag>,
+    /// Each axle's position correction from the strain signals, m along its travel
+    /// (positive: further ahead than the message said); empty when not refined.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub position_corrections_m: Vec<f64>,
 }
 
 #[cfg(test)]

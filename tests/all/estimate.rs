@@ -716,3 +716,64 @@ fn a_train_running_down_gets_the_same_loads_on_the_same_wheels() {
     // The wagon's heavy side is its left, whichever way it runs.
     assert!(ed.axles[4].left_n > 1.4 * ed.axles[4].right_n);
 }
+
+#[test]
+fn the_strain_signals_refine_the_detectors_axle_positions_and_flag_a_wrong_detector() {
+    // Table 6 disturbances, nine points, 12 m/s: the message's axle positions are off by
+    // 1 mm ± 5 mm; the strain puts them right.
+    let bank = bank_10_40();
+    let (mut refined, mut plain) = (0.0, 0.0);
+    for seed in 1..=6u64 {
+        let sim = simulate_benchmark(
+            "nine-point",
+            SimulationSpec {
+                speed: 12.0,
+                cutoff: Some(20.0),
+                noise: Some(Disturbances::default()),
+                seed,
+                ..SimulationSpec::default()
+            },
+        );
+        let mut c = EstimatorConfig {
+            cutoff_hz: Some(20.0),
+            ..EstimatorConfig::default()
+        };
+        let on = estimate(bank, &sim.recording, &c).unwrap();
+        c.refine_positions = false;
+        let off = estimate(bank, &sim.recording, &c).unwrap();
+        assert_eq!(on.position_corrections_m.len(), 12);
+        assert!(off.position_corrections_m.is_empty());
+        assert!(on.position_corrections_m.iter().all(|d| d.abs() < 0.015));
+        println!(
+            "seed {seed}: max |e| {:.3} % refined, {:.3} % from the message",
+            100.0 * e_max(&on, &sim.recording),
+            100.0 * e_max(&off, &sim.recording)
+        );
+        refined += e_max(&on, &sim.recording) / 6.0;
+        plain += e_max(&off, &sim.recording) / 6.0;
+    }
+    println!(
+        "mean max |e|: {:.3} % refined, {:.3} % from the message",
+        100.0 * refined,
+        100.0 * plain
+    );
+    assert!(refined < 0.85 * plain, "{refined} vs {plain}");
+    // A detector 10 cm from where the message says: strain and detector disagree.
+    let mut sim = simulate_benchmark(
+        "nine-point",
+        SimulationSpec {
+            speed: 12.0,
+            ..SimulationSpec::default()
+        },
+    );
+    sim.recording.train.reference_position_m += 0.1;
+    let est = estimate(bank, &sim.recording, &EstimatorConfig::default()).unwrap();
+    assert!(
+        est.flags
+            .iter()
+            .any(|f| matches!(f, railwim::estimate::Flag::DetectorMismatch { shift_m, .. } if (shift_m + 0.1).abs() < 0.02)),
+        "{:?} {:?}",
+        est.flags,
+        est.position_corrections_m
+    );
+}

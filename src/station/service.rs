@@ -565,7 +565,10 @@ pub fn weigh_pass(
         }
         match estimate(bank, &rec, &config.estimator) {
             Ok(e) => {
-                estimated = Some(rec.into_owned());
+                // Kept for the drift step only where there are references to follow.
+                if config.drift.enabled && !config.drift.references.is_empty() {
+                    estimated = Some(rec.into_owned());
+                }
                 (Some(e), None)
             }
             Err(e) => (None, Some(e.to_string())),

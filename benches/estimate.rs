@@ -97,6 +97,7 @@ fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
             axle_times_ns: Some(d.iter().map(|x| first + (x / SPEED * 1e9) as u64).collect()),
             axle_speeds_mps: Some(vec![SPEED; n]),
             vehicles: None,
+            detectors: None,
         },
         truth: None,
     }

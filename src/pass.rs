@@ -116,6 +116,19 @@ pub struct TrainMessage {
     /// reference vehicle of the station's `[drift]` section is then recognised by name).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vehicles: Option<Vec<VehicleTag>>,
+    /// Optional: further wheel detectors, each with every axle's passage time; the
+    /// train's speed and acceleration are then fitted over all detectors and axles.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detectors: Option<Vec<DetectorPassages>>,
+}
+
+/// The axles' passages of one more wheel detector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct DetectorPassages {
+    /// Track position of the detector, m.
+    pub position_m: f64,
+    /// Time at which each axle passes it, ns since the Unix epoch, in running order.
+    pub axle_times_ns: Vec<u64>,
 }
 
 /// A vehicle named in the axle message.

@@ -6,6 +6,10 @@
 //! axle's own passage time t_i at the wheel detector and a constant acceleration a fitted
 //! over the message: x_i(t) = x_ref + v_i·(t − t_i) + ½·a·(t − t_i)².
 //!
+//! With further detectors in the message (`detectors`), the first axle's travel
+//! v₀·t + ½·a·t² is fitted to every passage of every axle at every detector and the axles
+//! move rigidly with it.
+//!
 //! Times are seconds relative to the first axle's passage (`first_axle_time_ns`), so that
 //! epoch nanoseconds never pass through an f64. Positions are track positions; a train
 //! running `down` moves towards decreasing positions and is handled by the sign `dir`.
@@ -138,6 +142,11 @@ pub fn trajectories(
             })
             .collect::<Vec<_>>()
     };
+    if let (Timing::PerAxle, Some(dets)) = (timing, &msg.detectors) {
+        if !dets.is_empty() {
+            return several_detectors(msg, dets, dir);
+        }
+    }
     let times = match (timing, &msg.axle_times_ns) {
         (Timing::Constant, _) | (Timing::PerAxle, None) => return Ok(constant()),
         (Timing::PerAxle, Some(t)) => t,
@@ -196,6 +205,78 @@ pub fn trajectories(
             t_ref: ti,
             x_ref: x0,
             v: vi,
+            a,
+            dir,
+        })
+        .collect())
+}
+
+/// Several detectors: the first axle's travel v₀·t + ½·a·t² fitted to every passage of
+/// every axle at every detector (axle i passes a detector at X when the first axle has run
+/// dir·(X − x_ref) + d_i), and each axle moving rigidly with it.
+fn several_detectors(
+    msg: &TrainMessage,
+    dets: &[crate::pass::DetectorPassages],
+    dir: f64,
+) -> Result<Vec<AxleTrajectory>, EstimateError> {
+    let bad = |field: &'static str, why: String| EstimateError::AxleMessage { field, why };
+    let n = msg.axle_count();
+    let x0 = msg.reference_position_m;
+    let rel = |ns: u64| (ns as i128 - msg.first_axle_time_ns as i128) as f64 * 1e-9;
+    let (mut t, mut d) = (Vec::new(), Vec::new());
+    match &msg.axle_times_ns {
+        Some(times) if times.len() == n => {
+            t.extend(times.iter().map(|&ns| rel(ns)));
+            d.extend(msg.axle_distances_m.iter().copied());
+        }
+        Some(times) => {
+            return Err(bad(
+                "axle_times_ns",
+                format!("{} entries for {} axles", times.len(), n),
+            ))
+        }
+        None => {
+            t.push(0.0);
+            d.push(0.0);
+        }
+    }
+    for (k, det) in dets.iter().enumerate() {
+        if !det.position_m.is_finite() || det.axle_times_ns.len() != n {
+            return Err(bad(
+                "detectors",
+                format!(
+                    "detector {} at {} m has {} passage times for {} axles",
+                    k + 1,
+                    det.position_m,
+                    det.axle_times_ns.len(),
+                    n
+                ),
+            ));
+        }
+        if det.axle_times_ns.windows(2).any(|w| w[1] < w[0]) {
+            return Err(bad(
+                "detectors",
+                format!("detector {}: a passage earlier than the one before", k + 1),
+            ));
+        }
+        for (&ns, di) in det.axle_times_ns.iter().zip(&msg.axle_distances_m) {
+            t.push(rel(ns));
+            d.push(dir * (det.position_m - x0) + di);
+        }
+    }
+    let (v0, a) = quadratic_travel(&t, &d).ok_or_else(|| {
+        bad(
+            "detectors",
+            "the passages give no positive speed (detectors in the wrong order?)".into(),
+        )
+    })?;
+    Ok(msg
+        .axle_distances_m
+        .iter()
+        .map(|di| AxleTrajectory {
+            t_ref: 0.0,
+            x_ref: x0 - dir * di,
+            v: v0,
             a,
             dir,
         })

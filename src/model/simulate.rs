@@ -369,6 +369,7 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
         axle_times_ns: Some(times.iter().map(|&t| to_ns(t)).collect()),
         axle_speeds_mps: Some(times.iter().map(|&t| kin.speed_at(t)).collect()),
         vehicles: None,
+        detectors: None,
     };
 
     let left = train.static_wheel_loads(Side::Left);

@@ -324,6 +324,7 @@ mod tests {
             axle_times_ns: None,
             axle_speeds_mps: None,
             vehicles: None,
+            detectors: None,
         }
     }
 
@@ -341,6 +342,34 @@ mod tests {
         // Off by more than the tolerance: not the class.
         let m = msg(vec![0.0, 2.7, 10.6, 13.2]);
         assert!(recognise(&m, &config).is_empty());
+    }
+
+    #[test]
+    fn a_tagged_reference_is_recognised_by_name_and_its_spacings_still_checked() {
+        use crate::pass::VehicleTag;
+        let config = DriftConfig {
+            references: vec![loco()],
+            ..DriftConfig::default()
+        };
+        // Two locomotives; the message names the second one.
+        let mut m = msg(vec![0.0, 2.6, 10.4, 13.0, 16.4, 19.0, 26.8, 29.4]);
+        m.vehicles = Some(vec![VehicleTag {
+            first_axle: 5,
+            class: "BoBo".into(),
+        }]);
+        let found = recognise(&m, &config);
+        let got: Vec<(usize, &str)> = found
+            .iter()
+            .map(|r| (r.first_axle, r.by.as_str()))
+            .collect();
+        assert_eq!(got, vec![(1, "pattern"), (5, "tag")]);
+        // A tag whose axles do not have the class's spacings is not taken.
+        m.vehicles = Some(vec![VehicleTag {
+            first_axle: 2,
+            class: "BoBo".into(),
+        }]);
+        let found = recognise(&m, &config);
+        assert!(found.iter().all(|r| r.by == "pattern"), "{found:?}");
     }
 
     #[test]

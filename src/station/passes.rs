@@ -469,6 +469,7 @@ impl PassAssembler {
             axle_times_ns: None,
             axle_speeds_mps: None,
             vehicles: None,
+            detectors: None,
         });
         let recording = PassRecording {
             station: self.station.clone(),

@@ -658,6 +658,58 @@ fn accelerating_and_braking_trains_are_weighed_from_detector_times_alone() {
 }
 
 #[test]
+fn a_second_wheel_detector_gives_the_acceleration_without_per_axle_speeds() {
+    use railwim::pass::DetectorPassages;
+    // The reference detector (55 m) reports only the first axle; a second one at 58.5 m
+    // reports every axle. Speed and acceleration are fitted over both.
+    for (v0, accel) in [(10.0, 0.3), (25.0, -0.6)] {
+        let sim = simulate_benchmark(
+            "nine-point",
+            SimulationSpec {
+                speed: v0,
+                accel,
+                ..SimulationSpec::default()
+            },
+        );
+        let truth = sim.recording.truth.clone().unwrap();
+        let passage = |x0: f64, at: f64| -> u64 {
+            let (v, a) = (truth.speed_mps, truth.acceleration_mps2);
+            let t = (-v + (v * v + 2.0 * a * (at - x0)).sqrt()) / a;
+            (truth.t0_ns as i128 + (t * 1e9).round() as i128) as u64
+        };
+        let mut pass = sim.recording.clone();
+        pass.train.axle_times_ns = None;
+        pass.train.axle_speeds_mps = None;
+        let constant = estimate(bank_10_40(), &pass, &EstimatorConfig::default()).unwrap();
+        pass.train.detectors = Some(vec![DetectorPassages {
+            position_m: 58.5,
+            axle_times_ns: truth
+                .axles
+                .iter()
+                .map(|a| passage(a.initial_position_m, 58.5))
+                .collect(),
+        }]);
+        let est = estimate(bank_10_40(), &pass, &EstimatorConfig::default()).unwrap();
+        let (e2, e1) = (e_max(&est, &pass), e_max(&constant, &pass));
+        println!(
+            "{v0} m/s, {accel:+} m/s²: two detectors {:.3} %, one detector's first axle {:.1} %",
+            100.0 * e2,
+            100.0 * e1
+        );
+        assert!(e2 <= 0.005, "two detectors: {} %", 100.0 * e2);
+        assert!(e1 > 10.0 * e2);
+    }
+    // A detector with the wrong number of passages is named.
+    let mut pass = simulate_benchmark("two-point", SimulationSpec::default()).recording;
+    pass.train.detectors = Some(vec![DetectorPassages {
+        position_m: 50.0,
+        axle_times_ns: vec![pass.train.first_axle_time_ns],
+    }]);
+    let e = estimate(bank_10_40(), &pass, &EstimatorConfig::default()).unwrap_err();
+    assert!(e.to_string().contains("detectors"), "{e}");
+}
+
+#[test]
 fn a_train_running_down_gets_the_same_loads_on_the_same_wheels() {
     use railwim::pass::Direction;
     // The unbalanced wagon (60 % of its load on its left wheels) at 15 m/s, up and down

@@ -109,6 +109,7 @@ fn synthetic_pass(with_truth: bool) -> PassRecording {
         axle_times_ns: with_truth.then(|| vec![T0, T0 + 90_000, T0 + u64::from(u32::MAX)]),
         axle_speeds_mps: with_truth.then(|| vec![27.7, f64::MIN_POSITIVE / 3.0, -0.0]),
         vehicles: None,
+        detectors: None,
     };
     let truth = with_truth.then(|| GroundTruth {
         axles: (0..5)

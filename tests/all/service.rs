@@ -500,9 +500,12 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     let json = || json_encoding("railwim.StrainBatch");
     let key = "wim/demo/strain/m1/left";
     // Make sure the station hears this client before the bad messages go out.
-    let p = client.declare_publisher(key).await.unwrap();
-    while !p.matching_status().await.unwrap().matching() {
-        tokio::time::sleep(Duration::from_millis(20)).await;
+    // Both keys: the station's subscribers may become known to the client one by one.
+    for k in [key, "wim/demo/train"] {
+        let p = client.declare_publisher(k).await.unwrap();
+        while !p.matching_status().await.unwrap().matching() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
     }
     let t0 = service::now_ns() / 1_000_000 * 1_000_000;
     let mut clock = t0 + 1_000_000_000;

@@ -573,8 +573,8 @@ struct State {
     shift: Vec<Vec<f64>>,
 }
 
-/// A converged round: state, model, residual, Jacobian, iterations.
-type Solution<'a> = (State, Model<'a>, Vec<f64>, Mat<f64>, usize);
+/// A converged round: state, its bank and model, Jacobian, iterations.
+type Solution<'a> = (State, BasisBank, Model<'a>, Mat<f64>, usize);
 
 /// Index map of the unknowns in the Jacobian.
 struct Index {
@@ -779,22 +779,23 @@ impl<'a> Problem<'a> {
         &self,
         st: &State,
         weights: &[f64],
-    ) -> Result<(Model<'a>, Vec<f64>), CalibrationError> {
+    ) -> Result<(BasisBank, Model<'a>, Vec<f64>), CalibrationError> {
         let (params, cutoff) = self.params(st);
         let bank = self.bank(&params)?;
         let model = self.model(&bank, cutoff, &st.shift)?;
         let r = self.residual(st, &model, weights);
-        Ok((model, r))
+        Ok((bank, model, r))
     }
 
     fn n_tuning(&self) -> usize {
         self.model_params.len()
     }
 
-    /// The Jacobian of the residual at `st` (whose model and residual are given).
+    /// The Jacobian of the residual at `st` (whose bank, model and residual are given).
     fn jacobian(
         &self,
         st: &State,
+        bank: &BasisBank,
         model: &Model,
         r0: &[f64],
         weights: &[f64],
@@ -804,7 +805,7 @@ impl<'a> Problem<'a> {
         let mut j = Mat::<f64>::zeros(rows, n);
         let h = 1e-3;
         // Model parameters by forward differences.
-        let (params, cutoff) = self.params(st);
+        let cutoff = self.params(st).1;
         let variants: Vec<BasisParams> = (0..self.n_tuning())
             .map(|k| {
                 let mut s = st.clone();
@@ -822,11 +823,10 @@ impl<'a> Problem<'a> {
                 j[(row, k)] = (rk[row] - r0[row]) / h;
             }
         }
-        let bank = self.bank(&params)?;
         if let Some(ci) = self.index.cutoff {
             let mut s = st.clone();
             s.cutoff += h;
-            let m = self.model(&bank, self.params(&s).1, &st.shift)?;
+            let m = self.model(bank, self.params(&s).1, &st.shift)?;
             let rk = self.residual(&s, &m, weights);
             for row in 0..rows {
                 j[(row, ci)] = (rk[row] - r0[row]) / h;
@@ -839,7 +839,7 @@ impl<'a> Problem<'a> {
             .iter()
             .map(|s| s.iter().map(|v| v + hx).collect())
             .collect();
-        let shifted = self.model(&bank, cutoff, &moved)?;
+        let shifted = self.model(bank, cutoff, &moved)?;
         // Gains, offsets, loads: analytic, on the strain rows.
         let nf = self.basis0.fictitious.load;
         let mut row = 0;
@@ -974,12 +974,12 @@ impl<'a> Problem<'a> {
         weights: &[f64],
         progress: &dyn Fn(&str),
     ) -> Result<Solution<'a>, CalibrationError> {
-        let (mut model, mut r) = self.evaluate(&st, weights)?;
+        let (mut bank, mut model, mut r) = self.evaluate(&st, weights)?;
         let mut cost = dot(&r, &r);
         let mut lambda: f64 = 1e-3;
         let (mut change, mut step) = (f64::INFINITY, f64::INFINITY);
         for it in 1..=self.settings.max_iterations {
-            let j = self.jacobian(&st, &model, &r, weights)?;
+            let j = self.jacobian(&st, &bank, &model, &r, weights)?;
             let n = self.index.n;
             // Marquardt scaling: the damping follows the diagonal of JᵀJ.
             let scale: Vec<f64> = (0..n)
@@ -1005,7 +1005,7 @@ impl<'a> Problem<'a> {
                 let x = a.qr().solve_lstsq(&b);
                 let d: Vec<f64> = (0..n).map(|c| x[(c, 0)]).collect();
                 let trial = self.unpack_step(&st, &d);
-                let (m2, r2) = self.evaluate(&trial, weights)?;
+                let (b2, m2, r2) = self.evaluate(&trial, weights)?;
                 let c2 = dot(&r2, &r2);
                 if c2.is_finite() && c2 <= cost {
                     change = (cost - c2) / cost.max(f64::MIN_POSITIVE);
@@ -1013,6 +1013,7 @@ impl<'a> Problem<'a> {
                         .iter()
                         .fold(0.0f64, |m, v| m.max(v.abs()));
                     st = trial;
+                    bank = b2;
                     model = m2;
                     r = r2;
                     cost = c2;
@@ -1026,8 +1027,8 @@ impl<'a> Problem<'a> {
                 lambda *= 4.0;
             }
             if !accepted || change < self.settings.tolerance || step < 1e-6 {
-                let j = self.jacobian(&st, &model, &r, weights)?;
-                return Ok((st, model, r, j, it));
+                let j = self.jacobian(&st, &bank, &model, &r, weights)?;
+                return Ok((st, bank, model, j, it));
             }
         }
         Err(CalibrationError::NoConvergence {
@@ -1311,15 +1312,14 @@ pub fn calibrate(
     // Round 1 on a common weight; round 2 weighted by each channel's residual noise.
     let floor = settings.noise_floor_ue.max(1e-9);
     let w1 = vec![1.0 / floor; n_ch];
-    let (st1, model1, _, _, it1) = problem.solve(start.clone(), &w1, progress)?;
+    let (st1, bank1, model1, j1, it1) = problem.solve(start.clone(), &w1, progress)?;
     let rms1 = problem.channel_rms(&st1, &model1);
     progress(&format!("round 1: {it1} iterations"));
     let w2: Vec<f64> = rms1.iter().map(|r| 1.0 / r.max(floor)).collect();
     // Round 2 only where the weights change (a channel noisier than the floor).
-    let (st, model, r, j, it2) = if w2.iter().zip(&w1).all(|(a, b)| (a / b - 1.0).abs() < 0.05) {
-        let j = problem.jacobian(&st1, &model1, &problem.residual(&st1, &model1, &w1), &w1)?;
-        let r = problem.residual(&st1, &model1, &w1);
-        (st1, model1, r, j, 0)
+    let (st, bank1, model, j, it2) = if w2.iter().zip(&w1).all(|(a, b)| (a / b - 1.0).abs() < 0.05)
+    {
+        (st1, bank1, model1, j1, 0)
     } else {
         problem.solve(st1, &w2, progress)?
     };
@@ -1482,10 +1482,8 @@ pub fn calibrate(
     let w_ones = vec![1.0; n_ch];
     let strain = problem.strain_residual(&st, &model, &w_ones);
     let residual_rms_ue = (dot(&strain, &strain) / rows.max(1) as f64).sqrt();
-    let _ = r;
     // Before and after, per pass: weigh with the estimator, and the known-load residual.
     let bank0 = problem.bank(basis)?;
-    let bank1 = problem.bank(&params)?;
     let model0 = problem.model(&bank0, estimator.cutoff_hz, &start.shift)?;
     let mut reports = Vec::new();
     let mut after_config = estimator.clone();

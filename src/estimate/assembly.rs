@@ -290,6 +290,16 @@ pub fn columns(
     })
 }
 
+/// Samples per block mean: `travel_m` of travel at `v_max` at the slowest `rate` (1, i.e.
+/// every sample, when `travel_m` or `v_max` is not positive).
+pub fn block_len(travel_m: f64, rate: f64, v_max: f64) -> usize {
+    if travel_m > 0.0 && v_max > 0.0 {
+        ((travel_m * rate / v_max).floor() as usize).max(1)
+    } else {
+        1
+    }
+}
+
 /// Block means of `q` consecutive samples, applied alike to the signals and to the
 /// columns of A: the same linear map on both sides keeps the model exact, white noise
 /// stays white (its variance divided by q), and every later step of the fit reads q

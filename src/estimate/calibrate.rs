@@ -41,7 +41,7 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::assembly::{block_means, columns, point_signals, Columns, PointSignal};
+use super::assembly::{block_len, block_means, columns, point_signals, Columns, PointSignal};
 use super::basis::{BasisBank, BasisError, BasisParams};
 use super::trajectory::{trajectories, AxleTrajectory};
 use super::{estimate, EstimateError, EstimatorConfig};
@@ -1199,11 +1199,7 @@ pub fn calibrate(
                 tr.speed(t)
             })
             .fold(0.0, f64::max);
-        run.q = if estimator.block_travel_m > 0.0 && v_max > 0.0 {
-            ((estimator.block_travel_m * rate / v_max).floor() as usize).max(1)
-        } else {
-            1
-        };
+        run.q = block_len(estimator.block_travel_m, rate, v_max);
     }
     let fit_cutoff = settings.fit_cutoff && estimator.cutoff_hz.is_some();
     let n_ch = 2 * channels.len();

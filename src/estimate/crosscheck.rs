@@ -9,7 +9,7 @@
 //! point against its elementary function. Consecutive axles' columns overlap, so the
 //! shifts are found by a few Gauss–Seidel sweeps over the axles.
 
-use super::assembly::{block_means, columns, point_signals, Rail, Segment};
+use super::assembly::{block_len, block_means, columns, point_signals, Rail, Segment};
 use super::basis::BasisBank;
 use super::trajectory::{trajectories, AxleTrajectory};
 use super::{EstimateError, EstimatorConfig, PassEstimate};
@@ -40,16 +40,11 @@ pub fn axle_shifts(
     let signals = point_signals(bank, pass)?;
     let cols = columns(bank, &signals, &traj, config.cutoff_hz)?;
     let cols_h = columns(bank, &signals, &moved, config.cutoff_hz)?;
-    let q = if config.block_travel_m <= 0.0 {
-        1
-    } else {
-        let v_max = cols.speeds.iter().cloned().fold(0.0, f64::max);
-        let rate = signals.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
-        ((config.block_travel_m * rate / v_max).floor() as usize).max(1)
-    };
-    let signals_h = point_signals(bank, pass)?;
+    let v_max = cols.speeds.iter().cloned().fold(0.0, f64::max);
+    let rate = signals.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
+    let q = block_len(config.block_travel_m, rate, v_max);
+    let (_, cols_h) = block_means(signals.clone(), cols_h, q);
     let (signals, cols) = block_means(signals, cols, q);
-    let (_, cols_h) = block_means(signals_h, cols_h, q);
     let nf = bank.params.fictitious.load;
     let loads: Vec<f64> = est.axles.iter().map(|a| a.wheel_load_n / nf).collect();
     let n = loads.len();

@@ -10,8 +10,8 @@
 //! residual sum of squares over the degrees of freedom.
 
 use super::assembly::{
-    block_means, columns, dot, overlap_dot, point_signals, signal_dot, sum, Columns, PointSignal,
-    Rail,
+    block_len, block_means, columns, dot, overlap_dot, point_signals, signal_dot, sum, Columns,
+    PointSignal, Rail,
 };
 use super::basis::BasisBank;
 use super::grouping::group;
@@ -422,12 +422,12 @@ fn estimate_once(
     let cols = columns(bank, &signals, &traj, cutoff)?;
     // Block means over `block_travel_m` of travel at the fastest axle (not for the
     // paper's method, which fits every sample as the paper does).
-    let q = if paper || config.block_travel_m <= 0.0 {
+    let q = if paper {
         1
     } else {
         let v_max = cols.speeds.iter().cloned().fold(0.0, f64::max);
         let rate = signals.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
-        ((config.block_travel_m * rate / v_max).floor() as usize).max(1)
+        block_len(config.block_travel_m, rate, v_max)
     };
     let (signals, cols) = block_means(signals, cols, q);
     let n = cols.n_axles;

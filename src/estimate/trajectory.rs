@@ -33,6 +33,11 @@ pub enum Timing {
     /// [`Timing::Constant`] when the message carries no per-axle times.
     #[default]
     PerAxle,
+    /// Each axle's own passage time and speed at the detector, held through the site
+    /// (no acceleration): the common practice, kept as a baseline. A train changing
+    /// speed is misplaced by ½·a·τ² once its axles are τ past the detector. Falls back to
+    /// [`Timing::Constant`] without per-axle times.
+    PerAxleSpeed,
 }
 
 /// One axle's motion: position(t) = x_ref + dir·(v·τ + ½·a·τ²), τ = t − t_ref.
@@ -148,8 +153,10 @@ pub fn trajectories(
         }
     }
     let times = match (timing, &msg.axle_times_ns) {
-        (Timing::Constant, _) | (Timing::PerAxle, None) => return Ok(constant()),
-        (Timing::PerAxle, Some(t)) => t,
+        (Timing::Constant, _) | (Timing::PerAxle | Timing::PerAxleSpeed, None) => {
+            return Ok(constant())
+        }
+        (Timing::PerAxle | Timing::PerAxleSpeed, Some(t)) => t,
     };
     if times.len() != n {
         return Err(bad(
@@ -198,6 +205,11 @@ pub fn trajectories(
                 quadratic_travel(&t, &msg.axle_distances_m).unwrap_or((msg.speed_mps, 0.0));
             (t.iter().map(|ti| v0 + a * ti).collect(), a)
         }
+    };
+    let a = if timing == Timing::PerAxleSpeed {
+        0.0
+    } else {
+        a
     };
     Ok(t.iter()
         .zip(&speeds)

@@ -621,7 +621,9 @@ fn tikhonov_pulls_the_axles_of_a_bogie_together() {
 fn accelerating_and_braking_trains_are_weighed_from_detector_times_alone() {
     use railwim::estimate::trajectory::Timing;
     // Issue 5's cases, noise-free: what a wheel detector at a known position gives is each
-    // axle's passage time (and the first axle's speed); the acceleration is fitted.
+    // axle's passage time (and the first axle's speed); the acceleration is fitted. The
+    // baselines: one constant speed for the train, and each axle at its own speed at the
+    // detector (the message's axle speeds, exact here) held through the site.
     for (v0, accel) in [(10.0, 0.3), (25.0, -0.6)] {
         let sim = simulate_benchmark(
             "nine-point",
@@ -631,29 +633,40 @@ fn accelerating_and_braking_trains_are_weighed_from_detector_times_alone() {
                 ..SimulationSpec::default()
             },
         );
+        let with_speeds = sim.recording.clone();
+        assert!(with_speeds.train.axle_speeds_mps.is_some());
         let mut pass = sim.recording.clone();
         pass.train.axle_speeds_mps = None;
         assert!(pass.train.axle_times_ns.is_some());
-        let mut worst = [0.0; 2];
-        for (k, timing) in [Timing::PerAxle, Timing::Constant].into_iter().enumerate() {
+        let worst = [
+            (Timing::PerAxle, &pass),
+            (Timing::Constant, &pass),
+            (Timing::PerAxleSpeed, &with_speeds),
+        ]
+        .map(|(timing, p)| {
             let est = estimate(
                 bank_10_40(),
-                &pass,
+                p,
                 &EstimatorConfig {
                     timing,
                     ..EstimatorConfig::default()
                 },
             )
             .unwrap();
-            worst[k] = e_max(&est, &pass);
-        }
+            e_max(&est, p)
+        });
         println!(
-            "{v0} m/s, {accel:+} m/s²: detector times {:.3} %, constant speed {:.1} %",
+            "{v0} m/s, {accel:+} m/s²: detector times {:.3} %, constant speed {:.1} %, \
+             per-axle speed {:.1} %",
             100.0 * worst[0],
-            100.0 * worst[1]
+            100.0 * worst[1],
+            100.0 * worst[2]
         );
         assert!(worst[0] <= 0.005, "detector times: {} %", 100.0 * worst[0]);
         assert!(worst[1] > 10.0 * worst[0], "constant speed {}", worst[1]);
+        // Held speeds misplace each axle by ½·a·τ², τ the 0.2–1 s between the detector
+        // (55 m) and the points (60.3–65.1 m): a few centimetres, per cent in the loads.
+        assert!(worst[2] > 5.0 * worst[0], "per-axle speed {}", worst[2]);
     }
 }
 

@@ -956,6 +956,53 @@ impl<'a> Problem<'a> {
         s
     }
 
+    /// What unknown `i` of the fit is, for a refusal.
+    fn unknown(&self, i: usize) -> String {
+        let ix = &self.index;
+        let channel = |c: usize| format!("{}.{}", self.channels[c / 2].0, Side::BOTH[c % 2]);
+        let pass_of = |starts: &[usize]| starts.iter().rposition(|&s| s <= i).unwrap_or(0);
+        if i < self.model_params.len() {
+            return self.model_params[i].key();
+        }
+        if ix.cutoff == Some(i) {
+            return "estimator.cutoff_hz".into();
+        }
+        if ix.scale == Some(i) {
+            return "the reference loads' common scale".into();
+        }
+        let n_ch = 2 * self.channels.len();
+        if i < ix.gain0 + n_ch {
+            return format!("the gain of {}", channel(i - ix.gain0));
+        }
+        if ix.load0.first().is_some_and(|&l| i < l) {
+            let r = pass_of(&ix.offset0);
+            return format!(
+                "pass {}'s offset of {}",
+                self.passes[r].name,
+                channel(i - ix.offset0[r])
+            );
+        }
+        if ix.shift0.first().is_some_and(|&l| i < l) {
+            let r = pass_of(&ix.load0);
+            let k = i - ix.load0[r];
+            return format!(
+                "pass {}'s {} wheel load of axle {}",
+                self.passes[r].name,
+                Side::BOTH[k % 2],
+                k / 2 + 1
+            );
+        }
+        let r = pass_of(&ix.shift0);
+        if self.runs[r].shift_map.iter().all(|&m| m == 0) {
+            return format!("pass {}'s train position", self.passes[r].name);
+        }
+        format!(
+            "pass {}'s position of axle {}",
+            self.passes[r].name,
+            i - ix.shift0[r] + 1
+        )
+    }
+
     /// ln bounds of f_n / f_n,0: 0.5 Hz to 0.45 × the slowest channel's rate.
     fn cutoff_bounds(&self) -> (f64, f64) {
         let f0 = self.cutoff0.unwrap_or(1.0);
@@ -1322,12 +1369,18 @@ pub fn calibrate(
     progress(&format!("round 2: {it2} iterations"));
     // Posterior covariance (JᵀJ)⁻¹ by Cholesky of the normal matrix.
     let jtj = j.transpose() * &j;
-    let llt = jtj
-        .llt(faer::Side::Lower)
-        .map_err(|_| CalibrationError::IllConditioned {
-            parameter: "the parameter set".into(),
-            why: "has a singular information matrix".into(),
-        })?;
+    let llt = jtj.llt(faer::Side::Lower).map_err(|_| {
+        // Name the unknown the data says least about (an empty column of J, or the
+        // smallest one relative to the largest).
+        let norms: Vec<f64> = (0..n).map(|i| jtj[(i, i)].sqrt()).collect();
+        let i = (0..n)
+            .min_by(|&a, &b| norms[a].total_cmp(&norms[b]))
+            .unwrap_or(0);
+        CalibrationError::IllConditioned {
+            parameter: problem.unknown(i),
+            why: "is not determined by the reference passes (a singular information matrix)".into(),
+        }
+    })?;
     let cov = llt.solve(Mat::<f64>::identity(n, n));
     let var = |i: usize| cov[(i, i)].max(0.0);
     let (params, cutoff) = problem.params(&st);
@@ -1460,8 +1513,15 @@ pub fn calibrate(
         for &b in &free[ia + 1..] {
             let c = correlation[a][b];
             if c.abs() > settings.max_correlation {
+                let label = |i: usize| {
+                    if i < fitted.len() {
+                        names[i].clone()
+                    } else {
+                        format!("the gain of {}", names[i])
+                    }
+                };
                 return Err(CalibrationError::IllConditioned {
-                    parameter: format!("{} and {}", names[a], names[b]),
+                    parameter: format!("{} and {}", label(a), label(b)),
                     why: format!(
                         "cannot be told apart by these passes (correlation {c:.4}, limit {})",
                         settings.max_correlation

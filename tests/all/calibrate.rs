@@ -2,7 +2,8 @@
 
 use railwim::estimate::basis::{BasisBank, BasisParams};
 use railwim::estimate::calibrate::{
-    apply_sensitivities, calibrate, CalibrationSettings, KnownTrain, ReferencePass,
+    apply_sensitivities, calibrate, CalibrationError, CalibrationSettings, KnownTrain,
+    ReferencePass,
 };
 use railwim::estimate::{estimate, EstimatorConfig};
 use railwim::model::simulate::{simulate, SimulationSpec};
@@ -197,36 +198,54 @@ fn one_known_pass_at_one_speed_calibrates_a_perturbed_track_for_other_speeds_and
     }
 }
 
-#[test]
-fn channel_gains_of_three_percent_are_recovered() {
-    // A track of the model's family but not the nominal one, and gain errors per channel.
+/// Gain errors per channel, in channel order (m1 left/right, m2 left/right).
+const GAIN_ERRORS: [(&str, f64); 4] = [("m1", 0.03), ("m1", -0.03), ("m2", -0.02), ("m2", 0.03)];
+
+/// A pass over a track of the model's family but not the nominal one, its channels
+/// reading [`GAIN_ERRORS`] off, and its truth's loads to 0.1 %.
+fn pass_with_gain_errors() -> (PassRecording, KnownTrain) {
     let track = TrackParams {
         sleeper_stiffness: 6.0e7,
         sleeper_damping: 2.0e5,
         ..TrackParams::default()
     };
     let mut reference = pass_on(&track, &benchmark_train(), 14.0, 0.0);
-    let errors = [("m1", 0.03), ("m1", -0.03), ("m2", -0.02), ("m2", 0.03)];
-    for (c, (point, g)) in reference.channels.iter_mut().zip(errors) {
+    for (c, (point, g)) in reference.channels.iter_mut().zip(GAIN_ERRORS) {
         assert_eq!(c.point, point);
         c.samples.iter_mut().for_each(|v| *v *= 1.0 + g);
     }
     let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
-    let cal = calibrate(
+    (reference, known)
+}
+
+/// The uniform-track calibration (no local sleepers) of one pass.
+fn calibrate_uniform(
+    reference: &PassRecording,
+    known: &KnownTrain,
+    settings: CalibrationSettings,
+) -> Result<railwim::estimate::calibrate::Calibration, CalibrationError> {
+    calibrate(
         &[ReferencePass {
             name: "gains".into(),
-            pass: &reference,
-            known: &known,
+            pass: reference,
+            known,
         }],
         &station_basis(),
         &chain(),
         &CalibrationSettings {
             local_sleepers_m: 0.0,
-            ..CalibrationSettings::default()
+            ..settings
         },
         &|m| println!("{m}"),
     )
-    .expect("calibrates");
+}
+
+#[test]
+fn channel_gains_of_three_percent_are_recovered() {
+    let (reference, known) = pass_with_gain_errors();
+    let errors = GAIN_ERRORS;
+    let cal =
+        calibrate_uniform(&reference, &known, CalibrationSettings::default()).expect("calibrates");
     for (g, (_, e)) in cal.gains.iter().zip(errors) {
         println!(
             "{}.{}: applied {:+.2} %, recovered {:+.3} % ± {:.3} %",
@@ -252,6 +271,74 @@ fn channel_gains_of_three_percent_are_recovered() {
         .unwrap();
     println!("K_t {:.4e} ± {:.2e} (true 6e7)", k.value, k.u);
     assert!((k.value / 6.0e7 - 1.0).abs() < 0.02, "{k:?}");
+}
+
+#[test]
+fn a_fit_at_a_bound_is_refused_naming_the_parameter() {
+    // The m1.left channel reads 3 % high, but its sensitivity may only move 2 %.
+    let (reference, known) = pass_with_gain_errors();
+    let e = calibrate_uniform(
+        &reference,
+        &known,
+        CalibrationSettings {
+            gain_bound_factor: 1.02,
+            ..CalibrationSettings::default()
+        },
+    )
+    .map(|c| c.gains)
+    .expect_err("a gain at its bound is refused");
+    println!("{e}");
+    match &e {
+        CalibrationError::AtBound {
+            parameter, bound, ..
+        } => {
+            assert!(parameter.contains("gain of m"), "{e}");
+            assert!((bound - 1.02).abs() < 1e-9 || (bound - 1.0 / 1.02).abs() < 1e-9);
+        }
+        other => panic!("not refused at a bound: {other}"),
+    }
+    assert!(e.to_string().contains("refused"), "{e}");
+}
+
+#[test]
+fn a_reference_of_uncertain_mass_cannot_set_the_gains() {
+    // A locomotive class's nominal mass, not weighed: the whole train known to ±10 %. The
+    // strain gives gain × load, so the gains are no better known than the loads.
+    let (reference, mut known) = pass_with_gain_errors();
+    known.scale_uncertainty = 0.1;
+    let e = calibrate_uniform(&reference, &known, CalibrationSettings::default())
+        .map(|c| c.gains)
+        .expect_err("refused");
+    println!("{e}");
+    assert!(
+        matches!(&e, CalibrationError::IllConditioned { parameter, .. }
+            if parameter.starts_with("the gain of m")),
+        "{e}"
+    );
+    assert!(e.to_string().contains("standard uncertainty"), "{e}");
+    // Accepting any gain uncertainty, the gains still cannot be told apart from each
+    // other (all move with the common scale).
+    let e = calibrate_uniform(
+        &reference,
+        &known,
+        CalibrationSettings {
+            max_gain_uncertainty: 1.0,
+            ..CalibrationSettings::default()
+        },
+    )
+    .map(|c| c.gains)
+    .expect_err("refused");
+    println!("{e}");
+    match &e {
+        CalibrationError::IllConditioned { parameter, why } => {
+            assert!(
+                parameter.starts_with("the gain of m") && parameter.contains(" and the gain of m"),
+                "{e}"
+            );
+            assert!(why.contains("correlation"), "{e}");
+        }
+        other => panic!("not ill-conditioned: {other}"),
+    }
 }
 
 mod command {

@@ -8,12 +8,18 @@
 //! matched filter, the model-based form of cross-correlating each axle's passage at each
 //! point against its elementary function. Consecutive axles' columns overlap, so the
 //! shifts are found by a few Gauss–Seidel sweeps over the axles.
+//!
+//! The same filter on one measure point's rows alone gives each axle's own shift at that
+//! point, hence its arrival time there as the strain saw it ([`PointArrival`]), and from
+//! the arrivals across the points a speed through the site that owes nothing to the
+//! wheel detector.
 
 use super::assembly::{block_len, block_means, columns, point_signals, Rail, Segment};
 use super::basis::BasisBank;
 use super::trajectory::{trajectories, AxleTrajectory};
 use super::{EstimateError, EstimatorConfig, PassEstimate};
 use crate::pass::{PassRecording, TrainMessage};
+use serde::{Deserialize, Serialize};
 
 /// An axle's model derivative on one point's rows: first row and values.
 type Gradient = (usize, Vec<f64>);
@@ -21,14 +27,31 @@ type Gradient = (usize, Vec<f64>);
 /// Step of the numerical derivative along the track, m.
 const H: f64 = 1e-4;
 
-/// Each axle's position error in the message (m, along its travel: positive when the axle
-/// was further ahead than the message says), from the residual of `est`.
+/// Prior on an axle's shift at one point alone, m: weak, only so that the overlapping
+/// passages of close axles (a bogie) stay determined on a single point's rows.
+const POINT_PRIOR_M: f64 = 0.05;
+
+/// What the strain says of the axles' positions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AxleShifts {
+    /// Each axle's position error in the message, all points together (m, along its
+    /// travel: positive when the axle was further ahead than the message says).
+    pub joint: Vec<f64>,
+    /// The measure points in track order: id and position, m.
+    pub points: Vec<(String, f64)>,
+    /// `at_points[i][p]`: axle i's further shift at point p, its rows alone, m (None where
+    /// the axle has no rows at the point).
+    pub at_points: Vec<Vec<Option<f64>>>,
+}
+
+/// Each axle's position error in the message, from the residual of `est`: over all
+/// points together, and at each point alone.
 pub fn axle_shifts(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimatorConfig,
     est: &PassEstimate,
-) -> Result<Vec<f64>, EstimateError> {
+) -> Result<AxleShifts, EstimateError> {
     let traj = trajectories(&pass.train, config.timing)?;
     let moved: Vec<AxleTrajectory> = traj
         .iter()
@@ -93,12 +116,45 @@ pub fn axle_shifts(
     // axles little, a strong one as far as it shows.
     let sigma = est.fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
+    let all: Vec<usize> = (0..signals.len()).collect();
+    let joint = gauss_seidel(&mut residual, &grads, &all, n, ridge);
+    // Each point alone, from the residual left by the joint shifts.
+    let ridge_point = (sigma / POINT_PRIOR_M).powi(2);
+    let mut at_points = vec![vec![None; signals.len()]; n];
+    for p in 0..signals.len() {
+        let d = gauss_seidel(&mut residual, &grads, &[p], n, ridge_point);
+        for (i, di) in d.into_iter().enumerate() {
+            if grads[p][i].is_some() {
+                at_points[i][p] = Some(di);
+            }
+        }
+    }
+    Ok(AxleShifts {
+        joint,
+        points: signals
+            .iter()
+            .map(|s| (s.point.clone(), s.position))
+            .collect(),
+        at_points,
+    })
+}
+
+/// The shifts of the `n` axles that best explain `residual` on the rows of `points`, by
+/// Gauss–Seidel sweeps with a ridge σ_ε²/σ_x²; the residual is left with them applied.
+fn gauss_seidel(
+    residual: &mut [Vec<f64>],
+    grads: &[Vec<Option<Gradient>>],
+    points: &[usize],
+    n: usize,
+    ridge: f64,
+) -> Vec<f64> {
     let mut shifts = vec![0.0; n];
     for _sweep in 0..4 {
         for i in 0..n {
             let (mut num, mut den) = (0.0, 0.0);
-            for (p, r) in residual.iter().enumerate() {
+            for &p in points {
                 if let Some((first, g)) = &grads[p][i] {
+                    let r = &residual[p];
                     for (k, gk) in g.iter().enumerate() {
                         num += gk * r[first + k];
                         den += gk * gk;
@@ -114,8 +170,9 @@ pub fn axle_shifts(
             let d = target - shifts[i];
             shifts[i] = target;
             // The residual after moving axle i by d: r − g_i·d.
-            for (p, r) in residual.iter_mut().enumerate() {
+            for &p in points {
                 if let Some((first, g)) = &grads[p][i] {
+                    let r = &mut residual[p];
                     for (k, gk) in g.iter().enumerate() {
                         r[first + k] -= gk * d;
                     }
@@ -123,7 +180,66 @@ pub fn axle_shifts(
             }
         }
     }
-    Ok(shifts)
+    shifts
+}
+
+/// One axle's arrival at one measure point as the strain saw it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct PointArrival {
+    pub point: String,
+    /// When the axle passed the point, ns since the Unix epoch.
+    pub time_ns: u64,
+    /// How far the point's own rows put the axle ahead of the refined trajectory, m.
+    pub shift_m: f64,
+}
+
+/// One axle's arrivals at the points and its speed through them, m/s.
+type AxleArrivals = (Vec<PointArrival>, Option<f64>);
+
+/// Each axle's arrivals at the points and its speed through them (m/s, from the arrival
+/// times across two or more points; None with fewer), on the trajectories of `msg` (the
+/// message the shifts were found on, moved by their joint part).
+pub fn arrivals(
+    msg: &TrainMessage,
+    timing: super::trajectory::Timing,
+    shifts: &AxleShifts,
+) -> Result<Vec<AxleArrivals>, EstimateError> {
+    let traj = trajectories(msg, timing)?;
+    Ok(traj
+        .iter()
+        .zip(&shifts.at_points)
+        .map(|(t, at)| {
+            let mut list = Vec::new();
+            let (mut xs, mut ts) = (Vec::new(), Vec::new());
+            for ((id, x), d) in shifts.points.iter().zip(at) {
+                // Ahead by d: it reached x when its trajectory was d short of it.
+                let Some(time) = d.and_then(|d| t.time_past(*x, -d)) else {
+                    continue;
+                };
+                let ns = msg.first_axle_time_ns as i128 + (time * 1e9).round() as i128;
+                list.push(PointArrival {
+                    point: id.clone(),
+                    time_ns: ns.clamp(0, u64::MAX as i128) as u64,
+                    shift_m: d.unwrap_or(0.0),
+                });
+                xs.push(t.dir * x);
+                ts.push(time);
+            }
+            (list, speed_through(&ts, &xs))
+        })
+        .collect())
+}
+
+/// Least-squares slope of position against time, None with fewer than two points.
+fn speed_through(t: &[f64], x: &[f64]) -> Option<f64> {
+    let n = t.len() as f64;
+    if t.len() < 2 {
+        return None;
+    }
+    let (mt, mx) = (t.iter().sum::<f64>() / n, x.iter().sum::<f64>() / n);
+    let stt: f64 = t.iter().map(|v| (v - mt).powi(2)).sum();
+    let stx: f64 = t.iter().zip(x).map(|(a, b)| (a - mt) * (b - mx)).sum();
+    (stt > 0.0).then(|| stx / stt)
 }
 
 /// Adds `scale · seg` to `r`.

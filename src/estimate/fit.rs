@@ -21,6 +21,9 @@ use super::{AxleEstimate, EstimateError, EstimatorConfig, FitQuality, Flag, Meth
 use crate::model::vehicle::GRAVITY;
 use crate::pass::PassRecording;
 
+/// Most rounds of the strain's position refinement (see [`estimate`]).
+const ROUNDS: usize = 8;
+
 /// The Gram matrix of the columns, per measure point: what AᵀWA is made of for any
 /// channel weights.
 struct Gram {
@@ -363,14 +366,17 @@ pub fn estimate(
         .clone()
         .filter(|v| v.len() == n)
         .unwrap_or_else(|| vec![pass.train.speed_mps; n]);
-    // Up to three rounds: each re-linearises about the corrected positions, so a large
-    // error (a misplaced detector) is followed as well as the detector's small ones.
+    // Rounds until the corrections stop moving (0.5 mm; the detector's own errors take one
+    // or two), at most `ROUNDS`: each re-linearises about the corrected positions, so a
+    // large error (a misplaced detector) is followed as well as the detector's small ones.
     let mut total = vec![0.0; n];
     let mut moved = pass.clone();
-    for _ in 0..3 {
-        let Ok(shifts) = super::crosscheck::axle_shifts(bank, &moved, config, &est) else {
+    let mut last = None;
+    for _ in 0..ROUNDS {
+        let Ok(found) = super::crosscheck::axle_shifts(bank, &moved, config, &est) else {
             break;
         };
+        let shifts = found.joint.clone();
         let largest = shifts.iter().fold(0.0f64, |m, d| m.max(d.abs()));
         for (t, d) in total.iter_mut().zip(&shifts) {
             *t += d;
@@ -380,6 +386,7 @@ pub fn estimate(
             Ok(e) => est = e,
             Err(_) => break,
         }
+        last = Some(found);
         if largest < 5e-4 {
             break;
         }
@@ -398,6 +405,16 @@ pub fn estimate(
         }
     }
     est.position_corrections_m = total;
+    // Each axle's arrival at each point as the strain saw it, on the moved message the
+    // last shifts were found against.
+    if let Some(found) = last {
+        if let Ok(arrivals) = super::crosscheck::arrivals(&moved.train, config.timing, &found) {
+            for (a, (list, v)) in est.axles.iter_mut().zip(arrivals) {
+                a.arrivals = list;
+                a.strain_speed_mps = v;
+            }
+        }
+    }
     Ok(est)
 }
 
@@ -512,6 +529,8 @@ fn estimate_once(
                 distance_m: msg.axle_distances_m[i],
                 bogie: groups.bogie_of.get(i).copied(),
                 vehicle: groups.vehicle_of.as_ref().map(|v| v[i]),
+                arrivals: Vec::new(),
+                strain_speed_mps: None,
             }
         })
         .collect();

@@ -251,6 +251,13 @@ pub struct AxleEstimate {
     /// 1-based bogie and vehicle, when they could be inferred.
     pub bogie: Option<usize>,
     pub vehicle: Option<usize>,
+    /// Its arrival at each measure point as the strain saw it (with `refine_positions`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub arrivals: Vec<crosscheck::PointArrival>,
+    /// Its speed through the measure points from those arrivals, m/s: the strain's own
+    /// measure, independent of the wheel detector (two or more points).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub strain_speed_mps: Option<f64>,
 }
 
 /// Sums over one vehicle.

@@ -842,3 +842,77 @@ fn the_strain_signals_refine_the_detectors_axle_positions_and_flag_a_wrong_detec
         est.position_corrections_m
     );
 }
+
+#[test]
+fn the_strain_gives_each_axles_arrival_at_each_point_and_its_speed_through_the_site() {
+    // Noise-free, nine points: a braking train weighed from detector times alone, and one
+    // whose detector is 10 cm from where the message says. The arrivals come from each
+    // point's rows alone and are compared with the true passages.
+    for (v0, accel, detector_error, noise) in [
+        (25.0, -0.6, 0.0, false),
+        (12.0, 0.0, 0.1, false),
+        (12.0, 0.0, 0.0, true),
+        (25.0, 0.0, 0.0, true),
+    ] {
+        let sim = simulate_benchmark(
+            "nine-point",
+            SimulationSpec {
+                speed: v0,
+                accel,
+                cutoff: noise.then_some(20.0),
+                noise: noise.then(Disturbances::default),
+                seed: 3,
+                ..SimulationSpec::default()
+            },
+        );
+        let truth = sim.recording.truth.clone().unwrap();
+        let mut pass = sim.recording.clone();
+        pass.train.axle_speeds_mps = None;
+        pass.train.reference_position_m += detector_error;
+        let config = EstimatorConfig {
+            cutoff_hz: noise.then_some(20.0),
+            ..EstimatorConfig::default()
+        };
+        let est = estimate(bank_10_40(), &pass, &config).unwrap();
+        let (v, a) = (truth.speed_mps, truth.acceleration_mps2);
+        // The true passage of x by the axle starting at x0: seconds after t0.
+        let passage = |x0: f64, x: f64| -> f64 {
+            if a == 0.0 {
+                (x - x0) / v
+            } else {
+                (-v + (v * v + 2.0 * a * (x - x0)).sqrt()) / a
+            }
+        };
+        let points = layout("nine-point").positions();
+        let (mut worst_t, mut worst_v) = (0.0f64, 0.0f64);
+        for (axle, t) in est.axles.iter().zip(&truth.axles) {
+            assert_eq!(axle.arrivals.len(), 9, "axle {}", axle.axle);
+            let mut mean_t = 0.0;
+            for (arr, x) in axle.arrivals.iter().zip(&points) {
+                let want = passage(t.initial_position_m, *x);
+                let got = (arr.time_ns as i128 - truth.t0_ns as i128) as f64 * 1e-9;
+                worst_t = worst_t.max((got - want).abs());
+                mean_t += want / 9.0;
+            }
+            let v_true = v + a * mean_t;
+            let v_strain = axle.strain_speed_mps.expect("nine points give a speed");
+            worst_v = worst_v.max((v_strain / v_true - 1.0).abs());
+        }
+        println!(
+            "{v0} m/s, {accel:+} m/s², detector {detector_error} m off, noise {noise}: arrivals within \
+             {:.3} ms ({:.1} mm of travel), strain speed within {:.3} %",
+            1e3 * worst_t,
+            1e3 * worst_t * v0,
+            100.0 * worst_v
+        );
+        // Noise-free within a millimetre of travel; with Table 6 strain noise each point's
+        // rows alone carry less (centimetres; the joint correction is the better one).
+        let (limit_x, limit_v) = if noise {
+            (0.02, 0.005)
+        } else {
+            (0.001, 0.0005)
+        };
+        assert!(worst_t * v0 < limit_x, "arrivals {} ms", 1e3 * worst_t);
+        assert!(worst_v < limit_v, "speed {} %", 100.0 * worst_v);
+    }
+}

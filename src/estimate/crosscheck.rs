@@ -44,13 +44,15 @@ pub struct AxleShifts {
     pub at_points: Vec<Vec<Option<f64>>>,
 }
 
-/// Each axle's position error in the message, from the residual of `est`: over all
-/// points together, and at each point alone.
+/// Each axle's position error in `pass`'s message, from the residual of `est`: over all
+/// points together, and at each point alone. `corrected` is how far each axle of `pass`
+/// has already been moved from the detector's word (the prior is on the total).
 pub fn axle_shifts(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimatorConfig,
     est: &PassEstimate,
+    corrected: &[f64],
 ) -> Result<AxleShifts, EstimateError> {
     let traj = trajectories(&pass.train, config.timing)?;
     let moved: Vec<AxleTrajectory> = traj
@@ -117,12 +119,12 @@ pub fn axle_shifts(
     let sigma = est.fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
     let all: Vec<usize> = (0..signals.len()).collect();
-    let joint = gauss_seidel(&mut residual, &grads, &all, n, ridge);
+    let joint = gauss_seidel(&mut residual, &grads, &all, ridge, corrected);
     // Each point alone, from the residual left by the joint shifts.
     let ridge_point = (sigma / POINT_PRIOR_M).powi(2);
     let mut at_points = vec![vec![None; signals.len()]; n];
     for p in 0..signals.len() {
-        let d = gauss_seidel(&mut residual, &grads, &[p], n, ridge_point);
+        let d = gauss_seidel(&mut residual, &grads, &[p], ridge_point, &vec![0.0; n]);
         for (i, di) in d.into_iter().enumerate() {
             if grads[p][i].is_some() {
                 at_points[i][p] = Some(di);
@@ -139,15 +141,17 @@ pub fn axle_shifts(
     })
 }
 
-/// The shifts of the `n` axles that best explain `residual` on the rows of `points`, by
-/// Gauss–Seidel sweeps with a ridge σ_ε²/σ_x²; the residual is left with them applied.
+/// The shifts of the axles that best explain `residual` on the rows of `points`, by
+/// Gauss–Seidel sweeps with the prior that each axle's total shift, `before` plus this
+/// one, is N(0, σ_x²) (the ridge σ_ε²/σ_x²); the residual is left with them applied.
 fn gauss_seidel(
     residual: &mut [Vec<f64>],
     grads: &[Vec<Option<Gradient>>],
     points: &[usize],
-    n: usize,
     ridge: f64,
+    before: &[f64],
 ) -> Vec<f64> {
+    let n = before.len();
     let mut shifts = vec![0.0; n];
     for _sweep in 0..4 {
         for i in 0..n {
@@ -164,9 +168,10 @@ fn gauss_seidel(
             if den <= 0.0 {
                 continue;
             }
-            // Gauss–Seidel on the system with the prior δ ~ N(0, σ_x²): the residual
-            // without axle i's current shift, over ⟨g, g⟩ + σ_ε²/σ_x².
-            let target = (num + den * shifts[i]) / (den + ridge);
+            // Gauss–Seidel on the system with the prior (b + δ) ~ N(0, σ_x²): the
+            // residual without axle i's current shift, less the pull back to the
+            // detector's word, over ⟨g, g⟩ + σ_ε²/σ_x².
+            let target = (num + den * shifts[i] - ridge * before[i]) / (den + ridge);
             let d = target - shifts[i];
             shifts[i] = target;
             // The residual after moving axle i by d: r − g_i·d.

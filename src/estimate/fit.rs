@@ -373,7 +373,7 @@ pub fn estimate(
     let mut moved = pass.clone();
     let mut last = None;
     for _ in 0..ROUNDS {
-        let Ok(found) = super::crosscheck::axle_shifts(bank, &moved, config, &est) else {
+        let Ok(found) = super::crosscheck::axle_shifts(bank, &moved, config, &est, &total) else {
             break;
         };
         let shifts = found.joint.clone();

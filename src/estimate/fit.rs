@@ -376,17 +376,22 @@ pub fn estimate(
         let Ok(found) = super::crosscheck::axle_shifts(bank, &moved, config, &est, &total) else {
             break;
         };
-        let shifts = found.joint.clone();
-        let largest = shifts.iter().fold(0.0f64, |m, d| m.max(d.abs()));
-        for (t, d) in total.iter_mut().zip(&shifts) {
-            *t += d;
-        }
-        moved.train = super::crosscheck::moved_message(&pass.train, &total, &speeds);
+        let largest = found.joint.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        let next: Vec<f64> = total.iter().zip(&found.joint).map(|(t, d)| t + d).collect();
+        // A round whose re-weighing fails is dropped whole: positions and loads stay
+        // those of the round before.
+        let before = std::mem::replace(
+            &mut moved.train,
+            super::crosscheck::moved_message(&pass.train, &next, &speeds),
+        );
         match estimate_once(bank, &moved, config) {
             Ok(e) => est = e,
-            Err(_) => break,
+            Err(_) => {
+                moved.train = before;
+                break;
+            }
         }
-        last = Some(found);
+        (total, last) = (next, Some(found));
         if largest < 5e-4 {
             break;
         }

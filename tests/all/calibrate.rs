@@ -273,21 +273,31 @@ fn channel_gains_of_three_percent_are_recovered() {
     assert!((k.value / 6.0e7 - 1.0).abs() < 0.02, "{k:?}");
 }
 
+/// The refusal of a uniform-track calibration that must be refused.
+fn refusal(
+    reference: &PassRecording,
+    known: &KnownTrain,
+    settings: CalibrationSettings,
+) -> CalibrationError {
+    let e = calibrate_uniform(reference, known, settings)
+        .map(|c| c.gains)
+        .expect_err("refused");
+    println!("{e}");
+    e
+}
+
 #[test]
 fn a_fit_at_a_bound_is_refused_naming_the_parameter() {
     // The m1.left channel reads 3 % high, but its sensitivity may only move 2 %.
     let (reference, known) = pass_with_gain_errors();
-    let e = calibrate_uniform(
+    let e = refusal(
         &reference,
         &known,
         CalibrationSettings {
             gain_bound_factor: 1.02,
             ..CalibrationSettings::default()
         },
-    )
-    .map(|c| c.gains)
-    .expect_err("a gain at its bound is refused");
-    println!("{e}");
+    );
     match &e {
         CalibrationError::AtBound {
             parameter, bound, ..
@@ -306,10 +316,7 @@ fn a_reference_of_uncertain_mass_cannot_set_the_gains() {
     // strain gives gain × load, so the gains are no better known than the loads.
     let (reference, mut known) = pass_with_gain_errors();
     known.scale_uncertainty = 0.1;
-    let e = calibrate_uniform(&reference, &known, CalibrationSettings::default())
-        .map(|c| c.gains)
-        .expect_err("refused");
-    println!("{e}");
+    let e = refusal(&reference, &known, CalibrationSettings::default());
     assert!(
         matches!(&e, CalibrationError::IllConditioned { parameter, .. }
             if parameter.starts_with("the gain of m")),
@@ -318,17 +325,14 @@ fn a_reference_of_uncertain_mass_cannot_set_the_gains() {
     assert!(e.to_string().contains("standard uncertainty"), "{e}");
     // Accepting any gain uncertainty, the gains still cannot be told apart from each
     // other (all move with the common scale).
-    let e = calibrate_uniform(
+    let e = refusal(
         &reference,
         &known,
         CalibrationSettings {
             max_gain_uncertainty: 1.0,
             ..CalibrationSettings::default()
         },
-    )
-    .map(|c| c.gains)
-    .expect_err("refused");
-    println!("{e}");
+    );
     match &e {
         CalibrationError::IllConditioned { parameter, why } => {
             assert!(

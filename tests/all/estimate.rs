@@ -72,6 +72,18 @@ pub fn simulate_benchmark(layout_name: &str, spec: SimulationSpec) -> SimulatedP
     simulate(&benchmark_train(), &layout(layout_name), &spec, &|_| {}).expect("simulate")
 }
 
+/// When the axle that started at `x0` truly passed track position `x`: seconds after the
+/// truth's time zero, on the simulation's own kinematics.
+fn true_passage_s(truth: &railwim::pass::GroundTruth, x0: f64, x: f64) -> f64 {
+    railwim::model::integrator::Kinematics {
+        first_axle: x0,
+        speed: truth.speed_mps,
+        accel: truth.acceleration_mps2,
+    }
+    .time_to_travel(x - x0)
+    .expect("the axle reaches x")
+}
+
 #[test]
 fn both_methods_weigh_the_benchmark_train_within_0_1_percent() {
     // Benchmark train at 15.4 km/h over the two-point layout, no disturbances.
@@ -686,8 +698,7 @@ fn a_second_wheel_detector_gives_the_acceleration_without_per_axle_speeds() {
         );
         let truth = sim.recording.truth.clone().unwrap();
         let passage = |x0: f64, at: f64| -> u64 {
-            let (v, a) = (truth.speed_mps, truth.acceleration_mps2);
-            let t = (-v + (v * v + 2.0 * a * (at - x0)).sqrt()) / a;
+            let t = true_passage_s(&truth, x0, at);
             (truth.t0_ns as i128 + (t * 1e9).round() as i128) as u64
         };
         let mut pass = sim.recording.clone();
@@ -875,21 +886,13 @@ fn the_strain_gives_each_axles_arrival_at_each_point_and_its_speed_through_the_s
         };
         let est = estimate(bank_10_40(), &pass, &config).unwrap();
         let (v, a) = (truth.speed_mps, truth.acceleration_mps2);
-        // The true passage of x by the axle starting at x0: seconds after t0.
-        let passage = |x0: f64, x: f64| -> f64 {
-            if a == 0.0 {
-                (x - x0) / v
-            } else {
-                (-v + (v * v + 2.0 * a * (x - x0)).sqrt()) / a
-            }
-        };
         let points = layout("nine-point").positions();
         let (mut worst_t, mut worst_v) = (0.0f64, 0.0f64);
         for (axle, t) in est.axles.iter().zip(&truth.axles) {
             assert_eq!(axle.arrivals.len(), 9, "axle {}", axle.axle);
             let mut mean_t = 0.0;
             for (arr, x) in axle.arrivals.iter().zip(&points) {
-                let want = passage(t.initial_position_m, *x);
+                let want = true_passage_s(&truth, t.initial_position_m, *x);
                 let got = (arr.time_ns as i128 - truth.t0_ns as i128) as f64 * 1e-9;
                 worst_t = worst_t.max((got - want).abs());
                 mean_t += want / 9.0;

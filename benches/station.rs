@@ -18,15 +18,16 @@ use std::io::{Read, Write};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use railwim::io::bus;
 use railwim::model::measurement::{Disturbances, Uniform};
 use railwim::model::simulate::{simulate, SimulationSpec};
 use railwim::model::vehicle::TrainSpec;
 use railwim::pass::PassRecording;
-use railwim::station::config::{StationConfig, ZenohSection};
-use railwim::station::demo::{self, restamp};
+use railwim::service::bus;
+use railwim::service::bus::ZenohSection;
+use railwim::service::config::StationConfig;
+use railwim::service::demo::{self, restamp};
+use railwim::service::now_ns;
 use railwim::station::result::PassResult;
-use railwim::station::service::now_ns;
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -95,7 +96,7 @@ fn main() {
     config.layout.points = layout
         .points
         .iter()
-        .map(|p| railwim::station::config::PointConfig {
+        .map(|p| railwim::layout::PointConfig {
             id: p.id.clone(),
             position: p.position,
             left_key: None,

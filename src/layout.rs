@@ -1,4 +1,7 @@
-//! The station layout: where the measure points and the wheel detector are.
+//! The station layout: where the measure points and the wheel detector are ([`Layout`],
+//! the layout files of `fixtures/layouts/`), and a station's own `[layout]` section
+//! ([`LayoutSection`]): the same geometry with each channel's Zenoh key, sample rate and
+//! calibration.
 //!
 //! Measure points sit on the rail foot between two sleepers (paper Eq. 4, Table 12);
 //! each has a left and a right strain channel. The wheel detector is the reference
@@ -8,6 +11,8 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+use crate::pass::Side;
 
 #[derive(Debug, Error)]
 pub enum LayoutError {
@@ -115,5 +120,159 @@ impl Layout {
             p.iter().cloned().fold(f64::INFINITY, f64::min),
             p.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
         )
+    }
+}
+
+/// One strain channel's calibration: µε = gain · (raw − zero).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ChannelCalibration {
+    pub gain: f64,
+    pub zero: f64,
+}
+
+impl Default for ChannelCalibration {
+    fn default() -> Self {
+        ChannelCalibration {
+            gain: 1.0,
+            zero: 0.0,
+        }
+    }
+}
+
+/// One measure point of a station, with its two channels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PointConfig {
+    pub id: String,
+    /// Track position, m.
+    pub position: f64,
+    /// Zenoh keys of the channels; default `wim/<station>/strain/<id>/<side>`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub left_key: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub right_key: Option<String>,
+    #[serde(default)]
+    pub left: ChannelCalibration,
+    #[serde(default)]
+    pub right: ChannelCalibration,
+}
+
+impl PointConfig {
+    /// The calibration of this point's channel on `side`.
+    pub fn calibration(&self, side: Side) -> ChannelCalibration {
+        match side {
+            Side::Left => self.left,
+            Side::Right => self.right,
+        }
+    }
+}
+
+/// A station's `[layout]` section: the wheel detector, the channels' sample rate and
+/// the measure points with their channels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LayoutSection {
+    /// Track position of the wheel detector, m.
+    pub detector_position: f64,
+    /// Sample rate of the strain channels, Hz.
+    pub sample_rate_hz: f64,
+    pub points: Vec<PointConfig>,
+}
+
+impl Default for LayoutSection {
+    fn default() -> Self {
+        let point = |id: &str, position| PointConfig {
+            id: id.into(),
+            position,
+            left_key: None,
+            right_key: None,
+            left: ChannelCalibration::default(),
+            right: ChannelCalibration::default(),
+        };
+        LayoutSection {
+            detector_position: 55.0,
+            sample_rate_hz: 1000.0,
+            points: vec![point("m1", 60.3), point("m2", 65.1)],
+        }
+    }
+}
+
+impl LayoutSection {
+    /// Every strain channel of station `station` as (Zenoh key, point id, side), each
+    /// point's left then right: the order of the pass assembler's channels.
+    pub fn channels(&self, station: &str) -> Vec<(String, String, Side)> {
+        self.points
+            .iter()
+            .flat_map(|p| Side::BOTH.map(|s| (self.channel_key(station, p, s), p.id.clone(), s)))
+            .collect()
+    }
+
+    /// The Zenoh key of a channel of station `station`.
+    pub fn channel_key(&self, station: &str, p: &PointConfig, side: Side) -> String {
+        let given = match side {
+            Side::Left => &p.left_key,
+            Side::Right => &p.right_key,
+        };
+        given
+            .clone()
+            .unwrap_or_else(|| format!("wim/{station}/strain/{}/{side}", p.id))
+    }
+
+    /// The layout the estimator and simulator use, named after station `station`.
+    pub fn layout(&self, station: &str) -> Result<Layout, LayoutError> {
+        let layout = Layout {
+            name: station.to_string(),
+            description: format!("station {station}"),
+            detector_position: self.detector_position,
+            points: self
+                .points
+                .iter()
+                .map(|p| MeasurePoint {
+                    id: p.id.clone(),
+                    position: p.position,
+                })
+                .collect(),
+        };
+        layout.validate()?;
+        Ok(layout)
+    }
+
+    /// Checks the section for station `station`: `(key, message)` of the first
+    /// invalid value (the geometry, a channel's calibration, a key used twice).
+    pub fn validate(&self, station: &str) -> Result<(), (String, String)> {
+        let rate = self.sample_rate_hz;
+        if !(rate.is_finite() && rate > 0.0) {
+            return Err((
+                "layout.sample_rate_hz".into(),
+                format!("= {rate} must be positive"),
+            ));
+        }
+        self.layout(station)
+            .map_err(|e| ("layout.points".to_string(), e.to_string()))?;
+        let mut keys: Vec<String> = Vec::new();
+        for p in &self.points {
+            for side in Side::BOTH {
+                let cal = p.calibration(side);
+                if !(cal.gain.is_finite() && cal.gain != 0.0 && cal.zero.is_finite()) {
+                    return Err((
+                        format!("layout.points.{}.{side}", p.id),
+                        format!(
+                            "gain {} and zero {} must be finite, gain non-zero",
+                            cal.gain, cal.zero
+                        ),
+                    ));
+                }
+                let key = self.channel_key(station, p, side);
+                if keys.contains(&key) {
+                    return Err((
+                        format!("layout.points.{}.{side}_key", p.id),
+                        format!("= {key:?} is used by two channels"),
+                    ));
+                }
+                keys.push(key);
+            }
+        }
+        Ok(())
     }
 }

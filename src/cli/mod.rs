@@ -70,33 +70,18 @@ pub(crate) fn estimation_config(
     estimation_configs(path.as_slice())
 }
 
-/// Estimation configuration files laid one over the other, or the embedded default.
+/// Estimation configuration files laid one over the other, over the embedded default.
 pub(crate) fn estimation_configs<P: AsRef<std::path::Path>>(
     paths: &[P],
 ) -> anyhow::Result<crate::estimate::EstimationConfig> {
-    use anyhow::Context;
-    if paths.is_empty() {
-        return Ok(crate::estimate::EstimationConfig::default());
-    }
-    let mut texts = Vec::new();
-    for p in paths {
-        let p = p.as_ref();
-        let text = std::fs::read_to_string(p)
-            .with_context(|| format!("cannot read configuration {}", p.display()))?;
-        texts.push((text, p.display().to_string()));
-    }
-    let layers: Vec<(&str, &str)> = texts
-        .iter()
-        .map(|(t, o)| (t.as_str(), o.as_str()))
-        .collect();
-    crate::estimate::EstimationConfig::from_layers(&layers).map_err(anyhow::Error::msg)
+    Ok(crate::estimate::EstimationConfig::load_files(paths)?)
 }
 
 /// Applies a layout's channel calibration, µε = gain · (raw − zero), to a recording's
 /// samples by point id; a channel whose point the layout lacks is an error.
 pub(crate) fn calibrate_channels(
     pass: &mut crate::pass::PassRecording,
-    layout: &crate::station::config::LayoutSection,
+    layout: &crate::layout::LayoutSection,
     origin: &std::path::Path,
 ) -> anyhow::Result<()> {
     for c in &mut pass.channels {
@@ -109,10 +94,7 @@ pub(crate) fn calibrate_channels(
                 c.point
             );
         };
-        let cal = match c.side {
-            crate::pass::Side::Left => p.left,
-            crate::pass::Side::Right => p.right,
-        };
+        let cal = p.calibration(c.side);
         c.samples
             .iter_mut()
             .for_each(|v| *v = cal.gain * (*v - cal.zero));

@@ -8,8 +8,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use clap::Args;
 
 use crate::io::recording::read_pass;
-use crate::io::replay::{pass_results, replay, wait_for_result, ReplayOptions};
-use crate::station::config::ZenohSection;
+use crate::service::bus::ZenohSection;
+use crate::service::replay::{pass_results, replay, wait_for_result, ReplayOptions};
 
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
@@ -64,7 +64,7 @@ pub fn run(a: ReplayArgs) -> Result<()> {
             connect: vec![a.connect.clone()],
             multicast_scouting: false,
         };
-        let session = crate::io::bus::open(&z)
+        let session = crate::service::bus::open(&z)
             .await
             .with_context(|| format!("cannot connect to {}", a.connect))?;
         let station = a.station.clone().unwrap_or_else(|| pass.station.clone());

@@ -16,9 +16,9 @@ pub struct SchemasArgs {
 pub fn run(a: SchemasArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
-    for (name, schema) in crate::io::schemas::all() {
+    for (name, schema) in crate::service::schemas::all() {
         let path = a.out.join(name);
-        std::fs::write(&path, crate::io::schemas::file_text(&schema))
+        std::fs::write(&path, crate::service::schemas::file_text(&schema))
             .with_context(|| format!("cannot write {}", path.display()))?;
         eprintln!("wrote {}", path.display());
     }

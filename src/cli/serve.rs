@@ -8,8 +8,8 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Args, ValueEnum};
 
 use crate::estimate::basis::{BankFileError, BasisBank};
-use crate::station::config::StationConfig;
-use crate::station::service::{self, Resources};
+use crate::service::config::StationConfig;
+use crate::service::{self, Resources};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
@@ -98,7 +98,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(async move {
-        let session = crate::io::bus::open(&config.zenoh)
+        let session = crate::service::bus::open(&config.zenoh)
             .await
             .with_context(|| format!("zenoh session on {:?}", config.zenoh.listen))?;
         let http = tokio::net::TcpListener::bind(&config.http.bind)
@@ -107,7 +107,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         tracing::info!(http = %config.http.bind, "HTTP listening");
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let demo = a.demo.then(|| {
-            tokio::spawn(crate::station::demo::run(
+            tokio::spawn(crate::service::demo::run(
                 session.clone(),
                 config.clone(),
                 stop_rx.clone(),

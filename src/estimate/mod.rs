@@ -19,11 +19,15 @@ pub mod normal;
 pub mod paper;
 pub mod trajectory;
 
+use std::path::Path;
+
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use fit::estimate;
 
+use crate::config::{ConfigError, Layers};
+use crate::layout::LayoutSection;
 use crate::pass::Side;
 use basis::BasisError;
 use trajectory::Timing;
@@ -191,7 +195,7 @@ pub struct EstimationConfig {
     /// side), applied to a recording's samples by point id: a station's recordings hold
     /// the raw samples. Absent: the samples are µε already.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub layout: Option<crate::station::config::LayoutSection>,
+    pub layout: Option<LayoutSection>,
     /// The record of a calibration fragment (`railwim calibrate`), when one is given.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub calibration: Option<calibrate::CalibrationRecord>,
@@ -201,27 +205,30 @@ impl EstimationConfig {
     /// The embedded default configuration file.
     pub const DEFAULT_TOML: &'static str = include_str!("../../config/estimator.toml");
 
-    /// Parses a configuration file's text; errors name the origin and the key.
-    pub fn from_toml_str(text: &str, origin: &str) -> Result<EstimationConfig, String> {
-        toml::from_str(text).map_err(|e| format!("{origin}: {e}"))
+    /// Parses a configuration file's text over the embedded default; errors name the
+    /// origin and the key.
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<EstimationConfig, ConfigError> {
+        Self::from_layers(&[(text, origin)])
     }
 
-    /// Several files (text, origin), each laid over the ones before, table by table
-    /// (e.g. `config/estimator.toml` then a calibration fragment).
-    pub fn from_layers(layers: &[(&str, &str)]) -> Result<EstimationConfig, String> {
-        let mut value = toml::Table::new();
+    /// Several files (text, origin), each laid over the ones before, table by table,
+    /// over the embedded default (e.g. `config/estimator.toml` then a calibration
+    /// fragment).
+    pub fn from_layers(layers: &[(&str, &str)]) -> Result<EstimationConfig, ConfigError> {
+        let mut l = Self::defaults()?;
         for (text, origin) in layers {
-            let t: toml::Table = toml::from_str(text).map_err(|e| format!("{origin}: {e}"))?;
-            crate::station::config::merge_tables(&mut value, t);
+            l = l.text(text, origin)?;
         }
-        let origin = layers
-            .iter()
-            .map(|(_, o)| *o)
-            .collect::<Vec<_>>()
-            .join(" + ");
-        toml::Value::Table(value)
-            .try_into()
-            .map_err(|e: toml::de::Error| format!("{origin}: {e}"))
+        l.build()
+    }
+
+    /// The files at `paths`, each laid over the ones before, over the embedded default.
+    pub fn load_files<P: AsRef<Path>>(paths: &[P]) -> Result<EstimationConfig, ConfigError> {
+        Self::defaults()?.files(paths)?.build()
+    }
+
+    fn defaults() -> Result<Layers, ConfigError> {
+        Layers::new("configuration").embedded(Self::DEFAULT_TOML, "config/estimator.toml")
     }
 }
 
@@ -354,7 +361,8 @@ mod tests {
     #[test]
     fn an_unknown_key_is_named() {
         let e = EstimationConfig::from_toml_str("[estimator]\nmethd = \"paper\"\n", "x.toml")
-            .unwrap_err();
-        assert!(e.contains("methd"), "{e}");
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("methd") && e.contains("x.toml"), "{e}");
     }
 }

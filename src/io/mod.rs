@@ -1,11 +1,8 @@
-//! Input and output: the pass recording format (MCAP), CSV export, and the error-surface
-//! plots of the simulation campaign (SVG and PNG).
+//! Formats and storage: the pass recording format (MCAP, [`recording`]), CSV export
+//! ([`csv`]), the station's durable store (SQLite, [`store`]), and the error-surface
+//! plots of the simulation campaign (SVG and PNG, [`plot`]).
 
-pub mod bus;
 pub mod csv;
-pub mod http;
 pub mod plot;
 pub mod recording;
-pub mod replay;
-pub mod schemas;
 pub mod store;

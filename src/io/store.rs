@@ -3,16 +3,20 @@
 //!
 //! A pass is written in one transaction with `synchronous = FULL`, so a result the
 //! station has published (it publishes only after the commit) survives a crash or a
-//! power cut. The full [`PassResult`] is kept as JSON beside the columns the queries
-//! use, so that `GET /passes/{id}` returns exactly what was published.
+//! power cut. The full result is kept as JSON beside the columns the queries use, so
+//! that `GET /passes/{id}` returns exactly what was published. The store knows a pass
+//! by its row ([`PassRow`]: the columns, the axles' loads, the alarms and the result's
+//! JSON); the service makes the row from its result.
 
 use std::path::Path;
 
 use rusqlite::{params, Connection, OptionalExtension};
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::station::result::{AlarmMessage, PassResult};
+use crate::estimate::AxleEstimate;
+use crate::pass::Side;
 
 #[derive(Debug, Error)]
 pub enum StoreError {
@@ -107,6 +111,30 @@ pub struct PassSummary {
     pub recording: Option<String>,
 }
 
+/// A pass as the store keeps it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PassRow {
+    /// The columns of `GET /passes`.
+    pub summary: PassSummary,
+    pub station: String,
+    /// Every axle's loads, when the pass was weighed.
+    pub axles: Vec<AxleEstimate>,
+    /// Each alarm as (kind, JSON).
+    pub alarms: Vec<(String, String)>,
+    /// The full result as JSON, with a `recording` field the store keeps in step with
+    /// the summary's.
+    pub result: String,
+}
+
+/// A stored alarm, as raised on a pass.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredAlarm<A> {
+    pub pass_id: String,
+    pub train_id: Option<String>,
+    pub time_ns: u64,
+    pub alarm: A,
+}
+
 /// The result store.
 pub struct Store {
     conn: Connection,
@@ -170,38 +198,37 @@ impl Store {
     }
 
     /// Stores a pass with its axles and alarms, in one durable transaction.
-    pub fn insert_pass(&mut self, r: &PassResult) -> Result<(), StoreError> {
-        let json = serde_json::to_string(r).expect("a pass result serialises");
+    pub fn insert_pass(&mut self, r: &PassRow) -> Result<(), StoreError> {
         let tx = self.conn.transaction()?;
-        let est = r.estimate.as_ref();
+        let p = &r.summary;
         tx.execute(
             "INSERT INTO passes (id, station, train_id, status, trigger, time_ns, closed_ns,
                 speed_mps, axle_count, train_mass_t, alarm_count, recording, result)
              VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
             params![
-                r.pass_id,
+                p.pass_id,
                 r.station,
-                r.train_id,
-                r.status.as_str(),
-                r.trigger.as_str(),
-                r.first_axle_time_ns.unwrap_or(r.window_start_ns) as i64,
-                r.closed_ns as i64,
-                est.map(|e| e.speed_mps),
-                est.map(|e| e.axle_count as i64),
-                est.map(|e| e.train_mass_t),
+                p.train_id,
+                p.status,
+                p.trigger,
+                clamp_i64(p.time_ns),
+                clamp_i64(p.closed_ns),
+                p.speed_mps,
+                p.axle_count.map(|n| n as i64),
+                p.train_mass_t,
                 r.alarms.len() as i64,
-                r.recording,
-                json,
+                p.recording,
+                r.result,
             ],
         )?;
         let seq = tx.last_insert_rowid();
-        if let Some(e) = est {
+        {
             let mut stmt = tx.prepare(
                 "INSERT INTO axles (pass_seq, axle, vehicle, bogie, speed_mps, wheel_load_n,
                     wheel_load_u_n, axle_mass_t, left_n, right_n)
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10)",
             )?;
-            for a in &e.axles {
+            for a in &r.axles {
                 stmt.execute(params![
                     seq,
                     a.axle as i64,
@@ -220,13 +247,8 @@ impl Store {
             let mut stmt = tx.prepare(
                 "INSERT INTO alarms (pass_seq, time_ns, kind, alarm) VALUES (?1, ?2, ?3, ?4)",
             )?;
-            for a in &r.alarms {
-                stmt.execute(params![
-                    seq,
-                    r.closed_ns as i64,
-                    a.kind(),
-                    serde_json::to_string(a).expect("an alarm serialises"),
-                ])?;
+            for (kind, json) in &r.alarms {
+                stmt.execute(params![seq, clamp_i64(p.closed_ns), kind, json])?;
             }
         }
         tx.commit()?;
@@ -244,12 +266,14 @@ impl Store {
         let Some(current) = current else {
             return Ok(());
         };
-        let mut result: PassResult =
+        let mut result: serde_json::Value =
             serde_json::from_str(&current).map_err(|source| StoreError::Corrupt {
                 pass_id: pass_id.into(),
                 source,
             })?;
-        result.recording = file.map(str::to_string);
+        if let Some(fields) = result.as_object_mut() {
+            fields.insert("recording".into(), file.into());
+        }
         self.conn.execute(
             "UPDATE passes SET recording = ?2, result = ?3 WHERE id = ?1",
             params![
@@ -262,7 +286,7 @@ impl Store {
     }
 
     /// The full result of a pass.
-    pub fn pass(&self, pass_id: &str) -> Result<Option<PassResult>, StoreError> {
+    pub fn pass<R: DeserializeOwned>(&self, pass_id: &str) -> Result<Option<R>, StoreError> {
         let json: Option<String> = self
             .conn
             .query_row("SELECT result FROM passes WHERE id = ?1", [pass_id], |r| {
@@ -317,12 +341,11 @@ impl Store {
     }
 
     /// Alarms raised at or after `since_ns`, newest first, at most `limit`.
-    pub fn alarms(
+    pub fn alarms<A: DeserializeOwned>(
         &self,
-        station: &str,
         since_ns: Option<u64>,
         limit: usize,
-    ) -> Result<Vec<AlarmMessage>, StoreError> {
+    ) -> Result<Vec<StoredAlarm<A>>, StoreError> {
         let mut stmt = self.conn.prepare(
             "SELECT p.id, p.train_id, a.time_ns, a.alarm FROM alarms a
              JOIN passes p ON p.seq = a.pass_seq
@@ -349,8 +372,7 @@ impl Store {
                 pass_id: pass_id.clone(),
                 source,
             })?;
-            out.push(AlarmMessage {
-                station: station.into(),
+            out.push(StoredAlarm {
                 pass_id,
                 train_id,
                 time_ns,
@@ -382,20 +404,21 @@ impl Store {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
-    /// Stores the channels' new sensitivities (one transaction), counting the observation.
+    /// Stores the channels' new sensitivities, (point, side, sensitivity), in one
+    /// transaction, counting the observation.
     pub fn save_drift(
         &mut self,
-        updates: &[crate::station::drift::DriftUpdate],
+        updates: &[(String, Side, f64)],
         time_ns: u64,
     ) -> Result<(), StoreError> {
         let tx = self.conn.transaction()?;
-        for u in updates {
+        for (point, side, sensitivity) in updates {
             tx.execute(
                 "INSERT INTO drift (point, side, sensitivity, observations, updated_ns)
                  VALUES (?1, ?2, ?3, 1, ?4)
                  ON CONFLICT(point, side) DO UPDATE SET sensitivity = ?3,
                    observations = observations + 1, updated_ns = ?4",
-                rusqlite::params![u.point, u.side.as_str(), u.after, clamp_i64(time_ns)],
+                rusqlite::params![point, side.as_str(), sensitivity, clamp_i64(time_ns)],
             )?;
         }
         tx.commit()?;

@@ -18,9 +18,8 @@ use std::collections::BTreeMap;
 
 use crate::estimate::basis::BasisBank;
 use crate::estimate::calibrate::KnownAxle;
-use crate::estimate::{estimate, PassEstimate};
+use crate::estimate::{estimate, EstimatorConfig, PassEstimate};
 use crate::pass::{Direction, PassRecording, Side, TrainMessage};
-use crate::station::config::StationConfig;
 
 /// Tracked sensitivity per channel (point id, side); a channel never seen is at 1.
 pub type Sensitivities = BTreeMap<(String, Side), f64>;
@@ -38,10 +37,11 @@ pub fn correct(pass: &mut PassRecording, tracked: &Sensitivities) {
 }
 
 /// The updates of every channel of `rec` (already corrected by `tracked`) from the
-/// reference vehicles `found`: each point weighed alone, each rail's loads of the
-/// references over their known loads.
+/// reference vehicles `found`: each point weighed alone with `estimator`, each rail's
+/// loads of the references over their known loads.
 pub fn track(
-    config: &StationConfig,
+    estimator: &EstimatorConfig,
+    config: &DriftConfig,
     bank: &BasisBank,
     rec: &PassRecording,
     found: &[Recognised],
@@ -56,30 +56,26 @@ pub fn track(
     }
     for (id, position) in points {
         let alone = rec.at_points(&[position]);
-        let Ok(e) = estimate(bank, &alone, &config.estimator) else {
+        let Ok(e) = estimate(bank, &alone, estimator) else {
             continue;
         };
         if !e.flags.is_empty() {
             continue;
         }
         for side in Side::BOTH {
-            let Some(ratio) = observe(found, &config.drift, &e, rec.train.direction, side) else {
+            let Some(ratio) = observe(found, config, &e, rec.train.direction, side) else {
                 continue;
             };
             let before = tracked.get(&(id.clone(), side)).copied().unwrap_or(1.0);
             // With `apply` the samples were divided by `before`: the channel shows
             // before × ratio.
-            let observed = if config.drift.apply {
-                before * ratio
-            } else {
-                ratio
-            };
+            let observed = if config.apply { before * ratio } else { ratio };
             out.push(DriftUpdate {
                 point: id.clone(),
                 side,
                 observed,
                 before,
-                after: update(before, observed, &config.drift),
+                after: update(before, observed, config),
             });
         }
     }

@@ -15,13 +15,58 @@
 //! Each channel is calibrated (µε = gain · (raw − zero)) and its zero is taken again
 //! from the quiet stretch before the first axle reaches the detector (thermal drift).
 
-use serde::Serialize;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
 
-use super::config::StationConfig;
 use super::ingest::{BatchReport, ChannelBuffer, Verdict};
-use super::result::Trigger;
 use crate::estimate::trajectory::{trajectories, Timing};
+use crate::layout::LayoutSection;
 use crate::pass::{Direction, PassRecording, Side, StrainChannel, TrainMessage};
+
+/// The `[passes]` section: how a pass opens and closes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PassSection {
+    /// Samples kept before a pass opens, s.
+    pub pre_trigger_s: f64,
+    /// A pass closes when its last axle is this far past the last measure point, m.
+    pub close_margin_m: f64,
+    /// A strain-triggered pass waits this long for its axle message, s, and is then kept
+    /// and flagged.
+    pub message_wait_s: f64,
+    /// Strain above this (µε, after zeroing) opens a pass without an axle message.
+    pub trigger_ue: f64,
+}
+
+impl Default for PassSection {
+    fn default() -> Self {
+        PassSection {
+            pre_trigger_s: 2.0,
+            close_margin_m: 2.0,
+            message_wait_s: 10.0,
+            trigger_ue: 20.0,
+        }
+    }
+}
+
+/// What opened a pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Trigger {
+    /// The speed/axle message came first.
+    AxleMessage,
+    /// The strain rose over `passes.trigger_ue` before any axle message.
+    Strain,
+}
+
+impl Trigger {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Trigger::AxleMessage => "axle-message",
+            Trigger::Strain => "strain",
+        }
+    }
+}
 
 /// Why an assembled pass must be looked at.
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize, schemars::JsonSchema)]
@@ -132,18 +177,20 @@ pub enum AssemblyError {
 }
 
 impl PassAssembler {
-    /// An assembler for the station's channels; `max_pass_s` bounds the history kept.
-    pub fn new(config: &StationConfig, max_pass_s: f64) -> PassAssembler {
-        let rate = config.layout.sample_rate_hz;
-        let p = &config.passes;
+    /// An assembler for the channels of station `station` laid out as `layout`, its
+    /// passes opened and closed as `p` says; `max_pass_s` bounds the history kept.
+    pub fn new(
+        station: &str,
+        layout: &LayoutSection,
+        p: &PassSection,
+        max_pass_s: f64,
+    ) -> PassAssembler {
+        let rate = layout.sample_rate_hz;
         let capacity = ((p.pre_trigger_s + max_pass_s + p.message_wait_s) * rate).ceil() as usize;
         let mut channels = Vec::new();
-        for point in &config.layout.points {
+        for point in &layout.points {
             for side in Side::BOTH {
-                let cal = match side {
-                    Side::Left => point.left,
-                    Side::Right => point.right,
-                };
+                let cal = point.calibration(side);
                 channels.push(Channel {
                     point: point.id.clone(),
                     position: point.position,
@@ -158,15 +205,15 @@ impl PassAssembler {
             }
         }
         PassAssembler {
-            station: config.station.id.clone(),
+            station: station.to_string(),
             rate,
             pre_ns: (p.pre_trigger_s * 1e9) as u64,
             margin_m: p.close_margin_m,
             wait_ns: (p.message_wait_s * 1e9) as u64,
             max_pass_ns: (max_pass_s * 1e9) as u64,
             trigger_ue: p.trigger_ue,
-            detector: config.layout.detector_position,
-            points: config.layout.points.iter().map(|p| p.position).collect(),
+            detector: layout.detector_position,
+            points: layout.points.iter().map(|p| p.position).collect(),
             channels,
             open: Vec::new(),
             next_id: 1,

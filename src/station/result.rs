@@ -7,7 +7,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::alarms::Alarm;
-use super::passes::PassFlag;
+use super::passes::{PassFlag, Trigger};
 use crate::estimate::PassEstimate;
 
 /// Whether a pass's loads may be reported as a weighing.
@@ -42,25 +42,6 @@ impl PassStatus {
         ]
         .into_iter()
         .find(|v| v.as_str() == s)
-    }
-}
-
-/// What opened a pass.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "kebab-case")]
-pub enum Trigger {
-    /// The speed/axle message came first.
-    AxleMessage,
-    /// The strain rose over `passes.trigger_ue` before any axle message.
-    Strain,
-}
-
-impl Trigger {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Trigger::AxleMessage => "axle-message",
-            Trigger::Strain => "strain",
-        }
     }
 }
 
@@ -182,4 +163,9 @@ pub struct BasisStatus {
     pub points: usize,
     /// Where it came from: a file path, or "built at start".
     pub source: String,
+}
+
+/// File name of a pass's recording.
+pub fn recording_file(pass_id: &str) -> String {
+    format!("{pass_id}.mcap")
 }

@@ -348,7 +348,7 @@ fn a_reference_of_uncertain_mass_cannot_set_the_gains() {
 mod command {
     use railwim::estimate::calibrate::KnownTrain;
     use railwim::io::recording::read_pass;
-    use railwim::station::config::StationConfig;
+    use railwim::service::config::StationConfig;
 
     use crate::cli::{assert_fails_naming, railwim, stderr};
     use crate::common::fixture;

@@ -9,16 +9,19 @@ use std::time::Duration;
 
 use railwim::estimate::basis::BasisBank;
 use railwim::estimate::estimate;
-use railwim::io::bus::{self, json_encoding};
 use railwim::io::recording::{read_pass, read_pass_from_bytes, read_result};
-use railwim::io::replay::{pass_results, replay, wait_for_result, ReplayOptions, ReplayReport};
 use railwim::io::store::Store;
 use railwim::pass::{PassRecording, Side};
+use railwim::service::bus::ZenohSection;
+use railwim::service::bus::{self, json_encoding};
+use railwim::service::config::StationConfig;
+use railwim::service::replay::{
+    pass_results, replay, wait_for_result, ReplayOptions, ReplayReport,
+};
+use railwim::service::{self, Resources, STORE_FILE};
 use railwim::station::alarms::{Alarm, SensorFault};
-use railwim::station::config::{StationConfig, ZenohSection};
-use railwim::station::passes::PassFlag;
-use railwim::station::result::{PassResult, PassStatus, Trigger};
-use railwim::station::service::{self, Resources, STORE_FILE};
+use railwim::station::passes::{PassFlag, Trigger};
+use railwim::station::result::{PassResult, PassStatus};
 use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::oneshot;
@@ -752,7 +755,7 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
 
 #[test]
 fn the_documented_schemas_are_the_generated_ones() {
-    for (name, schema) in railwim::io::schemas::all() {
+    for (name, schema) in railwim::service::schemas::all() {
         let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
             .join("docs/schemas")
             .join(name);
@@ -760,7 +763,7 @@ fn the_documented_schemas_are_the_generated_ones() {
             .unwrap_or_else(|e| panic!("{}: {e} (run `cargo run -- schemas`)", path.display()));
         assert_eq!(
             committed,
-            railwim::io::schemas::file_text(&schema),
+            railwim::service::schemas::file_text(&schema),
             "{} is out of date: run `cargo run -- schemas`",
             path.display()
         );
@@ -795,7 +798,7 @@ async fn a_pass_in_progress_at_shutdown_is_stored_flagged() {
     let store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
     let list = store.passes(None, None, 10).unwrap();
     assert_eq!(list.len(), 1, "the pass in progress is kept");
-    let r = store.pass(&list[0].pass_id).unwrap().unwrap();
+    let r: PassResult = store.pass(&list[0].pass_id).unwrap().unwrap();
     assert!(
         r.assembly_flags.contains(&PassFlag::Shutdown),
         "{:?}",

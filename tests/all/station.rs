@@ -3,10 +3,11 @@
 
 use railwim::estimate::{estimate, EstimatorConfig};
 use railwim::io::recording::strain_batches;
+use railwim::layout::LayoutSection;
 use railwim::model::simulate::SimulationSpec;
 use railwim::pass::{PassRecording, Side};
-use railwim::station::config::StationConfig;
-use railwim::station::passes::{PassAssembler, PassFlag};
+use railwim::service::config::StationConfig;
+use railwim::station::passes::{PassAssembler, PassFlag, PassSection};
 
 use crate::estimate::{bank_10_40, simulate_benchmark};
 
@@ -30,7 +31,12 @@ fn long_pass() -> PassRecording {
 /// channels share their batch times) and every seventh batch sent twice, the axle message
 /// a third of the way in; returns the assembler and the time of the last batch.
 fn feed(pass: &PassRecording, skip: impl Fn(&str, Side, usize) -> bool) -> (PassAssembler, u64) {
-    let mut asm = PassAssembler::new(&StationConfig::default(), 120.0);
+    let mut asm = PassAssembler::new(
+        "demo",
+        &LayoutSection::default(),
+        &PassSection::default(),
+        120.0,
+    );
     let mut batches = strain_batches(pass, 100);
     for k in (0..batches.len() - 4).step_by(9) {
         assert_eq!(batches[k].point, batches[k + 4].point);
@@ -109,7 +115,12 @@ fn a_channel_that_falls_silent_is_flagged_and_the_pass_kept() {
 #[test]
 fn unusable_messages_and_channels_are_errors() {
     let pass = long_pass();
-    let mut asm = PassAssembler::new(&StationConfig::default(), 120.0);
+    let mut asm = PassAssembler::new(
+        "demo",
+        &LayoutSection::default(),
+        &PassSection::default(),
+        120.0,
+    );
     let mut slow = pass.train.clone();
     slow.speed_mps = 1e-4;
     slow.axle_times_ns = None;
@@ -129,7 +140,7 @@ fn an_offset_step_opens_one_strain_pass_that_ends() {
     // opens, but the baseline starts again after 30 s out of band, so the pass ends and
     // later steps can open passes of their own.
     let config = StationConfig::default();
-    let mut asm = PassAssembler::new(&config, 120.0);
+    let mut asm = PassAssembler::new(&config.station.id, &config.layout, &config.passes, 120.0);
     let t0: u64 = 1_797_000_000_000_000_000;
     let ms = 1_000_000u64;
     let mut last = t0;

@@ -12,11 +12,11 @@ use zenoh::qos::CongestionControl;
 use zenoh::Session;
 
 use super::bus::{json_encoding, BusError, Keys};
-use super::recording::strain_batches;
+use super::demo::restamp;
+use super::shared::now_ns;
+use crate::io::recording::strain_batches;
 use crate::pass::PassRecording;
-use crate::station::demo::restamp;
 use crate::station::result::PassResult;
-use crate::station::service::now_ns;
 
 /// How to replay.
 #[derive(Debug, Clone)]

@@ -6,7 +6,7 @@ use schemars::JsonSchema;
 use serde_json::Value;
 
 use super::bus::{StrainBatchIn, TrainIn};
-use super::store::PassSummary;
+use crate::io::store::PassSummary;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
 
 fn schema<T: JsonSchema>() -> Value {

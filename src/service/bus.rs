@@ -13,7 +13,6 @@ use zenoh::bytes::Encoding;
 use zenoh::Session;
 
 use crate::pass::{Side, TrainMessage};
-use crate::station::config::ZenohSection;
 
 #[derive(Debug, Error)]
 pub enum BusError {
@@ -64,6 +63,28 @@ impl Keys {
     /// `…/passes/<pass_id>`.
     pub fn passes(&self) -> String {
         format!("wim/{}/passes", self.station)
+    }
+}
+
+/// The `[zenoh]` section: the session's mode and endpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ZenohSection {
+    /// "peer" or "client".
+    pub mode: String,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    pub multicast_scouting: bool,
+}
+
+impl Default for ZenohSection {
+    fn default() -> Self {
+        ZenohSection {
+            mode: "peer".into(),
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: Vec::new(),
+            multicast_scouting: false,
+        }
     }
 }
 

@@ -14,12 +14,12 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use schemars::JsonSchema;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
+use super::shared::Shared;
 use crate::io::store::PassSummary;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
-use crate::station::service::Shared;
 
 /// An error answer.
 #[derive(Debug, Serialize, JsonSchema)]
@@ -68,6 +68,21 @@ pub struct Health {
 
 /// The handlers' view of the station.
 type Station = State<Arc<Shared>>;
+
+/// The `[http]` section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HttpSection {
+    pub bind: String,
+}
+
+impl Default for HttpSection {
+    fn default() -> Self {
+        HttpSection {
+            bind: "127.0.0.1:8080".into(),
+        }
+    }
+}
 
 /// The station's routes.
 pub fn router(shared: Arc<Shared>) -> Router {
@@ -177,7 +192,7 @@ async fn pass(State(s): Station, Path(id): Path<String>) -> Result<Json<PassResu
 async fn recording(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
     check_id(&id)?;
     let key = id.clone();
-    let r = match s.with_store(move |st| st.pass(&key)).await {
+    let r = match s.with_store(move |st| st.pass::<PassResult>(&key)).await {
         Ok(Some(r)) => r,
         Ok(None) => return Err(ApiError::not_found(format!("no pass {id}"))),
         Err(e) => return Err(ApiError::internal(e)),
@@ -214,10 +229,22 @@ async fn alarms(
     let since = time_param("since", get("since"))?;
     let limit = limit_param(get("limit"), 100)?;
     let station = s.config.station.id.clone();
-    s.with_store(move |st| st.alarms(&station, since, limit))
+    let stored = s
+        .with_store(move |st| st.alarms(since, limit))
         .await
-        .map(Json)
-        .map_err(ApiError::internal)
+        .map_err(ApiError::internal)?;
+    Ok(Json(
+        stored
+            .into_iter()
+            .map(|a| AlarmMessage {
+                station: station.clone(),
+                pass_id: a.pass_id,
+                train_id: a.train_id,
+                time_ns: a.time_ns,
+                alarm: a.alarm,
+            })
+            .collect(),
+    ))
 }
 
 async fn metrics(State(s): Station) -> Response {
@@ -235,77 +262,21 @@ async fn openapi() -> Json<serde_json::Value> {
 }
 
 /// Parses a time: integer ns since the Unix epoch, or RFC 3339
-/// (`2026-12-16T08:30:00Z`, `2026-12-16T09:30:00.250+01:00`).
+/// (`2026-12-16T08:30:00Z`, `2026-12-16T09:30:00.250+01:00`; a space may stand for the
+/// `T`).
 pub fn parse_time(v: &str) -> Result<u64, String> {
     if !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()) {
         return v
             .parse::<u64>()
             .map_err(|_| "too large for ns since the Unix epoch".into());
     }
-    let err = || "not ns since the Unix epoch nor an RFC 3339 time".to_string();
-    let b = v.as_bytes();
-    if b.len() < 20 || b[4] != b'-' || b[7] != b'-' || !matches!(b[10], b'T' | b't' | b' ') {
-        return Err(err());
-    }
-    let num = |r: std::ops::Range<usize>| -> Result<i64, String> {
-        v.get(r)
-            .filter(|s| s.bytes().all(|c| c.is_ascii_digit()))
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(err)
+    let text = match v.as_bytes().get(10) {
+        Some(b' ') => format!("{}T{}", &v[..10], &v[11..]),
+        _ => v.to_string(),
     };
-    let (y, mo, d) = (num(0..4)?, num(5..7)?, num(8..10)?);
-    let (h, mi, s) = (num(11..13)?, num(14..16)?, num(17..19)?);
-    if b[13] != b':' || b[16] != b':' {
-        return Err(err());
-    }
-    if !(1..=12).contains(&mo) || !(1..=31).contains(&d) || h > 23 || mi > 59 || s > 60 {
-        return Err("a date or time field is out of range".into());
-    }
-    let mut k = 19;
-    let mut frac_ns: i64 = 0;
-    if b.get(k) == Some(&b'.') {
-        k += 1;
-        let start = k;
-        while k < b.len() && b[k].is_ascii_digit() {
-            k += 1;
-        }
-        let digits = &v[start..k];
-        if digits.is_empty() {
-            return Err(err());
-        }
-        let mut ns = String::from(&digits[..digits.len().min(9)]);
-        while ns.len() < 9 {
-            ns.push('0');
-        }
-        frac_ns = ns.parse().map_err(|_| err())?;
-    }
-    let offset_s: i64 = match &v[k..] {
-        "Z" | "z" => 0,
-        tz if tz.len() == 6 && (tz.starts_with('+') || tz.starts_with('-')) => {
-            let oh = num(k + 1..k + 3)?;
-            let om = num(k + 4..k + 6)?;
-            let sign = if tz.starts_with('-') { -1 } else { 1 };
-            sign * (oh * 3600 + om * 60)
-        }
-        _ => return Err(err()),
-    };
-    let days = days_from_civil(y, mo, d);
-    let secs = days * 86_400 + h * 3600 + mi * 60 + s - offset_s;
-    if secs < 0 {
-        return Err("before the Unix epoch".into());
-    }
-    Ok(secs as u64 * 1_000_000_000 + frac_ns as u64)
-}
-
-/// Days from 1970-01-01 to a proleptic Gregorian date (H. Hinnant's algorithm).
-fn days_from_civil(y: i64, m: i64, d: i64) -> i64 {
-    let y = if m <= 2 { y - 1 } else { y };
-    let era = if y >= 0 { y } else { y - 399 } / 400;
-    let yoe = y - era * 400;
-    let mp = (m + 9) % 12;
-    let doy = (153 * mp + 2) / 5 + d - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    era * 146_097 + doe - 719_468
+    let t = time::OffsetDateTime::parse(&text, &time::format_description::well_known::Rfc3339)
+        .map_err(|e| format!("not ns since the Unix epoch nor an RFC 3339 time ({e})"))?;
+    u64::try_from(t.unix_timestamp_nanos()).map_err(|_| "before the Unix epoch".to_string())
 }
 
 /// The OpenAPI 3.1 document of the HTTP interface.
@@ -397,8 +368,21 @@ mod tests {
             parse_time("2026-01-01T01:00:00.25+01:00").unwrap(),
             1_767_225_600_250_000_000
         );
-        assert!(parse_time("yesterday").is_err());
-        assert!(parse_time("2026-13-01T00:00:00Z").is_err());
+        assert_eq!(
+            parse_time("2026-01-01 00:00:00z").unwrap(),
+            1_767_225_600_000_000_000
+        );
+        for bad in [
+            "yesterday",
+            "2026-13-01T00:00:00Z",
+            "2026-02-30T00:00:00Z",
+            "2026-01-01T00:00:00",
+            "1969-12-31T23:59:59Z",
+            "99999999999999999999",
+            "",
+        ] {
+            assert!(parse_time(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

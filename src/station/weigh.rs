@@ -1,0 +1,166 @@
+//! Weighing one closed pass, the station's pure step from an assembled pass to its
+//! result: channel health, the estimate on the healthy points (with the tracked gain
+//! drift applied), alarms, and the reference vehicles' drift updates.
+
+use std::time::Instant;
+
+use super::alarms::{Alarm, AlarmConfig};
+use super::drift::{self, DriftConfig, DriftUpdate, Sensitivities};
+use super::health::channel_faults;
+use super::passes::{AssembledPass, PassFlag};
+use super::result::{recording_file, PassResult, PassStatus};
+use crate::estimate::basis::BasisBank;
+use crate::estimate::{estimate, EstimatorConfig};
+use crate::layout::LayoutSection;
+use crate::pass::PassRecording;
+
+/// The sections of the station configuration that weighing reads.
+#[derive(Debug, Clone, Copy)]
+pub struct Weighing<'a> {
+    /// The station id, for the result.
+    pub station: &'a str,
+    pub layout: &'a LayoutSection,
+    pub estimator: &'a EstimatorConfig,
+    pub alarms: &'a AlarmConfig,
+    pub drift: &'a DriftConfig,
+}
+
+/// Weighs one closed pass: channel health, the estimate on the healthy points, alarms.
+pub fn weigh_pass(
+    config: &Weighing,
+    bank: &BasisBank,
+    p: &AssembledPass,
+    closed_ns: u64,
+    tracked: &Sensitivities,
+) -> (PassResult, f64) {
+    let faults = channel_faults(p, config.alarms);
+    let mut excluded: Vec<String> = faults.iter().map(|f| f.point.clone()).collect();
+    excluded.sort();
+    excluded.dedup();
+    let healthy: Vec<f64> = config
+        .layout
+        .points
+        .iter()
+        .filter(|pt| !excluded.contains(&pt.id))
+        .map(|pt| pt.position)
+        .collect();
+    let mut alarms: Vec<Alarm> = faults
+        .iter()
+        .map(|f| Alarm::SensorFault {
+            point: f.point.clone(),
+            side: f.side,
+            fault: f.fault.clone(),
+        })
+        .collect();
+    let started = Instant::now();
+    let mut estimated: Option<PassRecording> = None;
+    let no_signal = p
+        .flags
+        .iter()
+        .any(|f| matches!(f, PassFlag::NoTrainInSignal { .. }));
+    let (estimate, not_weighed) = if !p.has_train {
+        (None, Some("no axle message came for this pass".to_string()))
+    } else if no_signal {
+        (
+            None,
+            Some("the axle message has no train in the strain signal".to_string()),
+        )
+    } else if healthy.is_empty() {
+        (
+            None,
+            Some("every measure point has a faulty channel".to_string()),
+        )
+    } else {
+        let mut rec = if excluded.is_empty() {
+            std::borrow::Cow::Borrowed(&p.recording)
+        } else {
+            std::borrow::Cow::Owned(p.recording.at_points(&healthy))
+        };
+        if config.drift.enabled && config.drift.apply {
+            drift::correct(rec.to_mut(), tracked);
+        }
+        match estimate(bank, &rec, config.estimator) {
+            Ok(e) => {
+                // Kept for the drift step only where there are references to follow.
+                if config.drift.enabled && !config.drift.references.is_empty() {
+                    estimated = Some(rec.into_owned());
+                }
+                (Some(e), None)
+            }
+            Err(e) => (None, Some(e.to_string())),
+        }
+    };
+    let estimate_s = started.elapsed().as_secs_f64();
+    if let Some(e) = &estimate {
+        alarms.extend(config.alarms.check(e, &[]));
+    }
+    // Reference vehicles: the channels' sensitivities followed on a clean fit.
+    let mut references = Vec::new();
+    let mut updates: Vec<DriftUpdate> = Vec::new();
+    if let (Some(e), Some(rec)) = (&estimate, &estimated) {
+        if config.drift.enabled && !config.drift.references.is_empty() {
+            references = drift::recognise(&rec.train, config.drift);
+            if !references.is_empty() && e.flags.is_empty() {
+                updates = drift::track(
+                    config.estimator,
+                    config.drift,
+                    bank,
+                    rec,
+                    &references,
+                    tracked,
+                );
+                for u in &updates {
+                    if (u.after - 1.0).abs() > config.drift.alarm_limit {
+                        alarms.push(Alarm::GainDrift {
+                            point: u.point.clone(),
+                            side: u.side,
+                            sensitivity: u.after,
+                            limit: config.drift.alarm_limit,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    let status = match &estimate {
+        None => PassStatus::NotWeighed,
+        Some(e) if e.flags.is_empty() && faults.is_empty() && p.flags.is_empty() => {
+            PassStatus::Weighed
+        }
+        Some(_) => PassStatus::Flagged,
+    };
+    let result = PassResult {
+        status,
+        excluded_points: excluded,
+        estimate,
+        not_weighed,
+        alarms,
+        references,
+        drift: updates,
+        ..unweighed(config, p, closed_ns, String::new())
+    };
+    (result, estimate_s)
+}
+
+/// The result of a pass that could not be weighed at all.
+pub fn unweighed(config: &Weighing, p: &AssembledPass, closed_ns: u64, why: String) -> PassResult {
+    PassResult {
+        station: config.station.to_string(),
+        pass_id: p.recording.pass_id.clone(),
+        train_id: p.has_train.then(|| p.recording.train.train_id.clone()),
+        status: PassStatus::NotWeighed,
+        trigger: p.trigger,
+        first_axle_time_ns: p.has_train.then_some(p.recording.train.first_axle_time_ns),
+        window_start_ns: p.window_start_ns,
+        window_end_ns: p.window_end_ns,
+        closed_ns,
+        assembly_flags: p.flags.clone(),
+        excluded_points: Vec::new(),
+        estimate: None,
+        not_weighed: Some(why),
+        alarms: Vec::new(),
+        references: Vec::new(),
+        drift: Vec::new(),
+        recording: Some(recording_file(&p.recording.pass_id)),
+    }
+}

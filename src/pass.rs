@@ -98,6 +98,7 @@ pub struct TrainMessage {
     /// Train speed measured at the reference position as the first axle passes, m/s
     /// (positive). Trains that change speed also carry `axle_speeds_mps`.
     pub speed_mps: f64,
+    /// Direction of travel: `up` = towards increasing track position.
     pub direction: Direction,
     /// Track position of the reference point (wheel detector), m.
     pub reference_position_m: f64,
@@ -147,9 +148,9 @@ impl TrainMessage {
 }
 
 /// True static load of one axle, for simulated passes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct AxleTruth {
-    /// Index of the vehicle in the consist, from the front.
+    /// Index of the vehicle in the consist, from the front, from 0.
     pub vehicle: usize,
     /// Static wheel load on the left rail, N.
     pub left_n: f64,
@@ -167,8 +168,9 @@ impl AxleTruth {
 }
 
 /// Ground truth of a simulated pass.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct GroundTruth {
+    /// True static loads, one entry per axle in running order.
     pub axles: Vec<AxleTruth>,
     /// Time of simulation time zero, ns since the Unix epoch.
     pub t0_ns: u64,
@@ -176,7 +178,8 @@ pub struct GroundTruth {
     pub speed_mps: f64,
     /// Constant longitudinal acceleration, m/s².
     pub acceleration_mps2: f64,
-    /// Everything the model was run with (track, train, layout, settings, disturbances), as JSON.
+    /// Everything the model was run with (track, train, layout, settings, disturbances),
+    /// free-form JSON, kept exactly.
     pub model: serde_json::Value,
 }
 

@@ -42,8 +42,8 @@ enum Command {
     Calibrate(calibrate::CalibrateArgs),
     /// Publish a pass recording on a station's Zenoh keys as its amplifiers would.
     Replay(replay::ReplayArgs),
-    /// Write the JSON Schemas of the station's Zenoh and HTTP payloads and its OpenAPI
-    /// document.
+    /// Write the JSON Schemas of the station's Zenoh and HTTP payloads and of the pass
+    /// recording's messages, and its OpenAPI document.
     Schemas(schemas::SchemasArgs),
 }
 

@@ -1,5 +1,6 @@
-//! `railwim schemas`: write the JSON Schemas of the station's payloads and its OpenAPI
-//! document (the copies in `docs/schemas/` are made with it).
+//! `railwim schemas`: write the JSON Schemas of the station's payloads and of the pass
+//! recording's messages, and its OpenAPI document (the copies in `docs/schemas/` are made
+//! with it).
 
 use std::path::PathBuf;
 

@@ -1,11 +1,13 @@
-//! The JSON Schemas of every payload the station takes and gives (Zenoh and HTTP),
-//! generated from the types that serialise them, so that `docs/schemas/` (written by
-//! `railwim schemas`) cannot drift from the code; a test checks the committed copies.
+//! The JSON Schemas of every payload the station takes and gives (Zenoh and HTTP) and of
+//! the messages of a pass recording (MCAP), generated from the types that serialise them,
+//! so that `docs/schemas/` (written by `railwim schemas`) cannot drift from the code; a
+//! test checks the committed copies.
 
 use schemars::JsonSchema;
 use serde_json::Value;
 
 use super::bus::{StrainBatchIn, TrainIn};
+use super::recording::MessageSchema;
 use super::store::PassSummary;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
 
@@ -14,9 +16,10 @@ fn schema<T: JsonSchema>() -> Value {
 }
 
 /// `(file name, schema)` of every payload, in the order `docs/interfaces.md` lists them,
-/// then the OpenAPI document of the HTTP interface.
+/// then the OpenAPI document of the HTTP interface, then the message schemas a pass
+/// recording embeds (`docs/formats.md`; the file text is the embedded text byte for byte).
 pub fn all() -> Vec<(&'static str, Value)> {
-    vec![
+    let mut all = vec![
         ("strain-batch.schema.json", schema::<StrainBatchIn>()),
         ("train.schema.json", schema::<TrainIn>()),
         ("pass-result.schema.json", schema::<PassResult>()),
@@ -24,7 +27,9 @@ pub fn all() -> Vec<(&'static str, Value)> {
         ("status.schema.json", schema::<StatusMessage>()),
         ("pass-summary.schema.json", schema::<PassSummary>()),
         ("openapi.json", super::http::openapi_document()),
-    ]
+    ];
+    all.extend(MessageSchema::ALL.map(|s| (s.file_name(), s.schema())));
+    all
 }
 
 /// The text of a schema file (pretty JSON, newline-terminated).

@@ -6,9 +6,8 @@ use std::io::Cursor;
 
 use railwim::io::csv::{write_csv, CsvError};
 use railwim::io::recording::{
-    read_pass, read_pass_from_bytes, strain_batches, write_pass, write_pass_to, RecordingError,
-    TrainPayload, WriteOptions, FORMAT_VERSION, PASS_HEADER_SCHEMA, STRAIN_BATCH_SCHEMA,
-    STRAIN_UNIT, TRAIN_SCHEMA, TRUTH_SCHEMA,
+    read_pass, read_pass_from_bytes, strain_batches, write_pass, write_pass_to, MessageSchema,
+    RecordingError, TrainPayload, WriteOptions, FORMAT_VERSION, STRAIN_UNIT,
 };
 use railwim::pass::{
     AxleTruth, Direction, GroundTruth, PassRecording, Side, StrainChannel, TrainMessage,
@@ -217,10 +216,14 @@ fn file_embeds_schemas_channel_metadata_and_header() {
         assert_eq!(s.encoding, "jsonschema");
         schemas.insert(s.name.clone(), String::from_utf8(s.data.to_vec()).unwrap());
     }
-    assert_eq!(schemas["railwim.PassHeader"], PASS_HEADER_SCHEMA);
-    assert_eq!(schemas["railwim.Train"], TRAIN_SCHEMA);
-    assert_eq!(schemas["railwim.Truth"], TRUTH_SCHEMA);
-    assert_eq!(schemas["railwim.StrainBatch"], STRAIN_BATCH_SCHEMA);
+    assert_eq!(schemas.len(), 4);
+    for s in MessageSchema::ALL {
+        assert_eq!(schemas[s.name()], s.text(), "{}", s.name());
+    }
+    assert_eq!(MessageSchema::PassHeader.name(), "railwim.PassHeader");
+    assert_eq!(MessageSchema::Train.name(), "railwim.Train");
+    assert_eq!(MessageSchema::Truth.name(), "railwim.Truth");
+    assert_eq!(MessageSchema::StrainBatch.name(), "railwim.StrainBatch");
 
     let mut topics: Vec<String> = summary.channels.values().map(|c| c.topic.clone()).collect();
     topics.sort();
@@ -280,21 +283,230 @@ fn file_embeds_schemas_channel_metadata_and_header() {
 }
 
 #[test]
-fn schemas_are_json_and_documented_verbatim() {
+fn schemas_are_generated_json_and_documented_by_file() {
     let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/formats.md"))
         .expect("docs/formats.md");
-    for (name, schema) in [
-        ("pass header", PASS_HEADER_SCHEMA),
-        ("train", TRAIN_SCHEMA),
-        ("truth", TRUTH_SCHEMA),
-        ("strain", STRAIN_BATCH_SCHEMA),
-    ] {
-        let v: Value = serde_json::from_str(schema).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let committed: Vec<&str> = railwim::io::schemas::all()
+        .into_iter()
+        .map(|(file, _)| file)
+        .collect();
+    for s in MessageSchema::ALL {
+        let name = s.name();
+        let v: Value = serde_json::from_str(s.text()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(v, s.schema(), "{name}");
+        assert_eq!(s.text(), railwim::io::schemas::file_text(&v), "{name}");
         assert_eq!(v["type"], "object", "{name}");
+        assert_eq!(v["title"], name);
+        assert_eq!(v["$schema"], "https://json-schema.org/draft/2020-12/schema");
+        // Committed under docs/schemas (the copies are checked by the service tests) and
+        // linked from the format's specification.
+        assert!(committed.contains(&s.file_name()), "{name}");
         assert!(
-            doc.contains(schema),
-            "docs/formats.md lacks the {name} schema"
+            doc.contains(&format!("(schemas/{})", s.file_name())),
+            "docs/formats.md does not link {}",
+            s.file_name()
         );
+    }
+}
+
+/// A JSON Schema validator for the keywords `schemars` generates (a draft 2020-12 subset,
+/// local `$ref`s only). Any other keyword panics, so it cannot pass by ignoring one.
+fn validate(root: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
+    let obj = match schema {
+        Value::Bool(true) => return Ok(()),
+        Value::Bool(false) => return Err(format!("{at}: the false schema")),
+        Value::Object(o) => o,
+        other => panic!("{at}: not a schema: {other}"),
+    };
+    let fail = |what: String| Err(format!("{at}: {v} {what}"));
+    for (key, s) in obj {
+        match key.as_str() {
+            "$schema" | "$defs" | "title" | "description" | "default" | "format" => {}
+            "$ref" => {
+                let r = s.as_str().unwrap();
+                let name = r.strip_prefix("#/$defs/").expect("a local $ref");
+                let def = root["$defs"]
+                    .get(name)
+                    .unwrap_or_else(|| panic!("{r} resolves"));
+                validate(root, def, v, at)?;
+            }
+            "type" => {
+                let types: Vec<&str> = match s {
+                    Value::String(t) => vec![t.as_str()],
+                    Value::Array(a) => a.iter().map(|t| t.as_str().unwrap()).collect(),
+                    other => panic!("{at}: type {other}"),
+                };
+                if !types.iter().any(|t| has_type(v, t)) {
+                    return fail(format!("is not of type {s}"));
+                }
+            }
+            "properties" => {
+                if let Value::Object(o) = v {
+                    for (name, sub) in s.as_object().unwrap() {
+                        if let Some(x) = o.get(name) {
+                            validate(root, sub, x, &format!("{at}.{name}"))?;
+                        }
+                    }
+                }
+            }
+            "required" => {
+                if let Value::Object(o) = v {
+                    for r in s.as_array().unwrap() {
+                        if !o.contains_key(r.as_str().unwrap()) {
+                            return fail(format!("lacks the required {r}"));
+                        }
+                    }
+                }
+            }
+            "items" => {
+                if let Value::Array(a) = v {
+                    for (i, x) in a.iter().enumerate() {
+                        validate(root, s, x, &format!("{at}[{i}]"))?;
+                    }
+                }
+            }
+            "enum" => {
+                if !s.as_array().unwrap().contains(v) {
+                    return fail(format!("is not one of {s}"));
+                }
+            }
+            "const" => {
+                if s != v {
+                    return fail(format!("is not {s}"));
+                }
+            }
+            "minimum" => {
+                if v.as_f64().is_some_and(|x| x < s.as_f64().unwrap()) {
+                    return fail(format!("is below {s}"));
+                }
+            }
+            "exclusiveMinimum" => {
+                if v.as_f64().is_some_and(|x| x <= s.as_f64().unwrap()) {
+                    return fail(format!("is not above {s}"));
+                }
+            }
+            "anyOf" | "oneOf" | "allOf" => {
+                let subs = s.as_array().unwrap();
+                let ok = subs
+                    .iter()
+                    .filter(|sub| validate(root, sub, v, at).is_ok())
+                    .count();
+                let good = match key.as_str() {
+                    "anyOf" => ok >= 1,
+                    "oneOf" => ok == 1,
+                    _ => ok == subs.len(),
+                };
+                if !good {
+                    return fail(format!("matches {ok} of the {} {key} schemas", subs.len()));
+                }
+            }
+            other => panic!("{at}: the test's validator does not know the keyword {other:?}"),
+        }
+    }
+    Ok(())
+}
+
+fn has_type(v: &Value, t: &str) -> bool {
+    match t {
+        "null" => v.is_null(),
+        "boolean" => v.is_boolean(),
+        "string" => v.is_string(),
+        "array" => v.is_array(),
+        "object" => v.is_object(),
+        "number" => v.is_number(),
+        "integer" => v.is_u64() || v.is_i64() || v.as_f64().is_some_and(|x| x.fract() == 0.0),
+        other => panic!("unknown type {other:?}"),
+    }
+}
+
+#[test]
+fn every_message_of_a_file_with_missing_samples_is_valid_under_its_embedded_schema() {
+    // A station recording marks missing samples as NaN in memory, `null` in the file.
+    let mut pass = synthetic_pass(true);
+    pass.channels[0].samples[0] = f64::NAN;
+    pass.channels[0].samples[150] = f64::NAN;
+    pass.channels[3].samples[98] = f64::NAN;
+    let opts = WriteOptions {
+        batch_samples: 50,
+        compression: true,
+    };
+    let bytes = write_to_vec(&pass, &opts);
+    let back = read_pass_from_bytes(&bytes).unwrap();
+    assert!(back.channels[0].samples[150].is_nan() && back.channels[3].samples[98].is_nan());
+
+    let mut per_schema: BTreeMap<&str, usize> = BTreeMap::new();
+    let mut nulls = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.as_str();
+        let embedded = m
+            .channel
+            .schema
+            .as_ref()
+            .expect("every channel has a schema");
+        assert_eq!(embedded.encoding, "jsonschema", "{topic}");
+        let kind = MessageSchema::ALL
+            .into_iter()
+            .find(|s| s.name() == embedded.name)
+            .unwrap_or_else(|| panic!("{topic}: unexpected schema {}", embedded.name));
+        let text = std::str::from_utf8(&embedded.data).unwrap();
+        assert_eq!(
+            text,
+            kind.text(),
+            "{topic}: the embedded schema is the generated one"
+        );
+        let schema: Value = serde_json::from_str(text).unwrap();
+        let msg: Value = serde_json::from_slice(&m.data).unwrap();
+        if let Some(samples) = msg.get("samples") {
+            nulls += samples
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|s| s.is_null())
+                .count();
+        }
+        validate(&schema, &schema, &msg, topic).unwrap_or_else(|e| panic!("{e}"));
+        *per_schema.entry(kind.name()).or_default() += 1;
+    }
+    assert_eq!(nulls, 3, "the missing samples are in the file as null");
+    assert_eq!(per_schema["railwim.PassHeader"], 1);
+    assert_eq!(per_schema["railwim.Train"], 1);
+    assert_eq!(per_schema["railwim.Truth"], 1);
+    assert_eq!(
+        per_schema["railwim.StrainBatch"],
+        strain_batches(&pass, 50).len()
+    );
+
+    // Exactly what the writer puts in a samples array: a number, or null.
+    let strain: Value = serde_json::from_str(MessageSchema::StrainBatch.text()).unwrap();
+    let items = &strain["properties"]["samples"]["items"];
+    assert_eq!(items["type"], json!(["number", "null"]), "{items}");
+    assert!(validate(&strain, items, &Value::Null, "null sample").is_ok());
+
+    // The validator is not vacuous: items of numbers only (the hand-written schema this
+    // replaces) refuse the batch with a null, and broken batches are refused.
+    let batch = strain_batches(&pass, 50)
+        .into_iter()
+        .find(|b| b.samples.iter().any(|s| s.is_nan()))
+        .unwrap();
+    let batch = serde_json::to_value(batch).unwrap();
+    assert!(validate(&strain, &strain, &batch, "batch").is_ok());
+    let mut numbers_only = strain.clone();
+    numbers_only["properties"]["samples"]["items"] = json!({ "type": "number" });
+    assert!(validate(&numbers_only, &numbers_only, &batch, "batch").is_err());
+    let edits: [(&str, fn(&mut Value)); 5] = [
+        ("a string sample", |b| b["samples"][1] = json!("1.5")),
+        ("a zero rate", |b| b["sample_rate_hz"] = json!(0.0)),
+        ("a negative seq", |b| b["seq"] = json!(-1)),
+        ("no seq", |b| {
+            b.as_object_mut().unwrap().remove("seq");
+        }),
+        ("an unknown side", |b| b["side"] = json!("middle")),
+    ];
+    for (what, edit) in edits {
+        let mut bad = batch.clone();
+        edit(&mut bad);
+        assert!(validate(&strain, &strain, &bad, what).is_err(), "{what}");
     }
 }
 

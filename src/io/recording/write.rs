@@ -1,0 +1,368 @@
+//! Writing a pass recording: [`write_pass`] (atomically, to a file), [`write_pass_with_result`]
+//! (a station recording, with `/result`) and [`write_pass_to`] (any seekable sink), with the
+//! layout options ([`WriteOptions`]) and the checks that refuse what the format cannot carry.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::payload::{pass_header, strain_batches, train_payload, truth_payload};
+use super::schema::{result_schema_bytes, MessageSchema};
+use super::{
+    strain_topic, RecordingError, DEFAULT_BATCH_SAMPLES, MESSAGE_ENCODING, PASS_TOPIC,
+    RESULT_SCHEMA_NAME, RESULT_TOPIC, SCHEMA_ENCODING, STRAIN_UNIT, TRAIN_TOPIC, TRUTH_TOPIC,
+};
+use crate::pass::{PassRecording, StrainChannel};
+use crate::station::result::PassResult;
+
+/// How [`write_pass`] lays out a recording.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WriteOptions {
+    /// Samples per strain message (the last batch of a channel may be shorter). Must be ≥ 1.
+    pub batch_samples: usize,
+    /// Compress MCAP chunks with zstd.
+    pub compression: bool,
+}
+
+impl Default for WriteOptions {
+    fn default() -> Self {
+        Self {
+            batch_samples: DEFAULT_BATCH_SAMPLES,
+            compression: true,
+        }
+    }
+}
+
+/// Write a pass to `path` as an MCAP file.
+///
+/// The file is written to `<path>.partial` in the same directory, synced, and renamed into
+/// place, so `path` either does not change or holds a complete recording.
+pub fn write_pass(
+    path: &Path,
+    pass: &PassRecording,
+    opts: &WriteOptions,
+) -> Result<(), RecordingError> {
+    write_pass_with_result(path, pass, opts, None)
+}
+
+/// As [`write_pass`], with the station's result of the pass on the `/result` topic.
+pub fn write_pass_with_result(
+    path: &Path,
+    pass: &PassRecording,
+    opts: &WriteOptions,
+    result: Option<&PassResult>,
+) -> Result<(), RecordingError> {
+    validate_for_writing(pass, opts)?;
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    let result = write_file(&partial, path, pass, opts, result);
+    if result.is_err() {
+        // Best effort: the error being reported is the one that matters.
+        let _ = std::fs::remove_file(&partial);
+    }
+    result
+}
+
+fn write_file(
+    partial: &Path,
+    path: &Path,
+    pass: &PassRecording,
+    opts: &WriteOptions,
+    result: Option<&PassResult>,
+) -> Result<(), RecordingError> {
+    let io_err = |p: &Path| {
+        let p = p.to_path_buf();
+        move |source| RecordingError::Io { path: p, source }
+    };
+    let file = File::create(partial).map_err(io_err(partial))?;
+    let sink = write_mcap(
+        BufWriter::new(file),
+        pass,
+        opts,
+        result,
+        &partial.display().to_string(),
+    )?;
+    let file = sink.into_inner().map_err(|e| RecordingError::Io {
+        path: partial.to_path_buf(),
+        source: e.into_error(),
+    })?;
+    file.sync_all().map_err(io_err(partial))?;
+    drop(file);
+    std::fs::rename(partial, path).map_err(io_err(path))
+}
+
+/// Write a pass as MCAP to any seekable sink, and hand the sink back.
+///
+/// `&mut W` works too, e.g. `write_pass_to(&mut cursor, ...)`.
+pub fn write_pass_to<W: Write + Seek>(
+    sink: W,
+    pass: &PassRecording,
+    opts: &WriteOptions,
+) -> Result<W, RecordingError> {
+    validate_for_writing(pass, opts)?;
+    write_mcap(sink, pass, opts, None, "<sink>")
+}
+
+/// Which message goes next: header, train, truth or a strain batch (index into the batches).
+enum Slot {
+    Header,
+    Train,
+    Truth,
+    Strain(usize),
+}
+
+fn write_mcap<W: Write + Seek>(
+    sink: W,
+    pass: &PassRecording,
+    opts: &WriteOptions,
+    result: Option<&PassResult>,
+    file: &str,
+) -> Result<W, RecordingError> {
+    let mcap_err = |source| RecordingError::Mcap {
+        file: file.to_string(),
+        source,
+    };
+    let compression = if opts.compression {
+        Some(mcap::Compression::Zstd)
+    } else {
+        None
+    };
+    let mut w = mcap::WriteOptions::new()
+        .compression(compression)
+        .compression_threads(0)
+        .library(format!(
+            "railwim/{} {}",
+            env!("CARGO_PKG_VERSION"),
+            mcap::LIBRARY_IDENTIFIER
+        ))
+        .create(sink)
+        .map_err(mcap_err)?;
+
+    let header = pass_header(pass);
+    let train = train_payload(pass);
+    let truth = truth_payload(pass);
+    let batches = strain_batches(pass, opts.batch_samples);
+
+    let add_schema = |w: &mut mcap::Writer<W>, s: MessageSchema| {
+        w.add_schema(s.name(), SCHEMA_ENCODING, s.text().as_bytes())
+    };
+    let pass_schema = add_schema(&mut w, MessageSchema::PassHeader).map_err(mcap_err)?;
+    let train_schema = add_schema(&mut w, MessageSchema::Train).map_err(mcap_err)?;
+    let strain_schema = add_schema(&mut w, MessageSchema::StrainBatch).map_err(mcap_err)?;
+
+    let no_meta = BTreeMap::new();
+    let pass_chan = w
+        .add_channel(pass_schema, PASS_TOPIC, MESSAGE_ENCODING, &no_meta)
+        .map_err(mcap_err)?;
+    let train_chan = w
+        .add_channel(train_schema, TRAIN_TOPIC, MESSAGE_ENCODING, &no_meta)
+        .map_err(mcap_err)?;
+    let truth_chan = match &truth {
+        Some(_) => {
+            let schema = add_schema(&mut w, MessageSchema::Truth).map_err(mcap_err)?;
+            Some(
+                w.add_channel(schema, TRUTH_TOPIC, MESSAGE_ENCODING, &no_meta)
+                    .map_err(mcap_err)?,
+            )
+        }
+        None => None,
+    };
+    let mut strain_chans: HashMap<String, u16> = HashMap::new();
+    for (hc, ch) in header.channels.iter().zip(&pass.channels) {
+        let metadata = channel_metadata(ch);
+        let id = w
+            .add_channel(strain_schema, &hc.topic, MESSAGE_ENCODING, &metadata)
+            .map_err(mcap_err)?;
+        strain_chans.insert(hc.topic.clone(), id);
+    }
+
+    // Messages in log-time order; the header first, at the earliest time in the file.
+    let mut slots: Vec<(u64, Slot)> = Vec::with_capacity(batches.len() + 3);
+    slots.push((train.train.first_axle_time_ns, Slot::Train));
+    if let Some(t) = &truth {
+        slots.push((t.truth.t0_ns, Slot::Truth));
+    }
+    slots.extend(
+        batches
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (b.start_ns, Slot::Strain(i))),
+    );
+    slots.sort_by_key(|(t, _)| *t);
+    let first_time = slots.first().map_or(0, |(t, _)| *t);
+    slots.insert(0, (first_time, Slot::Header));
+
+    for (log_time, slot) in slots {
+        let (channel_id, sequence, data) = match slot {
+            Slot::Header => (pass_chan, 0, encode(PASS_TOPIC, &header)?),
+            Slot::Train => (train_chan, 0, encode(TRAIN_TOPIC, &train)?),
+            Slot::Truth => match (truth_chan, &truth) {
+                (Some(id), Some(t)) => (id, 0, encode(TRUTH_TOPIC, t)?),
+                _ => continue,
+            },
+            Slot::Strain(i) => {
+                let b = &batches[i];
+                let topic = strain_topic(&b.point, b.side);
+                let Some(&id) = strain_chans.get(&topic) else {
+                    continue;
+                };
+                let data = encode(&topic, b)?;
+                let seq = u32::try_from(b.seq).unwrap_or(u32::MAX);
+                (id, seq, data)
+            }
+        };
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id,
+                sequence,
+                log_time,
+                publish_time: log_time,
+            },
+            &data,
+        )
+        .map_err(mcap_err)?;
+    }
+    if let Some(r) = result {
+        let schema = result_schema_bytes();
+        let schema = w
+            .add_schema(RESULT_SCHEMA_NAME, SCHEMA_ENCODING, &schema)
+            .map_err(mcap_err)?;
+        let chan = w
+            .add_channel(schema, RESULT_TOPIC, MESSAGE_ENCODING, &no_meta)
+            .map_err(mcap_err)?;
+        let data = encode(RESULT_TOPIC, r)?;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: chan,
+                sequence: 0,
+                log_time: r.closed_ns,
+                publish_time: r.closed_ns,
+            },
+            &data,
+        )
+        .map_err(mcap_err)?;
+    }
+    w.finish().map_err(mcap_err)?;
+    Ok(w.into_inner())
+}
+
+fn channel_metadata(ch: &StrainChannel) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("point".to_string(), ch.point.clone()),
+        ("side".to_string(), ch.side.to_string()),
+        ("position_m".to_string(), ch.position_m.to_string()),
+        ("sample_rate_hz".to_string(), ch.sample_rate_hz.to_string()),
+        ("unit".to_string(), STRAIN_UNIT.to_string()),
+    ])
+}
+
+fn encode<T: Serialize>(topic: &str, value: &T) -> Result<Vec<u8>, RecordingError> {
+    serde_json::to_vec(value).map_err(|source| RecordingError::Encode {
+        topic: topic.to_string(),
+        source,
+    })
+}
+
+/// Refuse what the format cannot carry faithfully: non-finite numbers (JSON has no NaN),
+/// point names that would break the topic, duplicate channels, a zero batch size.
+fn validate_for_writing(pass: &PassRecording, opts: &WriteOptions) -> Result<(), RecordingError> {
+    if opts.batch_samples == 0 {
+        return Err(RecordingError::InvalidOptions {
+            reason: "batch_samples must be at least 1".to_string(),
+        });
+    }
+    let invalid = |topic: &str, field: String, reason: String| RecordingError::InvalidPass {
+        topic: topic.to_string(),
+        field,
+        reason,
+    };
+    let finite = |topic: &str, field: &dyn Fn() -> String, v: f64| {
+        if v.is_finite() {
+            Ok(())
+        } else {
+            Err(invalid(
+                topic,
+                field(),
+                format!("is {v}; only finite numbers can be recorded"),
+            ))
+        }
+    };
+
+    let mut seen = HashSet::new();
+    for ch in &pass.channels {
+        let topic = strain_topic(&ch.point, ch.side);
+        if ch.point.is_empty()
+            || !ch
+                .point
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+        {
+            return Err(invalid(
+                &topic,
+                "point".to_string(),
+                format!(
+                    "{:?} is not a valid measure point name (use ASCII letters, digits, '_', '-', '.')",
+                    ch.point
+                ),
+            ));
+        }
+        if !seen.insert((ch.point.as_str(), ch.side)) {
+            return Err(invalid(
+                &topic,
+                "point".to_string(),
+                "more than one channel for this measure point and side".to_string(),
+            ));
+        }
+        if !(ch.sample_rate_hz.is_finite() && ch.sample_rate_hz > 0.0) {
+            return Err(invalid(
+                &topic,
+                "sample_rate_hz".to_string(),
+                format!("is {}; must be finite and positive", ch.sample_rate_hz),
+            ));
+        }
+        finite(&topic, &|| "position_m".to_string(), ch.position_m)?;
+        // NaN marks a missing sample (written as null and counted in the header).
+        for (i, &s) in ch.samples.iter().enumerate() {
+            if !s.is_nan() {
+                finite(&topic, &|| format!("samples[{i}]"), s)?;
+            }
+        }
+    }
+
+    let t = &pass.train;
+    finite(TRAIN_TOPIC, &|| "speed_mps".to_string(), t.speed_mps)?;
+    finite(
+        TRAIN_TOPIC,
+        &|| "reference_position_m".to_string(),
+        t.reference_position_m,
+    )?;
+    for (i, &d) in t.axle_distances_m.iter().enumerate() {
+        finite(TRAIN_TOPIC, &|| format!("axle_distances_m[{i}]"), d)?;
+    }
+    for (i, &v) in t.axle_speeds_mps.iter().flatten().enumerate() {
+        finite(TRAIN_TOPIC, &|| format!("axle_speeds_mps[{i}]"), v)?;
+    }
+
+    if let Some(truth) = &pass.truth {
+        finite(TRUTH_TOPIC, &|| "speed_mps".to_string(), truth.speed_mps)?;
+        finite(
+            TRUTH_TOPIC,
+            &|| "acceleration_mps2".to_string(),
+            truth.acceleration_mps2,
+        )?;
+        for (i, a) in truth.axles.iter().enumerate() {
+            finite(TRUTH_TOPIC, &|| format!("axles[{i}].left_n"), a.left_n)?;
+            finite(TRUTH_TOPIC, &|| format!("axles[{i}].right_n"), a.right_n)?;
+            finite(
+                TRUTH_TOPIC,
+                &|| format!("axles[{i}].initial_position_m"),
+                a.initial_position_m,
+            )?;
+        }
+    }
+    Ok(())
+}

@@ -7,6 +7,7 @@ use schemars::JsonSchema;
 use serde_json::Value;
 
 use super::bus::{StrainBatchIn, TrainIn};
+pub use crate::io::recording::schema_file_text as file_text;
 use crate::io::recording::MessageSchema;
 use crate::io::store::PassSummary;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
@@ -30,11 +31,4 @@ pub fn all() -> Vec<(&'static str, Value)> {
     ];
     all.extend(MessageSchema::ALL.map(|s| (s.file_name(), s.schema())));
     all
-}
-
-/// The text of a schema file (pretty JSON, newline-terminated).
-pub fn file_text(v: &Value) -> String {
-    let mut s = serde_json::to_string_pretty(v).expect("a schema serialises");
-    s.push('\n');
-    s
 }

@@ -11,7 +11,7 @@ use super::ingest::Closed;
 use super::retention;
 use super::shared::{now_ns, Shared};
 use crate::estimate::basis::BasisBank;
-use crate::io::recording::{write_pass_with_result, WriteOptions};
+use crate::io::recording::{write_pass_with_result, ResultMessage, WriteOptions};
 use crate::io::store::{PassRow, PassSummary};
 use crate::station::events::Event;
 use crate::station::passes::AssembledPass;
@@ -173,7 +173,8 @@ async fn record(shared: &Arc<Shared>, p: Arc<AssembledPass>, result: PassResult)
     let id = result.pass_id.clone();
     let path = shared.recordings.join(recording_file(&id));
     let written = tokio::task::spawn_blocking(move || {
-        write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&result))
+        let message = ResultMessage::new(&result, result.closed_ns)?;
+        write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))
             .map(|()| std::fs::metadata(&path).map_or(0, |md| md.len()))
     })
     .await;

@@ -383,9 +383,10 @@ async fn a_replayed_pass_is_weighed_published_stored_served_and_recorded() {
         assert_eq!(store.pass(&id).unwrap().as_ref(), Some(&r));
         assert_eq!(store.next_pass_number("demo").unwrap(), 2);
     }
-    let recorded = read_result(&dir.path().join("recordings").join(format!("{id}.mcap")))
-        .unwrap()
-        .expect("the recording carries the result");
+    let recorded: PassResult =
+        read_result(&dir.path().join("recordings").join(format!("{id}.mcap")))
+            .unwrap()
+            .expect("the recording carries the result");
     assert_eq!(recorded, r);
     let station = Station::start(config, dir.path()).await;
     let (code, served) = station.get_json(&format!("/passes/{id}")).await;

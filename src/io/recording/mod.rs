@@ -35,8 +35,8 @@ pub use payload::{
     StrainBatch, TrainPayload, TruthPayload,
 };
 pub use read::{read_pass, read_pass_from_bytes, read_result};
-pub use schema::MessageSchema;
-pub use write::{write_pass, write_pass_to, write_pass_with_result, WriteOptions};
+pub use schema::{file_text as schema_file_text, MessageSchema};
+pub use write::{write_pass, write_pass_to, write_pass_with_result, ResultMessage, WriteOptions};
 
 /// Format identifier written in the `/pass` header; readers reject any other value.
 pub const FORMAT_VERSION: &str = "railwim.pass/1";

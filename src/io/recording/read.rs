@@ -6,6 +6,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
+use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
 use super::payload::{HeaderChannel, PassHeader, StrainBatchIn, TrainPayload, TruthPayload};
@@ -14,7 +15,6 @@ use super::{
     TRAIN_TOPIC, TRUTH_TOPIC,
 };
 use crate::pass::{PassRecording, StrainChannel};
-use crate::station::result::PassResult;
 
 /// Bounds on the size of one MCAP record or decompressed chunk that the reader accepts: 64
 /// times the file size, but at least 64 MiB and at most 1 GiB.
@@ -34,7 +34,7 @@ pub fn read_pass(path: &Path) -> Result<PassRecording, RecordingError> {
 }
 
 /// The station's result in a recording's `/result` topic, if it has one.
-pub fn read_result(path: &Path) -> Result<Option<PassResult>, RecordingError> {
+pub fn read_result<R: DeserializeOwned>(path: &Path) -> Result<Option<R>, RecordingError> {
     let bytes = std::fs::read(path).map_err(|source| RecordingError::Io {
         path: path.to_path_buf(),
         source,

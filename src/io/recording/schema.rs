@@ -15,7 +15,6 @@ use super::payload::{PassHeader, StrainBatch, TrainPayload, TruthPayload};
 use super::{
     PASS_HEADER_SCHEMA_NAME, STRAIN_BATCH_SCHEMA_NAME, TRAIN_SCHEMA_NAME, TRUTH_SCHEMA_NAME,
 };
-use crate::station::result::PassResult;
 
 /// One of the four railwim message schemas of a recording.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -71,11 +70,10 @@ impl MessageSchema {
     }
 
     /// The schema text embedded in every file, byte for byte the committed copy
-    /// ([`crate::io::schemas::file_text`] of [`Self::schema`]); generated once.
+    /// ([`file_text`] of [`Self::schema`]); generated once.
     pub fn text(self) -> &'static str {
-        static TEXTS: LazyLock<[String; 4]> = LazyLock::new(|| {
-            MessageSchema::ALL.map(|s| crate::io::schemas::file_text(&s.schema()))
-        });
+        static TEXTS: LazyLock<[String; 4]> =
+            LazyLock::new(|| MessageSchema::ALL.map(|s| file_text(&s.schema())));
         &TEXTS[self as usize]
     }
 }
@@ -84,8 +82,10 @@ fn generate<T: JsonSchema>() -> Value {
     serde_json::to_value(schemars::schema_for!(T)).expect("a schema serialises")
 }
 
-/// The schema of the `/result` topic as embedded (compact JSON of the [`PassResult`]
-/// schema; its committed copy is `docs/schemas/pass-result.schema.json`).
-pub(super) fn result_schema_bytes() -> Vec<u8> {
-    serde_json::to_vec(&schemars::schema_for!(PassResult)).expect("a schema serialises")
+/// The text of a schema file (pretty JSON, newline-terminated): what a recording embeds
+/// and what `docs/schemas/` holds.
+pub fn file_text(v: &Value) -> String {
+    let mut s = serde_json::to_string_pretty(v).expect("a schema serialises");
+    s.push('\n');
+    s
 }

@@ -7,16 +7,41 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
 use std::path::{Path, PathBuf};
 
+use schemars::JsonSchema;
 use serde::Serialize;
 
 use super::payload::{pass_header, strain_batches, train_payload, truth_payload};
-use super::schema::{result_schema_bytes, MessageSchema};
+use super::schema::MessageSchema;
 use super::{
     strain_topic, RecordingError, DEFAULT_BATCH_SAMPLES, MESSAGE_ENCODING, PASS_TOPIC,
     RESULT_SCHEMA_NAME, RESULT_TOPIC, SCHEMA_ENCODING, STRAIN_UNIT, TRAIN_TOPIC, TRUTH_TOPIC,
 };
 use crate::pass::{PassRecording, StrainChannel};
-use crate::station::result::PassResult;
+
+/// The station's result of a pass as the `/result` topic holds it: its JSON, the JSON
+/// Schema of its type, and when it was made (the message's log time).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultMessage {
+    json: Vec<u8>,
+    schema: Vec<u8>,
+    time_ns: u64,
+}
+
+impl ResultMessage {
+    /// The result `r`, made at `time_ns` (ns since the Unix epoch).
+    pub fn new<R: Serialize + JsonSchema>(r: &R, time_ns: u64) -> Result<Self, RecordingError> {
+        Ok(ResultMessage {
+            json: encode(RESULT_TOPIC, r)?,
+            schema: serde_json::to_vec(&schemars::schema_for!(R)).map_err(|source| {
+                RecordingError::Encode {
+                    topic: RESULT_TOPIC.to_string(),
+                    source,
+                }
+            })?,
+            time_ns,
+        })
+    }
+}
 
 /// How [`write_pass`] lays out a recording.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -53,7 +78,7 @@ pub fn write_pass_with_result(
     path: &Path,
     pass: &PassRecording,
     opts: &WriteOptions,
-    result: Option<&PassResult>,
+    result: Option<&ResultMessage>,
 ) -> Result<(), RecordingError> {
     validate_for_writing(pass, opts)?;
     let mut partial = path.as_os_str().to_owned();
@@ -72,7 +97,7 @@ fn write_file(
     path: &Path,
     pass: &PassRecording,
     opts: &WriteOptions,
-    result: Option<&PassResult>,
+    result: Option<&ResultMessage>,
 ) -> Result<(), RecordingError> {
     let io_err = |p: &Path| {
         let p = p.to_path_buf();
@@ -119,7 +144,7 @@ fn write_mcap<W: Write + Seek>(
     sink: W,
     pass: &PassRecording,
     opts: &WriteOptions,
-    result: Option<&PassResult>,
+    result: Option<&ResultMessage>,
     file: &str,
 ) -> Result<W, RecordingError> {
     let mcap_err = |source| RecordingError::Mcap {
@@ -227,22 +252,20 @@ fn write_mcap<W: Write + Seek>(
         .map_err(mcap_err)?;
     }
     if let Some(r) = result {
-        let schema = result_schema_bytes();
         let schema = w
-            .add_schema(RESULT_SCHEMA_NAME, SCHEMA_ENCODING, &schema)
+            .add_schema(RESULT_SCHEMA_NAME, SCHEMA_ENCODING, &r.schema)
             .map_err(mcap_err)?;
         let chan = w
             .add_channel(schema, RESULT_TOPIC, MESSAGE_ENCODING, &no_meta)
             .map_err(mcap_err)?;
-        let data = encode(RESULT_TOPIC, r)?;
         w.write_to_known_channel(
             &mcap::records::MessageHeader {
                 channel_id: chan,
                 sequence: 0,
-                log_time: r.closed_ns,
-                publish_time: r.closed_ns,
+                log_time: r.time_ns,
+                publish_time: r.time_ns,
             },
-            &data,
+            &r.json,
         )
         .map_err(mcap_err)?;
     }

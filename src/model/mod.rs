@@ -1,7 +1,8 @@
 //! The physical model of paper section 3: the rail on discrete sleepers ([`track`]), the
-//! multibody train ([`vehicle`]), their coupled static equilibrium ([`statics`]), the
-//! time integration with moving wheel–rail contact ([`integrator`]), the measurement
-//! chain ([`measurement`]) and the whole simulated pass ([`simulate`]).
+//! train description file ([`train_file`]) and the multibody train built from it
+//! ([`vehicle`]), their coupled static equilibrium ([`statics`]), the time integration
+//! with moving wheel–rail contact ([`integrator`]), the measurement chain
+//! ([`measurement`]) and the whole simulated pass ([`simulate`]).
 
 pub mod banded;
 pub mod contact;
@@ -10,6 +11,7 @@ pub mod measurement;
 pub mod simulate;
 pub mod statics;
 pub mod track;
+pub mod train_file;
 pub mod vehicle;
 
 use thiserror::Error;
@@ -19,7 +21,7 @@ pub enum ModelError {
     #[error(transparent)]
     Track(#[from] track::TrackError),
     #[error(transparent)]
-    Train(#[from] vehicle::TrainError),
+    Train(#[from] train_file::TrainError),
     #[error("setting `{field}` = {value} is invalid: {why}")]
     Setting {
         field: &'static str,

@@ -5,9 +5,9 @@
 //!
 //! Each section is defined beside the component it builds: `[layout]` in
 //! [`crate::layout`], `[estimator]` and `[basis]` in [`crate::estimate`], `[passes]`,
-//! `[alarms]` and `[drift]` in [`crate::station`], `[zenoh]`, `[http]`, `[data]` and
-//! `[demo]` beside the service's bus, HTTP server, retention and demo; this file holds
-//! `[station]` and the whole.
+//! `[alarms]` and `[drift]` in [`crate::station`], `[zenoh]` beside the service's bus;
+//! this file holds the sections of the daemon's own tasks (`[station]`, `[data]`,
+//! `[http]`, `[demo]`) and the whole.
 
 use std::path::Path;
 
@@ -26,9 +26,6 @@ use crate::station::passes::PassSection;
 use crate::station::weigh::Weighing;
 
 use super::bus::ZenohSection;
-use super::demo::DemoSection;
-use super::http::HttpSection;
-use super::retention::DataSection;
 
 /// Names the station configuration in errors.
 const WHAT: &str = "station configuration";
@@ -74,6 +71,66 @@ impl Default for StationSection {
             status_period_s: 5.0,
             max_pass_s: 600.0,
             shutdown_timeout_s: 10.0,
+        }
+    }
+}
+
+/// The `[data]` section: where the store, recordings and bank live, and how long and how
+/// much of the recordings is kept (the retention sweep).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataSection {
+    /// Directory of the store, recordings and basis bank.
+    pub dir: String,
+    /// Recordings older than this are deleted, days (0: keep).
+    pub retention_days: f64,
+    /// Recordings beyond this total size are deleted oldest first, bytes (0: no limit).
+    pub max_recording_bytes: u64,
+}
+
+impl Default for DataSection {
+    fn default() -> Self {
+        DataSection {
+            dir: "data".into(),
+            retention_days: 90.0,
+            max_recording_bytes: 20_000_000_000,
+        }
+    }
+}
+
+/// The `[http]` section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HttpSection {
+    pub bind: String,
+}
+
+impl Default for HttpSection {
+    fn default() -> Self {
+        HttpSection {
+            bind: "127.0.0.1:8080".into(),
+        }
+    }
+}
+
+/// The `[demo]` section: the built-in traffic generator of `railwim serve --demo`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DemoSection {
+    /// Time from one demo train's end to the next one's start, s.
+    pub interval_s: f64,
+    /// Seed of the demo's measurement noise.
+    pub seed: u64,
+    /// Samples per published strain batch.
+    pub batch_samples: usize,
+}
+
+impl Default for DemoSection {
+    fn default() -> Self {
+        DemoSection {
+            interval_s: 20.0,
+            seed: 1,
+            batch_samples: 100,
         }
     }
 }
@@ -251,13 +308,7 @@ impl StationConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn env(pairs: &[(&str, &str)]) -> Vec<(String, String)> {
-        pairs
-            .iter()
-            .map(|(a, b)| (a.to_string(), b.to_string()))
-            .collect()
-    }
+    use crate::config::env;
 
     #[test]
     fn the_shipped_file_is_the_default() {

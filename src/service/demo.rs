@@ -10,7 +10,6 @@
 
 use std::time::Duration;
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 use zenoh::Session;
 
@@ -40,28 +39,6 @@ const TRAINS: [(&str, &str, f64); 3] = [
         20.0,
     ),
 ];
-
-/// The `[demo]` section: the built-in traffic generator of `railwim serve --demo`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DemoSection {
-    /// Time from one demo train's end to the next one's start, s.
-    pub interval_s: f64,
-    /// Seed of the demo's measurement noise.
-    pub seed: u64,
-    /// Samples per published strain batch.
-    pub batch_samples: usize,
-}
-
-impl Default for DemoSection {
-    fn default() -> Self {
-        DemoSection {
-            interval_s: 20.0,
-            seed: 1,
-            batch_samples: 100,
-        }
-    }
-}
 
 /// Simulates the demo trains on the station's layout.
 pub fn demo_passes(config: &StationConfig) -> Result<Vec<PassRecording>, String> {

@@ -14,7 +14,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use schemars::JsonSchema;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use serde_json::json;
 
 use super::shared::Shared;
@@ -68,21 +68,6 @@ pub struct Health {
 
 /// The handlers' view of the station.
 type Station = State<Arc<Shared>>;
-
-/// The `[http]` section.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct HttpSection {
-    pub bind: String,
-}
-
-impl Default for HttpSection {
-    fn default() -> Self {
-        HttpSection {
-            bind: "127.0.0.1:8080".into(),
-        }
-    }
-}
 
 /// The station's routes.
 pub fn router(shared: Arc<Shared>) -> Router {

@@ -19,7 +19,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use thiserror::Error;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use zenoh::pubsub::Subscriber;
@@ -28,6 +27,7 @@ use zenoh::Session;
 pub mod bus;
 pub mod config;
 pub mod demo;
+mod error;
 pub mod http;
 mod ingest;
 mod queries;
@@ -38,29 +38,16 @@ mod shared;
 mod status;
 mod weigh;
 
+pub use error::ServiceError;
 pub use retention::expired_recordings;
-pub use shared::{now_ns, Shared};
+pub use shared::{now_ns, Shared, RECORDINGS_DIR, STORE_FILE};
+
+use shared::stopped;
 
 use crate::estimate::basis::BasisBank;
-use crate::io::store::StoreError;
 use crate::station::passes::PassAssembler;
 use config::StationConfig;
 use ingest::{Closed, Input};
-
-#[derive(Debug, Error)]
-pub enum ServiceError {
-    #[error(transparent)]
-    Store(#[from] StoreError),
-    #[error("data directory {path}: {source}")]
-    DataDir {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error(transparent)]
-    Bus(#[from] bus::BusError),
-    #[error("http: {0}")]
-    Http(std::io::Error),
-}
 
 /// What a station runs on, bound and opened by the caller.
 pub struct Resources {
@@ -80,11 +67,6 @@ pub struct Resources {
 const INPUT_QUEUE: usize = 16_384;
 /// Closed passes waiting to be weighed.
 const WEIGH_QUEUE: usize = 256;
-
-/// File name of the store under the data directory.
-pub const STORE_FILE: &str = "railwim.sqlite";
-/// Directory of the pass recordings under the data directory.
-pub const RECORDINGS_DIR: &str = "recordings";
 
 /// The tasks of a running station.
 struct Tasks {
@@ -238,9 +220,4 @@ async fn stop(
         Ok(Ok(Err(e))) => Err(ServiceError::Http(e)),
         Ok(Err(_)) => Ok(()),
     }
-}
-
-/// Resolves once the stop flag is set (or its sender is gone).
-async fn stopped(stop: &mut watch::Receiver<bool>) {
-    let _ = stop.wait_for(|s| *s).await;
 }

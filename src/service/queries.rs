@@ -5,8 +5,8 @@ use std::sync::Arc;
 use tokio::sync::watch;
 
 use super::bus;
+use super::shared::stopped;
 use super::shared::Shared;
-use super::stopped;
 use crate::io::store::StoreError;
 use crate::station::result::PassResult;
 

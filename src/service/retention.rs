@@ -1,39 +1,15 @@
-//! Retention of the pass recordings: the `[data]` section (where the store and the
-//! recordings live, how long and how much is kept), and the sweep that deletes the
-//! oldest recordings, hourly and after each new one.
+//! Retention of the pass recordings (the `[data]` section's limits): the sweep that
+//! deletes the oldest recordings, hourly and after each new one.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 
+use super::shared::stopped;
 use super::shared::Shared;
-use super::stopped;
 use crate::station::events::Event;
-
-/// The `[data]` section.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DataSection {
-    /// Directory of the store, recordings and basis bank.
-    pub dir: String,
-    /// Recordings older than this are deleted, days (0: keep).
-    pub retention_days: f64,
-    /// Recordings beyond this total size are deleted oldest first, bytes (0: no limit).
-    pub max_recording_bytes: u64,
-}
-
-impl Default for DataSection {
-    fn default() -> Self {
-        DataSection {
-            dir: "data".into(),
-            retention_days: 90.0,
-            max_recording_bytes: 20_000_000_000,
-        }
-    }
-}
 
 /// The retention sweep, hourly (and after each recording).
 pub(super) async fn run(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {

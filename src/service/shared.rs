@@ -5,17 +5,23 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use tokio::sync::watch;
 use zenoh::Session;
 
 use super::bus::Keys;
 use super::config::StationConfig;
-use super::{ServiceError, RECORDINGS_DIR, STORE_FILE};
+use super::error::ServiceError;
 use crate::estimate::basis::BasisBank;
 use crate::io::store::{Store, StoreError};
 use crate::pass::Side;
 use crate::station::drift::Sensitivities;
 use crate::station::events::Metrics;
 use crate::station::result::{BasisStatus, ChannelStatus, StatusMessage, ZenohStatus};
+
+/// File name of the store under the data directory.
+pub const STORE_FILE: &str = "railwim.sqlite";
+/// Directory of the pass recordings under the data directory.
+pub const RECORDINGS_DIR: &str = "recordings";
 
 /// A channel with nothing newer than this is silent, s.
 const SILENT_S: f64 = 2.0;
@@ -180,4 +186,9 @@ pub fn now_ns() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// Resolves once the stop flag is set (or its sender is gone).
+pub(super) async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
 }

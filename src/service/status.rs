@@ -7,8 +7,8 @@ use std::time::Duration;
 use tokio::sync::watch;
 
 use super::bus;
+use super::shared::stopped;
 use super::shared::Shared;
-use super::stopped;
 
 /// Publishes the status every `station.status_period_s`.
 pub(super) async fn run(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {

@@ -14,4 +14,5 @@ mod scale;
 mod service;
 mod simulate;
 mod statics;
+mod structure;
 mod station;

@@ -10,6 +10,7 @@ use clap::{Args, ValueEnum};
 use crate::estimate::basis::{BankFileError, BasisBank};
 use crate::service::config::StationConfig;
 use crate::service::{self, Resources};
+use crate::station::events::Metrics;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
@@ -121,6 +122,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
             http,
             data_dir,
             demo: a.demo,
+            metrics: Some(Metrics::new()),
         };
         let shutdown = async move {
             let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);

@@ -43,6 +43,7 @@ pub use shared::{now_ns, Shared};
 
 use crate::estimate::basis::BasisBank;
 use crate::io::store::StoreError;
+use crate::station::events::Metrics;
 use crate::station::passes::PassAssembler;
 use config::StationConfig;
 use ingest::{Closed, Input};
@@ -74,6 +75,9 @@ pub struct Resources {
     pub data_dir: PathBuf,
     /// Whether demo traffic runs on this station (for the status).
     pub demo: bool,
+    /// Where the station counts its events; a fresh registry when `None`. A caller that
+    /// keeps a clone sees every event as it is counted (and can wait on it).
+    pub metrics: Option<Metrics>,
 }
 
 /// Input queue length, messages: at 18 channels × 10 batches/s, 90 s of traffic.
@@ -107,6 +111,7 @@ pub async fn run(
         &res.bank_source,
         res.session.clone(),
         res.demo,
+        res.metrics.unwrap_or_default(),
     )?);
     let c = &shared.config;
     let mut assembler =

@@ -47,7 +47,8 @@ pub struct Shared {
 
 impl Shared {
     /// Opens the store and the recordings directory under `data_dir` and the state
-    /// around them: the tracked drift as stored, each channel's status as never seen.
+    /// around them: the tracked drift as stored, each channel's status as never seen;
+    /// events are counted in `metrics`.
     pub(super) fn open(
         config: StationConfig,
         data_dir: &Path,
@@ -55,6 +56,7 @@ impl Shared {
         bank_source: &str,
         session: Session,
         demo: bool,
+        metrics: Metrics,
     ) -> Result<Shared, ServiceError> {
         let started = Instant::now();
         let recordings = data_dir.join(RECORDINGS_DIR);
@@ -100,7 +102,7 @@ impl Shared {
             .collect();
         Ok(Shared {
             keys: Keys::new(&config.station.id),
-            metrics: Metrics::new(),
+            metrics,
             store: Mutex::new(store),
             recordings,
             started,

@@ -3,11 +3,17 @@
 //! text format.
 //!
 //! The registry is per station (not a process-global recorder), so that several
-//! stations in one process, as in the tests, count on their own.
+//! stations in one process, as in the tests, count on their own. Every update wakes
+//! whoever waits on a counter ([`Metrics::wait_for`]), so that an observer waits on the
+//! events themselves rather than polling.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use thiserror::Error;
+use tokio::sync::Notify;
 
 /// Why an input message was rejected (the `reason` label of
 /// `railwim_messages_rejected_total`).
@@ -214,6 +220,7 @@ impl Event<'_> {
             }
             Event::RecordingWritten { pass_id, bytes } => {
                 debug!(pass_id, bytes, "recording written");
+                m.add("railwim_recordings_written_total", &[], 1);
                 m.add("railwim_recording_bytes_total", &[], bytes);
             }
             Event::OutputFailed {
@@ -260,6 +267,7 @@ const HELP: &[(&str, &str, &str)] = &[
     ("railwim_passes_opened_total", "counter", "Passes opened, by trigger."),
     ("railwim_passes_total", "counter", "Passes published, by status."),
     ("railwim_alarms_total", "counter", "Alarms raised, by kind."),
+    ("railwim_recordings_written_total", "counter", "Pass recordings written."),
     ("railwim_recording_bytes_total", "counter", "Bytes of pass recordings written."),
     ("railwim_recordings_expired_total", "counter", "Recordings deleted by retention."),
     ("railwim_output_failures_total", "counter", "Failures to store, record or publish, by output."),
@@ -291,10 +299,29 @@ struct Registry {
     histograms: BTreeMap<&'static str, Histogram>,
 }
 
-/// The station's counters, gauges and histograms.
-#[derive(Default)]
+/// The station's counters, gauges and histograms: a shared handle (clones count in the
+/// same registry).
+#[derive(Default, Clone)]
 pub struct Metrics {
-    inner: Mutex<Registry>,
+    inner: Arc<Shared>,
+}
+
+#[derive(Default)]
+struct Shared {
+    registry: Mutex<Registry>,
+    /// Woken on every update, for [`Metrics::wait_for`].
+    changed: Notify,
+}
+
+/// A counter that did not reach its value within the wait's bound.
+#[derive(Debug, Clone, Error)]
+#[error("{name}{labels:?} is {got} after {timeout:?}, short of the {at_least} waited for")]
+pub struct WaitTimeout {
+    pub name: String,
+    pub labels: Vec<(String, String)>,
+    pub at_least: u64,
+    pub got: u64,
+    pub timeout: Duration,
 }
 
 impl Metrics {
@@ -304,18 +331,25 @@ impl Metrics {
 
     fn registry(&self) -> std::sync::MutexGuard<'_, Registry> {
         // A panic elsewhere must not take the counters with it.
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+        self.inner.registry.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Wakes the waiters after an update (the registry's lock is released by then).
+    fn changed(&self) {
+        self.inner.changed.notify_waiters();
     }
 
     /// Adds `by` to a counter.
     pub fn add(&self, name: &'static str, labels: &[(&'static str, &str)], by: u64) {
         let labels: Labels = labels.iter().map(|(k, v)| (*k, v.to_string())).collect();
         *self.registry().counters.entry((name, labels)).or_default() += by;
+        self.changed();
     }
 
     /// Sets a gauge.
     pub fn set(&self, name: &'static str, value: f64) {
         self.registry().gauges.insert(name, value);
+        self.changed();
     }
 
     /// Records an observation in a histogram.
@@ -329,6 +363,8 @@ impl Metrics {
         }
         h.count += 1;
         h.sum += value;
+        drop(r);
+        self.changed();
     }
 
     /// A counter's value summed over the labels that match `labels`.
@@ -344,6 +380,43 @@ impl Metrics {
             })
             .map(|(_, v)| *v)
             .sum()
+    }
+
+    /// Waits until a counter (summed over the labels that match `labels`, as in
+    /// [`Metrics::counter`]) reaches `at_least`, and gives its value then; re-checked on
+    /// every update of the registry, never polled. Past `timeout`, the counter as it is.
+    pub async fn wait_for(
+        &self,
+        name: &str,
+        labels: &[(&str, &str)],
+        at_least: u64,
+        timeout: Duration,
+    ) -> Result<u64, WaitTimeout> {
+        let reached = async {
+            loop {
+                // Registered before the check, so that no update falls between the two.
+                let notified = self.inner.changed.notified();
+                tokio::pin!(notified);
+                notified.as_mut().enable();
+                let v = self.counter(name, labels);
+                if v >= at_least {
+                    return v;
+                }
+                notified.await;
+            }
+        };
+        tokio::time::timeout(timeout, reached)
+            .await
+            .map_err(|_| WaitTimeout {
+                name: name.to_string(),
+                labels: labels
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), v.to_string()))
+                    .collect(),
+                at_least,
+                got: self.counter(name, labels),
+                timeout,
+            })
     }
 
     /// The Prometheus text exposition (format 0.0.4).
@@ -438,5 +511,47 @@ mod tests {
             1
         );
         assert_eq!(m.counter("railwim_messages_rejected_total", &[]), 1);
+    }
+
+    #[tokio::test]
+    async fn a_wait_for_a_counter_ends_on_the_update_that_reaches_it_or_at_its_bound() {
+        let m = Metrics::new();
+        let writer = m.clone();
+        let waiter = tokio::spawn({
+            let m = m.clone();
+            async move {
+                m.wait_for(
+                    "railwim_passes_total",
+                    &[("status", "weighed")],
+                    2,
+                    Duration::from_secs(30),
+                )
+                .await
+            }
+        });
+        // Counted in the shared registry, from another handle: other labels do not count.
+        writer.add("railwim_passes_total", &[("status", "flagged")], 1);
+        writer.add("railwim_passes_total", &[("status", "weighed")], 1);
+        writer.add("railwim_passes_total", &[("status", "weighed")], 1);
+        assert_eq!(waiter.await.unwrap().unwrap(), 2);
+        // Already reached: at once.
+        assert_eq!(
+            m.wait_for("railwim_passes_total", &[], 3, Duration::ZERO)
+                .await
+                .unwrap(),
+            3
+        );
+        // Never reached: an error at the bound, with the value it got to.
+        let e = m
+            .wait_for(
+                "railwim_passes_total",
+                &[("status", "weighed")],
+                5,
+                Duration::from_millis(50),
+            )
+            .await
+            .unwrap_err();
+        assert_eq!((e.at_least, e.got), (5, 2));
+        assert!(e.to_string().contains("railwim_passes_total"), "{e}");
     }
 }

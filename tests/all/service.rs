@@ -20,11 +20,13 @@ use railwim::service::replay::{
 };
 use railwim::service::{self, Resources, STORE_FILE};
 use railwim::station::alarms::{Alarm, SensorFault};
+use railwim::station::events::Metrics;
 use railwim::station::passes::{PassFlag, Trigger};
 use railwim::station::result::{PassResult, PassStatus};
 use serde_json::Value;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::oneshot;
+use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
 use crate::common::fixture;
@@ -33,6 +35,27 @@ use crate::estimate::bank_10_40;
 fn bank() -> Arc<BasisBank> {
     static BANK: OnceLock<Arc<BasisBank>> = OnceLock::new();
     BANK.get_or_init(|| Arc::new(bank_10_40().clone())).clone()
+}
+
+/// The bound of every wait in these tests: generous, so that a slow machine passes, and
+/// a failure, never a hang.
+const WAIT: Duration = Duration::from_secs(30);
+
+/// The test bank cut to its grid speeds within `lo..=hi`, m/s: a bank built over that
+/// narrower range (the grid is uniform, so the functions of the speeds kept are the
+/// same).
+fn bank_between(lo: f64, hi: f64) -> Arc<BasisBank> {
+    let full = bank();
+    let keep: Vec<usize> = (0..full.speeds.len())
+        .filter(|&i| full.speeds[i] >= lo - 1e-9 && full.speeds[i] <= hi + 1e-9)
+        .collect();
+    let (a, b) = (keep[0], keep[keep.len() - 1] + 1);
+    let per_speed = full.points.len() * full.len;
+    Arc::new(BasisBank {
+        speeds: full.speeds[a..b].to_vec(),
+        strain: full.strain[a * per_speed..b * per_speed].to_vec(),
+        ..(*full).clone()
+    })
 }
 
 fn free_port() -> u16 {
@@ -57,10 +80,21 @@ struct Station {
     endpoint: String,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), service::ServiceError>>,
+    /// The station's own registry: every event, as it is counted.
+    metrics: Metrics,
 }
 
 impl Station {
-    async fn start(mut config: StationConfig, data: &Path) -> Station {
+    async fn start(config: StationConfig, data: &Path) -> Station {
+        Station::start_with(config, data, bank(), "test bank 10–40 m/s").await
+    }
+
+    async fn start_with(
+        mut config: StationConfig,
+        data: &Path,
+        bank: Arc<BasisBank>,
+        bank_source: &str,
+    ) -> Station {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         config.zenoh.listen = vec![endpoint.clone()];
         config.zenoh.connect = Vec::new();
@@ -69,14 +103,16 @@ impl Station {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let http = listener.local_addr().unwrap();
         let (tx, rx) = oneshot::channel::<()>();
+        let metrics = Metrics::new();
         let resources = Resources {
             config,
-            bank: bank(),
-            bank_source: "test bank 10–40 m/s".into(),
+            bank,
+            bank_source: bank_source.into(),
             session,
             http: listener,
             data_dir: data.to_path_buf(),
             demo: false,
+            metrics: Some(metrics.clone()),
         };
         let task = tokio::spawn(service::run(resources, async {
             let _ = rx.await;
@@ -86,6 +122,7 @@ impl Station {
             endpoint,
             stop: Some(tx),
             task,
+            metrics,
         }
     }
 
@@ -123,20 +160,28 @@ impl Station {
         (code, v)
     }
 
-    /// The recording of a pass, once written (it is written after the result goes out).
+    /// The recording of a pass, once written (it is written after the result goes out):
+    /// fetched again only when the station has written a recording since the last try.
     async fn recording(&self, id: &str) -> Vec<u8> {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+        let deadline = tokio::time::Instant::now() + WAIT;
         loop {
+            // Counted before the fetch, so that a recording written meanwhile wakes the wait.
+            let written = self
+                .metrics
+                .counter("railwim_recordings_written_total", &[]);
             let (code, body) = self.get(&format!("/passes/{id}/recording")).await;
             if code == 200 {
                 return body;
             }
             assert_eq!(code, 404, "{}", String::from_utf8_lossy(&body));
-            assert!(
-                tokio::time::Instant::now() < deadline,
-                "no recording of {id}"
-            );
-            tokio::time::sleep(Duration::from_millis(20)).await;
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now());
+            if let Err(e) = self
+                .metrics
+                .wait_for("railwim_recordings_written_total", &[], written + 1, left)
+                .await
+            {
+                panic!("no recording of {id}: {e}");
+            }
         }
     }
 
@@ -153,16 +198,33 @@ impl Station {
             .sum()
     }
 
-    /// Waits (up to 20 s) until a counter reaches `at_least`.
-    async fn wait_metric(&self, name: &str, label: &str, at_least: f64) -> f64 {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
-        loop {
-            let v = self.metric(name, label).await;
-            if v >= at_least || tokio::time::Instant::now() > deadline {
-                return v;
+    /// Waits on the station's events until a counter, summed over the series with
+    /// `labels`, reaches `at_least`; its value then. Past [`WAIT`], a test failure.
+    async fn wait_metric(&self, name: &str, labels: &[(&str, &str)], at_least: u64) -> u64 {
+        self.metrics
+            .wait_for(name, labels, at_least, WAIT)
+            .await
+            .unwrap_or_else(|e| panic!("{e}"))
+    }
+}
+
+/// Waits (within [`WAIT`]) until the publisher has a matching subscriber, on Zenoh's
+/// matching events (a listener reports the current status when declared).
+async fn wait_matching(p: &Publisher<'_>) {
+    let listener = p.matching_listener().await.expect("a matching listener");
+    let matched = async {
+        while let Ok(s) = listener.recv_async().await {
+            if s.matching() {
+                return true;
             }
-            tokio::time::sleep(Duration::from_millis(20)).await;
         }
+        false
+    };
+    let key = p.key_expr().to_string();
+    match tokio::time::timeout(WAIT, matched).await {
+        Ok(true) => {}
+        Ok(false) => panic!("{key}: the matching listener closed"),
+        Err(_) => panic!("{key}: no matching subscriber within {WAIT:?}"),
     }
 }
 
@@ -372,6 +434,10 @@ async fn a_replayed_pass_is_weighed_published_stored_served_and_recorded() {
     assert_eq!((code, health["status"].as_str()), (200, Some("ok")));
     let (code, doc) = station.get_json("/openapi.json").await;
     assert_eq!((code, doc["openapi"].as_str()), (200, Some("3.1.0")));
+    // Counted once the result is out: waited for, then read as `/metrics` renders it.
+    station
+        .wait_metric("railwim_passes_total", &[("status", "weighed")], 1)
+        .await;
     assert_eq!(station.metric("railwim_passes_total", "weighed").await, 1.0);
 
     // Restart on the same data directory: the pass is still there, in the store and
@@ -507,9 +573,7 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     // Both keys: the station's subscribers may become known to the client one by one.
     for k in [key, "wim/demo/train"] {
         let p = client.declare_publisher(k).await.unwrap();
-        while !p.matching_status().await.unwrap().matching() {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        wait_matching(&p).await;
     }
     let t0 = service::now_ns() / 1_000_000 * 1_000_000;
     let mut clock = t0 + 1_000_000_000;
@@ -588,72 +652,47 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     )
     .await;
 
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "malformed", 3.0)
-            .await,
-        3.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "encoding", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "mismatch", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "grid", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "absurd-speed", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_messages_rejected_total", "clock", 2.0)
-            .await,
-        2.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_samples_non_finite_total", "", 2.0)
-            .await,
-        2.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_samples_missing_total", "", 10.0)
-            .await,
-        10.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_batches_irregular_total", "late", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_batches_irregular_total", "duplicate", 1.0)
-            .await,
-        1.0
-    );
-    assert_eq!(
-        station
-            .wait_metric("railwim_batches_irregular_total", "overlap", 1.0)
-            .await,
-        1.0
-    );
+    // Each counter, waited for on the station's events, is what the messages above count.
+    let counted: [(&str, &[(&str, &str)], u64); 11] = [
+        (
+            "railwim_messages_rejected_total",
+            &[("reason", "malformed")],
+            3,
+        ),
+        (
+            "railwim_messages_rejected_total",
+            &[("reason", "encoding")],
+            1,
+        ),
+        (
+            "railwim_messages_rejected_total",
+            &[("reason", "mismatch")],
+            1,
+        ),
+        ("railwim_messages_rejected_total", &[("reason", "grid")], 1),
+        (
+            "railwim_messages_rejected_total",
+            &[("reason", "absurd-speed")],
+            1,
+        ),
+        ("railwim_messages_rejected_total", &[("reason", "clock")], 2),
+        ("railwim_samples_non_finite_total", &[], 2),
+        ("railwim_samples_missing_total", &[], 10),
+        ("railwim_batches_irregular_total", &[("kind", "late")], 1),
+        (
+            "railwim_batches_irregular_total",
+            &[("kind", "duplicate")],
+            1,
+        ),
+        ("railwim_batches_irregular_total", &[("kind", "overlap")], 1),
+    ];
+    for (name, labels, want) in counted {
+        assert_eq!(
+            station.wait_metric(name, labels, want).await,
+            want,
+            "{name} {labels:?}"
+        );
+    }
 
     // An axle message with no train in the signal: kept, not weighed.
     let mut ghost = fixture_pass("benchmark").train;
@@ -754,6 +793,116 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     station.stop().await;
 }
 
+#[tokio::test(flavor = "multi_thread")]
+async fn a_pass_the_estimator_cannot_weigh_is_still_stored_published_once_and_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let pass = fixture_pass("benchmark");
+    let speed = pass.train.speed_mps;
+    // A bank over speeds the train does not run at: the estimator refuses the pass.
+    let (lo, hi) = if speed < 30.0 {
+        (35.0, 40.0)
+    } else {
+        (10.0, 15.0)
+    };
+    assert!(speed < lo - 2.0 || speed > hi + 2.0, "{speed} m/s");
+    let bank = bank_between(lo, hi);
+    let (blo, bhi) = bank.speed_range();
+    assert!(
+        (blo - lo).abs() < 1e-6 && (bhi - hi).abs() < 1e-6,
+        "{blo}..{bhi}"
+    );
+    let source = format!("test bank cut to {lo}–{hi} m/s");
+    let station = Station::start_with(test_config(), dir.path(), bank, &source).await;
+    let client = station.client().await;
+    let results = pass_results(&client, "demo").await.unwrap();
+
+    let opts = ReplayOptions {
+        start_ns: Some(service::now_ns()),
+        ..ReplayOptions::default()
+    };
+    let report = replay(&client, &pass, &opts).await.expect("replay");
+    let r = wait_for_result(&results, |r| report.is_result(r, true), WAIT)
+        .await
+        .expect("the station publishes the pass it cannot weigh");
+    assert_eq!(r.status, PassStatus::NotWeighed, "{:?}", r.not_weighed);
+    assert!(r.estimate.is_none());
+    assert_eq!(r.trigger, Trigger::AxleMessage);
+    let why = r
+        .not_weighed
+        .as_deref()
+        .expect("the reason it is not weighed");
+    // SpeedOutsideBank: the axle's speed, then the bank's range.
+    assert!(
+        why.contains(&format!(
+            " m/s, outside the basis bank ({blo} to {bhi} m/s)"
+        )),
+        "{why}"
+    );
+    let id = r.pass_id.clone();
+
+    // Recorded, with the result, after it went out.
+    let bytes = station.recording(&id).await;
+    assert_eq!(read_pass_from_bytes(&bytes).unwrap().channels.len(), 4);
+    let recorded: PassResult =
+        read_result(&dir.path().join("recordings").join(format!("{id}.mcap")))
+            .unwrap()
+            .expect("the recording carries the result");
+    assert_eq!(recorded, r);
+    // Stored, and served as published.
+    let (code, served) = station.get_json(&format!("/passes/{id}")).await;
+    assert_eq!(code, 200);
+    assert_eq!(served, serde_json::to_value(&r).unwrap());
+    assert_eq!(served["status"], "not-weighed");
+    assert_eq!(served["not_weighed"].as_str(), Some(why));
+    // Counted as a pass published not weighed, and as no other.
+    assert_eq!(
+        station
+            .wait_metric("railwim_passes_total", &[("status", "not-weighed")], 1)
+            .await,
+        1
+    );
+    assert_eq!(station.metrics.counter("railwim_passes_total", &[]), 1);
+    assert_eq!(
+        station
+            .metrics
+            .counter("railwim_output_failures_total", &[]),
+        0
+    );
+    assert_eq!(
+        station
+            .metric("railwim_passes_total", "status=\"not-weighed\"")
+            .await,
+        1.0
+    );
+
+    // Published once: a later pass's result comes after any repeat of this one (one
+    // publisher, one subscriber, in order), so what arrives before it is all there is.
+    let mut marker = pass.clone();
+    marker.train.train_id = "marker".into();
+    let opts = ReplayOptions {
+        start_ns: Some(service::now_ns().max(report.end_ns + 500_000_000)),
+        ..ReplayOptions::default()
+    };
+    let marker_report = replay(&client, &marker, &opts).await.expect("replay");
+    let repeats = std::cell::Cell::new(0);
+    let m = wait_for_result(
+        &results,
+        |x| {
+            repeats.set(repeats.get() + usize::from(x.pass_id == id));
+            marker_report.is_result(x, true)
+        },
+        WAIT,
+    )
+    .await
+    .expect("the next pass's result");
+    assert_ne!(m.pass_id, id);
+    assert_eq!(repeats.get(), 0, "{id} published more than once");
+    let _ = tokio::time::timeout(Duration::from_secs(2), client.close()).await;
+    station.stop().await;
+    let store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
+    assert_eq!(store.pass(&id).unwrap().as_ref(), Some(&r));
+}
+
 #[test]
 fn the_documented_schemas_are_the_generated_ones() {
     for (name, schema) in railwim::service::schemas::all() {
@@ -787,10 +936,10 @@ async fn a_pass_in_progress_at_shutdown_is_stored_flagged() {
         .await
         .unwrap();
     // Everything published has been taken in before the stop.
-    let sent = (report.samples) as f64;
+    let sent = report.samples as u64;
     assert_eq!(
         station
-            .wait_metric("railwim_samples_in_total", "", sent)
+            .wait_metric("railwim_samples_in_total", &[], sent)
             .await,
         sent
     );

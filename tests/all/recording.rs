@@ -286,7 +286,7 @@ fn file_embeds_schemas_channel_metadata_and_header() {
 fn schemas_are_generated_json_and_documented_by_file() {
     let doc = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/formats.md"))
         .expect("docs/formats.md");
-    let committed: Vec<&str> = railwim::io::schemas::all()
+    let committed: Vec<&str> = railwim::service::schemas::all()
         .into_iter()
         .map(|(file, _)| file)
         .collect();
@@ -294,7 +294,7 @@ fn schemas_are_generated_json_and_documented_by_file() {
         let name = s.name();
         let v: Value = serde_json::from_str(s.text()).unwrap_or_else(|e| panic!("{name}: {e}"));
         assert_eq!(v, s.schema(), "{name}");
-        assert_eq!(s.text(), railwim::io::schemas::file_text(&v), "{name}");
+        assert_eq!(s.text(), railwim::service::schemas::file_text(&v), "{name}");
         assert_eq!(v["type"], "object", "{name}");
         assert_eq!(v["title"], name);
         assert_eq!(v["$schema"], "https://json-schema.org/draft/2020-12/schema");

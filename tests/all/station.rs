@@ -85,6 +85,11 @@ fn a_reordered_duplicated_stream_assembles_into_the_same_pass() {
     let a = estimate(bank_10_40(), &pass, &config).unwrap();
     let b = estimate(bank_10_40(), &got.recording, &config).unwrap();
     for (x, y) in a.axles.iter().zip(&b.axles) {
+        eprintln!(
+            "axle {}: reassembled vs direct {:.2e}",
+            x.axle,
+            (x.wheel_load_n - y.wheel_load_n).abs() / x.wheel_load_n
+        );
         assert!(
             (x.wheel_load_n - y.wheel_load_n).abs() <= 1e-5 * x.wheel_load_n,
             "axle {}: {} vs {}",
@@ -171,4 +176,191 @@ fn an_offset_step_opens_one_strain_pass_that_ends() {
     assert!(p.flags.contains(&PassFlag::NoAxleMessage));
     let span_s = (p.window_end_ns - p.window_start_ns) as f64 * 1e-9;
     assert!(span_s < 40.0, "the pass spans {span_s} s");
+}
+
+/// The channel verdicts and the zero of the assembled pass.
+mod health {
+    use railwim::estimate::{estimate, EstimatorConfig};
+    use railwim::model::measurement::Uniform;
+    use railwim::pass::{PassRecording, Side};
+    use railwim::station::alarms::{AlarmConfig, SensorFault};
+    use railwim::station::health::{channel_faults, ChannelFault};
+    use railwim::station::passes::AssembledPass;
+
+    use super::{feed, long_pass};
+    use crate::estimate::bank_10_40;
+
+    /// `pass` fed through the assembler (reordered, duplicated) and closed.
+    fn assembled(pass: &PassRecording) -> AssembledPass {
+        let (mut asm, last) = feed(pass, |_, _, _| false);
+        let mut done = asm.poll(last);
+        assert_eq!(done.len(), 1);
+        done.remove(0)
+    }
+
+    fn index(pass: &PassRecording, point: &str, side: Side) -> usize {
+        pass.channels
+            .iter()
+            .position(|c| c.point == point && c.side == side)
+            .unwrap()
+    }
+
+    fn peak_to_peak(x: &[f64]) -> f64 {
+        let hi = x.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let lo = x.iter().cloned().fold(f64::INFINITY, f64::min);
+        hi - lo
+    }
+
+    /// The samples of channel `k` of `pass` from `from_ns` to `to_ns`.
+    fn stretch(pass: &PassRecording, k: usize, from_ns: u64, to_ns: u64) -> std::ops::Range<usize> {
+        let c = &pass.channels[k];
+        let at =
+            |t: u64| ((t.saturating_sub(c.start_ns)) as f64 * 1e-9 * c.sample_rate_hz) as usize;
+        at(from_ns)..at(to_ns).min(c.samples.len())
+    }
+
+    #[test]
+    fn a_dead_channel_is_named_and_one_just_above_the_limit_is_not() {
+        let cfg = AlarmConfig::default();
+        let pass = long_pass();
+        let k = index(&pass, "m1", Side::Left);
+        // The limit is a fraction of the median peak-to-peak of the four channels: with
+        // m1/left weak, that is m2's (the symmetric train gives both rails the same).
+        let m1 = peak_to_peak(&pass.channels[k].samples);
+        let m2 = peak_to_peak(&pass.channels[index(&pass, "m2", Side::Left)].samples);
+        let limit_scale = cfg.min_signal_ratio * m2 / m1;
+        println!("m1 {m1:.1} µε, m2 {m2:.1} µε peak to peak: dead below {limit_scale:.4} of m1");
+        let with_scale = |s: f64| {
+            let mut p = pass.clone();
+            p.channels[k].samples.iter_mut().for_each(|v| *v *= s);
+            channel_faults(&assembled(&p), &cfg)
+        };
+        // Healthy as simulated.
+        assert_eq!(with_scale(1.0), vec![]);
+        // An amplifier giving 1 % of the signal: dead, and only that channel.
+        let faults = with_scale(0.01);
+        println!("{faults:?}");
+        match &faults[..] {
+            [ChannelFault {
+                point,
+                side: Side::Left,
+                fault:
+                    SensorFault::Dead {
+                        peak_to_peak_ue,
+                        median_ue,
+                    },
+            }] if point == "m1" => {
+                assert!(
+                    (peak_to_peak_ue / (0.01 * m1) - 1.0).abs() < 0.01,
+                    "{peak_to_peak_ue}"
+                );
+                assert!((median_ue / m2 - 1.0).abs() < 0.01, "{median_ue}");
+            }
+            other => panic!("not one dead m1/left: {other:?}"),
+        }
+        // Just under the limit (5 % more signal than the dead threshold) and just over it.
+        assert_eq!(with_scale(1.05 * limit_scale), vec![]);
+        assert!(matches!(
+            &with_scale(0.95 * limit_scale)[..],
+            [ChannelFault { point, side: Side::Left, fault: SensorFault::Dead { .. } }] if point == "m1"
+        ));
+    }
+
+    #[test]
+    fn a_noisy_channel_is_named_and_one_just_under_the_limit_is_not() {
+        let cfg = AlarmConfig::default();
+        let pass = long_pass();
+        let k = index(&pass, "m2", Side::Right);
+        // The quiet stretch of the assembled pass: 2 s before the first axle's detector
+        // passage. Seeded uniform noise, of RMS `rms` exactly over that stretch, on the
+        // samples before the passage.
+        let first = pass.train.first_axle_time_ns;
+        let quiet = stretch(&pass, k, first - 2_000_000_000, first);
+        let before = stretch(&pass, k, 0, first);
+        let mut rng = Uniform::new(17, 1);
+        let mut noise: Vec<f64> = before.clone().map(|_| rng.centred(0.0, 1.0)).collect();
+        let q = &noise[quiet.clone()];
+        let mean = q.iter().sum::<f64>() / q.len() as f64;
+        let rms = (q.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / q.len() as f64).sqrt();
+        noise.iter_mut().for_each(|v| *v = (*v - mean) / rms);
+        let with_rms = |r: f64| {
+            let mut p = pass.clone();
+            for (x, n) in p.channels[k].samples[before.clone()].iter_mut().zip(&noise) {
+                *x += r * n;
+            }
+            channel_faults(&assembled(&p), &cfg)
+        };
+        let over = with_rms(1.2 * cfg.max_noise_ue);
+        println!("{over:?}");
+        match &over[..] {
+            [ChannelFault {
+                point,
+                side: Side::Right,
+                fault: SensorFault::Noisy { rms_ue, limit_ue },
+            }] if point == "m2" => {
+                assert_eq!(*limit_ue, cfg.max_noise_ue);
+                assert!(
+                    (rms_ue / (1.2 * cfg.max_noise_ue) - 1.0).abs() < 0.01,
+                    "{rms_ue}"
+                );
+            }
+            other => panic!("not one noisy m2/right: {other:?}"),
+        }
+        // Just under the limit: no fault.
+        assert_eq!(with_rms(0.95 * cfg.max_noise_ue), vec![]);
+    }
+
+    #[test]
+    fn a_thermal_offset_is_zeroed_from_the_quiet_stretch() {
+        let pass = long_pass();
+        let k = index(&pass, "m1", Side::Right);
+        let mut warm = pass.clone();
+        warm.channels[k].samples.iter_mut().for_each(|v| *v += 40.0);
+        let (cold, hot) = (assembled(&pass), assembled(&warm));
+        assert_eq!(channel_faults(&hot, &AlarmConfig::default()), vec![]);
+        // The raw window keeps the offset; the pass the estimator sees has it removed.
+        let quiet = stretch(&hot.recording, k, 0, hot.quiet_end_ns);
+        assert!(quiet.len() > 1900, "{quiet:?}");
+        let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+        // (The simulated signal itself is not quite nil there: the train is on its way.)
+        let raw = mean(&hot.raw.channels[k].samples[quiet.clone()]);
+        let raw_cold = mean(&cold.raw.channels[k].samples[quiet.clone()]);
+        let zeroed = mean(&hot.recording.channels[k].samples[quiet.clone()]);
+        println!(
+            "quiet stretch: raw mean {raw:.6} µε ({raw_cold:.6} µε without the offset), zeroed {zeroed:.2e} µε"
+        );
+        assert!((raw - raw_cold - 40.0).abs() < 1e-9, "{raw} vs {raw_cold}");
+        assert!(zeroed.abs() < 1e-9, "{zeroed}");
+        for (a, b) in hot.recording.channels[k]
+            .samples
+            .iter()
+            .zip(&cold.recording.channels[k].samples)
+        {
+            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+        }
+        // Weighed: the same loads as without the offset, while the offset left in place
+        // would be weighed as load.
+        let config = EstimatorConfig::default();
+        let (a, b) = (
+            estimate(bank_10_40(), &cold.recording, &config).unwrap(),
+            estimate(bank_10_40(), &hot.recording, &config).unwrap(),
+        );
+        let unzeroed = estimate(bank_10_40(), &warm, &config).unwrap();
+        let mut worst_unzeroed: f64 = 0.0;
+        for ((x, y), z) in a.axles.iter().zip(&b.axles).zip(&unzeroed.axles) {
+            assert!(
+                (x.wheel_load_n - y.wheel_load_n).abs() <= 1e-9 * x.wheel_load_n,
+                "axle {}: {} vs {}",
+                x.axle,
+                x.wheel_load_n,
+                y.wheel_load_n
+            );
+            worst_unzeroed = worst_unzeroed.max((z.right_n / x.right_n - 1.0).abs());
+        }
+        println!(
+            "the offset left in: right wheel loads off by up to {:.2} %",
+            100.0 * worst_unzeroed
+        );
+        assert!(worst_unzeroed > 0.01, "{worst_unzeroed}");
+    }
 }

@@ -78,13 +78,14 @@ fn problem_wagons_raise_their_alarms_and_the_reference_wagon_none() {
         else {
             unreachable!()
         };
+        eprintln!("overloaded axle: {mass_t:.4} t ± {u_t:.4} t");
         assert!(
-            (mass_t - 26.2).abs() < 0.1 && *u_t < 0.05 && *limit_t == 22.5,
+            (mass_t - 26.2).abs() < 0.04 && *u_t < 0.004 && *limit_t == 22.5,
             "{a:?}"
         );
     }
     assert!(of(5).any(
-        |a| matches!(a, Alarm::VehicleOverMass { mass_t, .. } if (mass_t - 104.8).abs() < 0.3)
+        |a| matches!(a, Alarm::VehicleOverMass { mass_t, .. } if (mass_t - 104.8).abs() < 0.15)
     ));
     // On a category E line the reference wagon (20 t per axle) is still fine and the
     // overloaded one still alarms.

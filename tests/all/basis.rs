@@ -60,7 +60,11 @@ fn bank_reproduces_the_fictitious_load_at_grid_and_between_grid_speeds() {
     let want = direct(&bank.params, 60.3, 15.0, &rel);
     for (r, w) in rel.iter().zip(&want) {
         let got = bank.eval(0, 15.0, *r).unwrap();
-        assert!((got - w).abs() < 0.05, "rel {r}: bank {got} vs direct {w}");
+        eprintln!(
+            "grid speed, rel {r}: |bank - direct| {:.4} µε",
+            (got - w).abs()
+        );
+        assert!((got - w).abs() < 0.008, "rel {r}: bank {got} vs direct {w}");
     }
     // Peak near the point, of the size the model gives for N_f = 65 kN at mid-bay.
     let peak = bank.eval(0, 15.0, 0.02).unwrap();
@@ -69,6 +73,10 @@ fn bank_reproduces_the_fictitious_load_at_grid_and_between_grid_speeds() {
     let want = direct(&bank.params, 65.1, 12.5, &rel);
     for (r, w) in rel.iter().zip(&want) {
         let got = bank.eval(1, 12.5, *r).unwrap();
+        eprintln!(
+            "12.5 m/s, rel {r}: |bank - direct| {:.4} µε",
+            (got - w).abs()
+        );
         assert!(
             (got - w).abs() < 0.3,
             "rel {r}: bank {got} vs direct {w} at 12.5 m/s"
@@ -80,6 +88,7 @@ fn bank_reproduces_the_fictitious_load_at_grid_and_between_grid_speeds() {
     // wake behind the load, from the Rayleigh and sleeper damping, is the larger side).
     for rel in [-2.9, 2.9] {
         let far = bank.eval(0, 15.0, rel).unwrap();
+        eprintln!("rel {rel}: {:.5} of the peak", far.abs() / peak);
         assert!(far.abs() < 0.01 * peak, "rel {rel}: {far} µε");
     }
 }

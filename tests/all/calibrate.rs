@@ -155,7 +155,7 @@ fn one_known_pass_at_one_speed_calibrates_a_perturbed_track_for_other_speeds_and
         100.0 * r.max_error_after
     );
     assert!(r.max_error_before > 0.02, "{r:?}");
-    assert!(r.max_error_after <= 0.005, "{r:?}");
+    assert!(r.max_error_after <= 0.003, "{r:?}");
     let after_config = EstimatorConfig {
         cutoff_hz: cal.cutoff_hz,
         ..chain()
@@ -256,7 +256,7 @@ fn channel_gains_of_three_percent_are_recovered() {
             100.0 * g.u
         );
         assert!(
-            (g.sensitivity - (1.0 + e)).abs() <= 0.003,
+            (g.sensitivity - (1.0 + e)).abs() <= 8e-4,
             "{}.{}: {} for {}",
             g.point,
             g.side,
@@ -270,7 +270,7 @@ fn channel_gains_of_three_percent_are_recovered() {
         .find(|p| p.key == "basis.track.sleeper_stiffness")
         .unwrap();
     println!("K_t {:.4e} ± {:.2e} (true 6e7)", k.value, k.u);
-    assert!((k.value / 6.0e7 - 1.0).abs() < 0.02, "{k:?}");
+    assert!((k.value / 6.0e7 - 1.0).abs() < 0.0015, "{k:?}");
 }
 
 /// The refusal of a uniform-track calibration that must be refused.
@@ -370,6 +370,22 @@ mod command {
         path.to_str().unwrap().to_string()
     }
 
+    /// Gain errors of the scaled copies, per channel (m1 left/right, m2 left/right): of one
+    /// sign on each point, so that averaging the rails does not hide them.
+    const SCALED: [(&str, f64); 4] = [("m1", 0.04), ("m1", 0.03), ("m2", 0.03), ("m2", 0.04)];
+
+    /// A fixture pass with its channels reading [`SCALED`] off, written to `dir`.
+    fn scaled(dir: &std::path::Path, name: &str) -> String {
+        let mut pass = read_pass(&fixture(&format!("passes/{name}.mcap"))).unwrap();
+        for (c, (point, e)) in pass.channels.iter_mut().zip(SCALED) {
+            assert_eq!(c.point, point);
+            c.samples.iter_mut().for_each(|v| *v *= 1.0 + e);
+        }
+        let path = dir.join(format!("{name}-scaled.mcap"));
+        railwim::io::recording::write_pass(&path, &pass, &Default::default()).unwrap();
+        path.to_str().unwrap().to_string()
+    }
+
     fn known(dir: &std::path::Path, drop_axle: bool) -> String {
         known_of(dir, "benchmark", drop_axle)
     }
@@ -377,18 +393,24 @@ mod command {
     #[test]
     fn calibrate_writes_a_fragment_that_serve_and_estimate_take() {
         let dir = tempfile::tempdir().unwrap();
-        // Two reference passes, two trains, two speeds (12 and 15 m/s), fitted jointly.
+        // Two reference passes, two trains, two speeds (12 and 15 m/s), fitted jointly;
+        // their channels read 3–4 % high, as does the pass weighed afterwards.
         let (a, b) = (
             known_of(dir.path(), "unbalanced-wagon", false),
             known_of(dir.path(), "overloaded-wagon", false),
+        );
+        let (ra, rb, weighed) = (
+            scaled(dir.path(), "unbalanced-wagon"),
+            scaled(dir.path(), "overloaded-wagon"),
+            scaled(dir.path(), "benchmark"),
         );
         let out = dir.path().join("calibrated.toml");
         let run = railwim(&[
             "calibrate",
             "--pass",
-            "fixtures/passes/unbalanced-wagon.mcap",
+            &ra,
             "--pass",
-            "fixtures/passes/overloaded-wagon.mcap",
+            &rb,
             "--loads",
             &a,
             "--loads",
@@ -421,22 +443,36 @@ mod command {
             record.at
         );
         assert_eq!(record.gains.len(), 4);
-        assert!(config
-            .layout
-            .points
-            .iter()
-            .all(|p| (p.left.gain - 1.0).abs() < 0.05));
-        // estimate weighs with it.
-        let est = railwim(&[
-            "estimate",
-            PASS,
-            "--config",
-            out.to_str().unwrap(),
-            "--json",
-        ]);
-        assert!(est.status.success(), "{}", stderr(&est));
-        let v: serde_json::Value = serde_json::from_slice(&est.stdout).unwrap();
-        assert!(v["e_max"].as_f64().unwrap() < 0.05, "{v}");
+        // The gains found are the ones applied (uncalibrated, they would be 3–4 % off).
+        for (g, (point, e)) in record.gains.iter().zip(SCALED) {
+            assert_eq!(g.point, point);
+            println!(
+                "{}.{}: applied {:+.2} %, found {:+.3} %",
+                g.point,
+                g.side,
+                100.0 * e,
+                100.0 * (g.sensitivity - 1.0)
+            );
+            assert!((g.sensitivity - (1.0 + e)).abs() < 0.008, "{g:?}");
+        }
+        // estimate weighs with it, far better than without.
+        let e_max = |extra: &[&str]| {
+            let mut args = vec!["estimate", weighed.as_str(), "--json"];
+            args.extend_from_slice(extra);
+            let est = railwim(&args);
+            assert!(est.status.success(), "{}", stderr(&est));
+            let v: serde_json::Value = serde_json::from_slice(&est.stdout).unwrap();
+            v["e_max"].as_f64().unwrap()
+        };
+        let before = e_max(&[]);
+        let after = e_max(&["--config", out.to_str().unwrap()]);
+        println!(
+            "benchmark read 3–4 % high: max |e| {:.3} % uncalibrated, {:.3} % calibrated",
+            100.0 * before,
+            100.0 * after
+        );
+        assert!(after < before / 10.0, "{after} vs {before}");
+        assert!(after < 0.025, "{after}");
     }
 
     #[test]

@@ -126,6 +126,17 @@ fn both_methods_weigh_the_benchmark_train_within_0_1_percent() {
         let worst = e_max(&est, &sim.recording);
         assert!(worst <= 1e-3, "{method}: max |e| = {} %", 100.0 * worst);
         // A symmetric train: each rail alone gives the same wheel loads.
+        eprintln!(
+            "{method}: worst |left - right| / left {:.2e}, worst u / N {:.2e}",
+            est.axles
+                .iter()
+                .map(|a| (a.left_n - a.right_n).abs() / a.left_n)
+                .fold(0.0, f64::max),
+            est.axles
+                .iter()
+                .map(|a| a.wheel_load_u_n / a.wheel_load_n)
+                .fold(0.0, f64::max)
+        );
         for a in &est.axles {
             assert!((a.left_n - a.right_n).abs() <= 1e-9 * a.left_n);
             assert!(a.wheel_load_u_n > 0.0 && a.wheel_load_u_n < 0.01 * a.wheel_load_n);
@@ -245,7 +256,7 @@ fn without_strain_noise_the_default_method_stays_within_0_5_percent() {
 }
 
 #[test]
-fn a_braking_train_is_weighed_within_1_percent_with_per_axle_timing() {
+fn a_braking_train_is_weighed_within_0_05_percent_with_per_axle_timing() {
     use railwim::estimate::trajectory::Timing;
     // 20 m/s at t = 0, braking at 0.5 m/s² through the station, no disturbances.
     let sim = simulate_benchmark(
@@ -281,7 +292,7 @@ fn a_braking_train_is_weighed_within_1_percent_with_per_axle_timing() {
             est.flags
         );
     }
-    assert!(worst[0] <= 0.01, "per-axle timing: {} %", 100.0 * worst[0]);
+    assert!(worst[0] <= 5e-4, "per-axle timing: {} %", 100.0 * worst[0]);
     assert!(
         worst[1] > 5.0 * worst[0],
         "constant speed {} vs per-axle {}",
@@ -459,27 +470,44 @@ fn each_rail_fitted_alone_gives_the_wheel_loads_of_an_unbalanced_wagon() {
     let est = estimate(bank_10_40(), &sim.recording, &EstimatorConfig::default()).unwrap();
     let truth = sim.recording.truth.as_ref().unwrap();
     println!("axle   left N (true)    right N (true)");
+    eprintln!(
+        "worst wheel error {:.2e}, worst |N̂ - mean of rails| / N̂ {:.2e}, worst |left share - 0.6| {:.2e}",
+        est.axles
+            .iter()
+            .zip(&truth.axles)
+            .map(|(a, t)| ((a.left_n - t.left_n).abs() / t.left_n)
+                .max((a.right_n - t.right_n).abs() / t.right_n))
+            .fold(0.0, f64::max),
+        est.axles
+            .iter()
+            .map(|a| (a.wheel_load_n - 0.5 * (a.left_n + a.right_n)).abs() / a.wheel_load_n)
+            .fold(0.0, f64::max),
+        est.axles[8..]
+            .iter()
+            .map(|a| (a.left_n / (a.left_n + a.right_n) - 0.6).abs())
+            .fold(0.0, f64::max)
+    );
     for (a, t) in est.axles.iter().zip(&truth.axles) {
         println!(
             "{:>4} {:>9.0} ({:>6.0}) {:>9.0} ({:>6.0})",
             a.axle, a.left_n, t.left_n, a.right_n, t.right_n
         );
         assert!(
-            (a.left_n - t.left_n).abs() <= 2e-3 * t.left_n,
+            (a.left_n - t.left_n).abs() <= 8e-4 * t.left_n,
             "axle {} left",
             a.axle
         );
         assert!(
-            (a.right_n - t.right_n).abs() <= 2e-3 * t.right_n,
+            (a.right_n - t.right_n).abs() <= 8e-4 * t.right_n,
             "axle {} right",
             a.axle
         );
         // N̂ of the averaged signal is the mean of the two rails' fits (the fit is linear).
-        assert!((a.wheel_load_n - 0.5 * (a.left_n + a.right_n)).abs() <= 1e-6 * a.wheel_load_n);
+        assert!((a.wheel_load_n - 0.5 * (a.left_n + a.right_n)).abs() <= 1e-12 * a.wheel_load_n);
     }
     // The bogie wagon's axles carry 60 % on the left.
     for a in &est.axles[8..] {
-        assert!((a.left_n / (a.left_n + a.right_n) - 0.6).abs() < 2e-3);
+        assert!((a.left_n / (a.left_n + a.right_n) - 0.6).abs() < 3e-5);
     }
 }
 
@@ -674,7 +702,7 @@ fn accelerating_and_braking_trains_are_weighed_from_detector_times_alone() {
             100.0 * worst[1],
             100.0 * worst[2]
         );
-        assert!(worst[0] <= 0.005, "detector times: {} %", 100.0 * worst[0]);
+        assert!(worst[0] <= 0.0015, "detector times: {} %", 100.0 * worst[0]);
         assert!(worst[1] > 10.0 * worst[0], "constant speed {}", worst[1]);
         // Held speeds misplace each axle by ½·a·τ², τ the 0.2–1 s between the detector
         // (55 m) and the points (60.3–65.1 m): a few centimetres, per cent in the loads.
@@ -782,13 +810,18 @@ fn a_train_running_down_gets_the_same_loads_on_the_same_wheels() {
         ] {
             worst = worst.max((est - want).abs() / want);
         }
-        assert!((u.wheel_load_n - d.wheel_load_n).abs() <= 1e-3 * u.wheel_load_n);
+        eprintln!(
+            "axle {}: |up - down| / up {:.2e}",
+            u.axle,
+            (u.wheel_load_n - d.wheel_load_n).abs() / u.wheel_load_n
+        );
+        assert!((u.wheel_load_n - d.wheel_load_n).abs() <= 3e-6 * u.wheel_load_n);
     }
     println!(
         "up and down, every wheel: worst {:.3} % of its true load",
         100.0 * worst
     );
-    assert!(worst <= 0.005, "{} %", 100.0 * worst);
+    assert!(worst <= 0.001, "{} %", 100.0 * worst);
     // The wagon's heavy side is its left, whichever way it runs.
     assert!(ed.axles[4].left_n > 1.4 * ed.axles[4].right_n);
 }
@@ -819,6 +852,12 @@ fn the_strain_signals_refine_the_detectors_axle_positions_and_flag_a_wrong_detec
         let off = estimate(bank, &sim.recording, &c).unwrap();
         assert_eq!(on.position_corrections_m.len(), 12);
         assert!(off.position_corrections_m.is_empty());
+        eprintln!(
+            "seed {seed}: largest position correction {:.4} m",
+            on.position_corrections_m
+                .iter()
+                .fold(0.0f64, |m, d| m.max(d.abs()))
+        );
         assert!(on.position_corrections_m.iter().all(|d| d.abs() < 0.015));
         println!(
             "seed {seed}: max |e| {:.3} % refined, {:.3} % from the message",
@@ -844,10 +883,11 @@ fn the_strain_signals_refine_the_detectors_axle_positions_and_flag_a_wrong_detec
     );
     sim.recording.train.reference_position_m += 0.1;
     let est = estimate(bank, &sim.recording, &EstimatorConfig::default()).unwrap();
+    eprintln!("detector 10 cm off: flags {:?}", est.flags);
     assert!(
         est.flags
             .iter()
-            .any(|f| matches!(f, railwim::estimate::Flag::DetectorMismatch { shift_m, .. } if (shift_m + 0.1).abs() < 0.02)),
+            .any(|f| matches!(f, railwim::estimate::Flag::DetectorMismatch { shift_m, .. } if (shift_m + 0.1).abs() < 1.5e-4)),
         "{:?} {:?}",
         est.flags,
         est.position_corrections_m
@@ -910,11 +950,7 @@ fn the_strain_gives_each_axles_arrival_at_each_point_and_its_speed_through_the_s
         );
         // Noise-free within a millimetre of travel; with Table 6 strain noise each point's
         // rows alone carry less (centimetres; the joint correction is the better one).
-        let (limit_x, limit_v) = if noise {
-            (0.02, 0.005)
-        } else {
-            (0.001, 0.0005)
-        };
+        let (limit_x, limit_v) = if noise { (0.02, 0.005) } else { (0.0005, 3e-5) };
         assert!(worst_t * v0 < limit_x, "arrivals {} ms", 1e3 * worst_t);
         assert!(worst_v < limit_v, "speed {} %", 100.0 * worst_v);
     }

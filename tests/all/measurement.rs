@@ -210,6 +210,10 @@ fn uniform_centred_range_and_mean() {
         // The spread is that of a uniform distribution, not a narrower one.
         let var = x.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / (n - 1) as f64;
         let want = amp * amp / 12.0;
+        eprintln!(
+            "U[{mean}, {amp}/2]: variance off by {:.2e}",
+            rel_err(var, want)
+        );
         assert!(rel_err(var, want) < 0.02, "variance {var}, want {want}");
     }
 }

@@ -69,6 +69,7 @@ fn freight_train_static_equilibrium_and_a_short_run_on_a_long_track() {
     let st = static_equilibrium(&track, train.half_vehicles(side), &train.axles, &x).unwrap();
     let rigid = train.static_wheel_loads(side);
     for (k, (f, q)) in st.contact_forces.iter().zip(&rigid).enumerate() {
+        eprintln!("axle {}: static {:.2e}", k + 1, rel_err(*f, *q));
         assert!(
             rel_err(*f, *q) < 2e-3,
             "axle {}: {f} on the track vs {q} rigid",
@@ -94,6 +95,14 @@ fn freight_train_static_equilibrium_and_a_short_run_on_a_long_track() {
     };
     let out = run(&req, &mut |_| {}).unwrap();
     for (k, forces) in out.contact.iter().enumerate() {
+        eprintln!(
+            "axle {}: dynamic worst {:.2e}",
+            k + 1,
+            forces
+                .iter()
+                .map(|f| rel_err(*f, rigid[k]))
+                .fold(0.0, f64::max)
+        );
         for f in forces {
             assert!(
                 rel_err(*f, rigid[k]) < 0.05,

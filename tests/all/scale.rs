@@ -71,7 +71,7 @@ fn freight_train_static_equilibrium_and_a_short_run_on_a_long_track() {
     for (k, (f, q)) in st.contact_forces.iter().zip(&rigid).enumerate() {
         eprintln!("axle {}: static {:.2e}", k + 1, rel_err(*f, *q));
         assert!(
-            rel_err(*f, *q) < 2e-3,
+            rel_err(*f, *q) < 1e-12,
             "axle {}: {f} on the track vs {q} rigid",
             k + 1
         );
@@ -105,7 +105,7 @@ fn freight_train_static_equilibrium_and_a_short_run_on_a_long_track() {
         );
         for f in forces {
             assert!(
-                rel_err(*f, rigid[k]) < 0.05,
+                rel_err(*f, rigid[k]) < 0.02,
                 "axle {}: {f} vs {}",
                 k + 1,
                 rigid[k]

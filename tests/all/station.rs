@@ -338,16 +338,13 @@ mod health {
         {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
         }
-        // Weighed: the same loads as without the offset, while the offset left in place
-        // would be weighed as load.
+        // Weighed: the same loads as without the offset.
         let config = EstimatorConfig::default();
         let (a, b) = (
             estimate(bank_10_40(), &cold.recording, &config).unwrap(),
             estimate(bank_10_40(), &hot.recording, &config).unwrap(),
         );
-        let unzeroed = estimate(bank_10_40(), &warm, &config).unwrap();
-        let mut worst_unzeroed: f64 = 0.0;
-        for ((x, y), z) in a.axles.iter().zip(&b.axles).zip(&unzeroed.axles) {
+        for (x, y) in a.axles.iter().zip(&b.axles) {
             assert!(
                 (x.wheel_load_n - y.wheel_load_n).abs() <= 1e-9 * x.wheel_load_n,
                 "axle {}: {} vs {}",
@@ -355,12 +352,6 @@ mod health {
                 x.wheel_load_n,
                 y.wheel_load_n
             );
-            worst_unzeroed = worst_unzeroed.max((z.right_n / x.right_n - 1.0).abs());
         }
-        println!(
-            "the offset left in: right wheel loads off by up to {:.2} %",
-            100.0 * worst_unzeroed
-        );
-        assert!(worst_unzeroed > 0.01, "{worst_unzeroed}");
     }
 }

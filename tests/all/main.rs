@@ -14,5 +14,5 @@ mod scale;
 mod service;
 mod simulate;
 mod statics;
-mod structure;
 mod station;
+mod structure;

@@ -40,7 +40,12 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
 /// The top-level module a file under `src/` belongs to (None for lib.rs and main.rs).
 fn module_of(file: &Path) -> Option<String> {
     let rel = file.strip_prefix(src()).unwrap();
-    let first = rel.components().next()?.as_os_str().to_string_lossy().to_string();
+    let first = rel
+        .components()
+        .next()?
+        .as_os_str()
+        .to_string_lossy()
+        .to_string();
     let name = first.strip_suffix(".rs").unwrap_or(&first).to_string();
     (name != "lib" && name != "main").then_some(name)
 }
@@ -94,8 +99,8 @@ fn no_module_imports_a_layer_above_its_own() {
 
 #[test]
 fn the_readme_layout_table_names_every_module_of_the_tree() {
-    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md"))
-        .unwrap();
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
     let rows: BTreeMap<String, String> = readme
         .lines()
         .filter_map(|l| l.strip_prefix("| `src/"))
@@ -106,7 +111,10 @@ fn the_readme_layout_table_names_every_module_of_the_tree() {
         .collect();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     for path in rows.keys() {
-        assert!(root.join(path).exists(), "README names {path}, which is not in the tree");
+        assert!(
+            root.join(path).exists(),
+            "README names {path}, which is not in the tree"
+        );
     }
     let mut files = Vec::new();
     rust_files(&src(), &mut files);
@@ -139,5 +147,8 @@ fn the_readme_layout_table_names_every_module_of_the_tree() {
             missing.push(rel);
         }
     }
-    assert!(missing.is_empty(), "not in README's layout table: {missing:?}");
+    assert!(
+        missing.is_empty(),
+        "not in README's layout table: {missing:?}"
+    );
 }

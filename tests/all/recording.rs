@@ -494,7 +494,8 @@ fn every_message_of_a_file_with_missing_samples_is_valid_under_its_embedded_sche
     let mut numbers_only = strain.clone();
     numbers_only["properties"]["samples"]["items"] = json!({ "type": "number" });
     assert!(validate(&numbers_only, &numbers_only, &batch, "batch").is_err());
-    let edits: [(&str, fn(&mut Value)); 5] = [
+    type Edit = (&'static str, fn(&mut Value));
+    let edits: [Edit; 5] = [
         ("a string sample", |b| b["samples"][1] = json!("1.5")),
         ("a zero rate", |b| b["sample_rate_hz"] = json!(0.0)),
         ("a negative seq", |b| b["seq"] = json!(-1)),

@@ -653,7 +653,9 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     .await;
 
     // Each counter, waited for on the station's events, is what the messages above count.
-    let counted: [(&str, &[(&str, &str)], u64); 11] = [
+    /// A counter, its labels and its expected count.
+    type Counted = (&'static str, &'static [(&'static str, &'static str)], u64);
+    let counted: [Counted; 11] = [
         (
             "railwim_messages_rejected_total",
             &[("reason", "malformed")],

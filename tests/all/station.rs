@@ -1,7 +1,7 @@
 //! The station's pass assembly: batches in any order, duplicated, with the axle message
 //! in the middle of the stream, make the same pass the estimator weighs the same.
 
-use railwim::estimate::{estimate, EstimatorConfig};
+use railwim::estimate::{estimate, EstimatorConfig, PassEstimate};
 use railwim::io::recording::strain_batches;
 use railwim::layout::LayoutSection;
 use railwim::model::simulate::SimulationSpec;
@@ -90,14 +90,8 @@ fn a_reordered_duplicated_stream_assembles_into_the_same_pass() {
             x.axle,
             (x.wheel_load_n - y.wheel_load_n).abs() / x.wheel_load_n
         );
-        assert!(
-            (x.wheel_load_n - y.wheel_load_n).abs() <= 1e-5 * x.wheel_load_n,
-            "axle {}: {} vs {}",
-            x.axle,
-            x.wheel_load_n,
-            y.wheel_load_n
-        );
     }
+    assert_same_loads(&a, &b, 1e-5);
 }
 
 #[test]
@@ -187,7 +181,7 @@ mod health {
     use railwim::station::health::{channel_faults, ChannelFault};
     use railwim::station::passes::AssembledPass;
 
-    use super::{feed, long_pass};
+    use super::{assert_same_loads, feed, long_pass};
     use crate::estimate::bank_10_40;
 
     /// `pass` fed through the assembler (reordered, duplicated) and closed.
@@ -344,14 +338,19 @@ mod health {
             estimate(bank_10_40(), &cold.recording, &config).unwrap(),
             estimate(bank_10_40(), &hot.recording, &config).unwrap(),
         );
-        for (x, y) in a.axles.iter().zip(&b.axles) {
-            assert!(
-                (x.wheel_load_n - y.wheel_load_n).abs() <= 1e-9 * x.wheel_load_n,
-                "axle {}: {} vs {}",
-                x.axle,
-                x.wheel_load_n,
-                y.wheel_load_n
-            );
-        }
+        assert_same_loads(&a, &b, 1e-9);
+    }
+}
+
+/// Every axle's wheel load of `b` within `rel` of `a`'s.
+fn assert_same_loads(a: &PassEstimate, b: &PassEstimate, rel: f64) {
+    for (x, y) in a.axles.iter().zip(&b.axles) {
+        assert!(
+            (x.wheel_load_n - y.wheel_load_n).abs() <= rel * x.wheel_load_n,
+            "axle {}: {} vs {}",
+            x.axle,
+            x.wheel_load_n,
+            y.wheel_load_n
+        );
     }
 }

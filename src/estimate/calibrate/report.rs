@@ -296,15 +296,12 @@ impl<'a> Problem<'a> {
             }
             let rel = g.u / g.sensitivity;
             if rel > settings.max_gain_uncertainty {
-                return Err(CalibrationError::IllConditioned {
-                    parameter: format!("the gain of {}.{}", g.point, g.side),
-                    why: format!(
-                        "is not determined by the reference passes (standard uncertainty {:.2} %, \
-                         limit {:.2} %)",
-                        100.0 * rel,
-                        100.0 * settings.max_gain_uncertainty
-                    ),
-                });
+                return Err(not_determined(
+                    format!("the gain of {}.{}", g.point, g.side),
+                    rel,
+                    settings.max_gain_uncertainty,
+                    2,
+                ));
             }
         }
         Ok(())
@@ -316,15 +313,12 @@ impl<'a> Problem<'a> {
         for f in fitted.iter().filter(|f| !f.prior) {
             let rel = f.u / f.value;
             if rel > settings.max_parameter_uncertainty {
-                return Err(CalibrationError::IllConditioned {
-                    parameter: f.key.clone(),
-                    why: format!(
-                        "is not determined by the reference passes (standard uncertainty {:.1} %, \
-                         limit {:.1} %)",
-                        100.0 * rel,
-                        100.0 * settings.max_parameter_uncertainty
-                    ),
-                });
+                return Err(not_determined(
+                    f.key.clone(),
+                    rel,
+                    settings.max_parameter_uncertainty,
+                    1,
+                ));
             }
         }
         Ok(())
@@ -472,4 +466,20 @@ pub fn apply_sensitivities(pass: &PassRecording, gains: &[FittedGain]) -> PassRe
         }
     }
     out
+}
+
+/// The refusal of `parameter`, whose relative uncertainty `rel` exceeds `limit` (shown in
+/// per cent with `digits` decimals).
+fn not_determined(parameter: String, rel: f64, limit: f64, digits: usize) -> CalibrationError {
+    CalibrationError::IllConditioned {
+        parameter,
+        why: format!(
+            "is not determined by the reference passes (standard uncertainty {:.*} %, \
+             limit {:.*} %)",
+            digits,
+            100.0 * rel,
+            digits,
+            100.0 * limit
+        ),
+    }
 }

@@ -382,12 +382,7 @@ fn lerp_at(x: &[f64], f: f64) -> f64 {
 /// FNV-1a over the canonical JSON of the parameters and the points.
 pub fn parameter_hash(params: &BasisParams, points: &[f64]) -> u64 {
     let text = serde_json::to_string(&(params, points)).unwrap_or_default();
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
+    fnv1a(text.as_bytes())
 }
 
 /// Errors reading, writing or matching a stored bank.
@@ -415,8 +410,21 @@ pub enum BankFileError {
 }
 
 /// File magic and version of the bank format: the magic, a little-endian u64 header
-/// length, the JSON header, then the strain values as little-endian f64.
-const MAGIC: &[u8; 8] = b"RWBASIS1";
+/// length, the JSON header, the strain values as little-endian f64, then a little-endian
+/// u64 FNV-1a checksum of everything before it. The parameter hash names what the bank
+/// was built for; the checksum says the file still holds what was written (a flipped
+/// byte or a zeroed block is refused, and the station rebuilds its bank).
+const MAGIC: &[u8; 8] = b"RWBASIS2";
+
+/// FNV-1a, 64 bit, over `bytes`.
+pub fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
 
 #[derive(Serialize, Deserialize)]
 struct BankHeader {
@@ -444,13 +452,15 @@ impl BasisBank {
             hash: self.hash,
         })
         .map_err(|e| io("encode", std::io::Error::other(e)))?;
-        let mut bytes = Vec::with_capacity(16 + header.len() + 8 * self.strain.len());
+        let mut bytes = Vec::with_capacity(24 + header.len() + 8 * self.strain.len());
         bytes.extend_from_slice(MAGIC);
         bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
         bytes.extend_from_slice(&header);
         for v in &self.strain {
             bytes.extend_from_slice(&v.to_le_bytes());
         }
+        let sum = fnv1a(&bytes);
+        bytes.extend_from_slice(&sum.to_le_bytes());
         let mut tmp = path.as_os_str().to_owned();
         tmp.push(".partial");
         let tmp = std::path::PathBuf::from(tmp);
@@ -460,7 +470,8 @@ impl BasisBank {
         std::fs::rename(&tmp, path).map_err(|e| io("rename", e))
     }
 
-    /// Reads a bank written by [`BasisBank::save`], checking its structure and hash.
+    /// Reads a bank written by [`BasisBank::save`], checking its checksum, structure and
+    /// parameter hash.
     pub fn load(path: &std::path::Path) -> Result<BasisBank, BankFileError> {
         let p = path.display().to_string();
         let bytes = std::fs::read(path).map_err(|source| BankFileError::Io {
@@ -472,8 +483,16 @@ impl BasisBank {
             path: p.clone(),
             why,
         };
-        if bytes.len() < 16 || &bytes[..8] != MAGIC {
+        if bytes.len() < 24 || &bytes[..8] != MAGIC {
             return Err(BankFileError::NotABank { path: p.clone() });
+        }
+        let (bytes, sum) = bytes.split_at(bytes.len() - 8);
+        let mut s = [0u8; 8];
+        s.copy_from_slice(sum);
+        if u64::from_le_bytes(s) != fnv1a(bytes) {
+            return Err(corrupt(
+                "its checksum does not match its contents (a damaged file)".into(),
+            ));
         }
         let mut n = [0u8; 8];
         n.copy_from_slice(&bytes[8..16]);

@@ -144,6 +144,20 @@ fn bank_file_round_trips_and_refuses_damage_and_other_parameters() {
     let f = dir.path().join("flipped.rwb");
     std::fs::write(&f, &flipped).unwrap();
     assert!(BasisBank::load(&f).is_err());
+    // In the strain values, which the parameter hash does not cover: four bytes flipped
+    // (a sign and exponent bit each, still finite), and a block of zeros.
+    let data = bytes.len() - 8 * bank.strain.len() - 8;
+    let mut signs = bytes.clone();
+    (0..4).for_each(|k| signs[data + 8 * k + 7] ^= 0x80);
+    let mut zeroed = bytes.clone();
+    zeroed[data + 64..data + 64 + 4096].fill(0);
+    for damaged in [signs, zeroed] {
+        std::fs::write(&f, &damaged).unwrap();
+        match BasisBank::load(&f) {
+            Err(BankFileError::Corrupt { why, .. }) => assert!(why.contains("checksum"), "{why}"),
+            r => panic!("a damaged bank loaded: {:?}", r.map(|b| b.hash)),
+        }
+    }
     let other_file = dir.path().join("other.rwb");
     std::fs::write(&other_file, b"PAR1 not a bank").unwrap();
     assert!(matches!(

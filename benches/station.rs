@@ -10,9 +10,16 @@
 //!   holding it) to the pass message arriving here, and the station's own latency (pass
 //!   complete to result published, its `railwim_pass_latency_seconds`).
 //!
+//! - the station's resident memory (VmRSS) once the first pass is out and at the end,
+//!   with its range in between, sampled every 5 s; and the counters at both times.
+//!
 //! `RAILWIM_BENCH_SECONDS` sets the streaming time (default 40 s), `RAILWIM_BENCH_RATE`
-//! the sample rate (default 10000 Hz) and `RAILWIM_BENCH_LAYOUT` the layout (default
-//! `nine-point`; `two-point` with 1000 Hz is the paper's validation station).
+//! the sample rate (default 10000 Hz), `RAILWIM_BENCH_LAYOUT` the layout (default
+//! `nine-point`; `two-point` with 1000 Hz is the paper's validation station) and
+//! `RAILWIM_BENCH_TRAIN_EVERY_S` the time from one train's start to the next (default:
+//! 3 s after the previous pass). The soak of #12 is
+//! `RAILWIM_BENCH_SECONDS=600 RAILWIM_BENCH_TRAIN_EVERY_S=20 cargo bench --bench station`.
+//! The station runs its default `max_pass_s` (600 s), so its history is the full size.
 
 use std::io::{Read, Write};
 use std::process::{Command, Stdio};
@@ -59,6 +66,46 @@ fn cpu_seconds(pid: u32) -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
+/// Resident memory of a process, MiB.
+fn rss_mib(pid: u32) -> f64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse::<f64>().ok())
+        .map_or(f64::NAN, |kib| kib / 1024.0)
+}
+
+/// The counters a soak compares at its start and end.
+fn counters(metrics: &str) -> String {
+    [
+        "railwim_samples_in_total",
+        "railwim_input_dropped_total",
+        "railwim_messages_rejected_total",
+        "railwim_passes_total",
+        "railwim_output_failures_total",
+        "railwim_results_lost_total",
+    ]
+    .iter()
+    .map(|n| {
+        format!(
+            "{}={}",
+            n.trim_start_matches("railwim_"),
+            metric(metrics, n)
+        )
+    })
+    .collect::<Vec<_>>()
+    .join(" ")
+}
+
+/// The `q` quantile of sorted values.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
 fn metric(text: &str, name: &str) -> f64 {
     text.lines()
         .filter(|l| l.split([' ', '{']).next() == Some(name))
@@ -88,7 +135,6 @@ fn main() {
     .unwrap();
     let mut config = StationConfig::default();
     config.station.id = "bench".into();
-    config.station.max_pass_s = 60.0;
     config.zenoh.listen = vec![endpoint.clone()];
     config.http.bind = format!("127.0.0.1:{hport}");
     config.data.dir = dir.path().join("data").display().to_string();
@@ -218,7 +264,15 @@ async fn stream(
     let mut t = now_ns() / batch_ns * batch_ns;
     let end = t + (seconds * 1e9) as u64;
     let mut playing: Option<(PassRecording, bool)> = None;
+    let every_ns = std::env::var("RAILWIM_BENCH_TRAIN_EVERY_S")
+        .ok()
+        .and_then(|v| v.parse::<f64>().ok())
+        .map(|s| (s * 1e9) as u64);
     let mut next_train = t + 3_000_000_000;
+    // RSS samples after the first pass, and the counters then.
+    let mut rss: Vec<f64> = Vec::new();
+    let mut at_first_pass: Option<String> = None;
+    let mut next_rss = Instant::now();
     // (sample time of a batch's end, wall time it was published)
     let mut published: Vec<(u64, Instant)> = Vec::new();
     let cpu0 = cpu_seconds(pid);
@@ -230,6 +284,16 @@ async fn stream(
         tick.tick().await;
         if playing.is_none() && t >= next_train {
             playing = Some((restamp(train, t), false));
+            if let Some(every) = every_ns {
+                next_train = t + every;
+            }
+        }
+        if at_first_pass.is_none() && !arrived.lock().unwrap().is_empty() {
+            at_first_pass = Some(counters(&http_get(hport, "/metrics").unwrap_or_default()));
+        }
+        if at_first_pass.is_some() && Instant::now() >= next_rss {
+            rss.push(rss_mib(pid));
+            next_rss = Instant::now() + Duration::from_secs(5);
         }
         let t_end = t + batch_ns;
         if let Some((p, sent)) = &mut playing {
@@ -266,7 +330,9 @@ async fn stream(
         if let Some((p, _)) = &playing {
             if demo::pass_end_ns(p) <= t_end {
                 playing = None;
-                next_train = t_end + 3_000_000_000;
+                if every_ns.is_none() {
+                    next_train = t_end + 3_000_000_000;
+                }
             }
         }
         t = t_end;
@@ -281,6 +347,7 @@ async fn stream(
     }
     let received = arrived.lock().unwrap().clone();
     let metrics = http_get(hport, "/metrics").unwrap_or_default();
+    let rss_end = rss_mib(pid);
     let mut out = format!(
         "station load bench: {} points × 2 rails at {rate} Hz, {:.0} s streamed in 100 ms batches\n\
          samples published {:.0}/s; station took in {:.0} samples, dropped {:.0} messages, rejected {:.0}\n\
@@ -306,6 +373,9 @@ async fn stream(
         let ms = at.duration_since(*sent).as_secs_f64() * 1e3;
         e2e.push(ms);
         let est = r.estimate.as_ref();
+        if received.len() > 12 {
+            continue;
+        }
         out.push_str(&format!(
             "  {} {}: {} axles, {:.1} t, window end to pass message {:.1} ms\n",
             r.pass_id,
@@ -321,12 +391,34 @@ async fn stream(
     let estimate_ms = 1e3 * metric(&metrics, "railwim_estimate_seconds_sum")
         / metric(&metrics, "railwim_estimate_seconds_count").max(1.0);
     out.push_str(&format!(
-        "latency from publishing the batch that holds the window end to the pass message: median {:.1} ms, max {:.1} ms\n  (an amplifier batching 100 ms adds up to one batch period before that)\n\
+        "latency from publishing the batch that holds the window end to the pass message, over {} passes: \
+         p50 {:.1} ms, p90 {:.1} ms, p99 {:.1} ms, max {:.1} ms\n  (an amplifier batching 100 ms adds up to one batch period before that)\n\
          station latency (pass complete → published), mean {:.1} ms; estimate mean {:.1} ms\n",
-        e2e.get(e2e.len() / 2).copied().unwrap_or(f64::NAN),
+        e2e.len(),
+        quantile(&e2e, 0.5),
+        quantile(&e2e, 0.9),
+        quantile(&e2e, 0.99),
         e2e.last().copied().unwrap_or(f64::NAN),
         station_latency_ms,
         estimate_ms
+    ));
+    let (lo, hi) = rss
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+            (l.min(v), h.max(v))
+        });
+    out.push_str(&format!(
+        "station RSS: {:.0} MiB after the first pass, {:.0} MiB at the end ({:+.1} %), {:.0}–{:.0} MiB in between ({} samples)\n\
+         counters after the first pass: {}\n\
+         counters at the end:           {}\n",
+        rss.first().copied().unwrap_or(f64::NAN),
+        rss_end,
+        100.0 * (rss_end / rss.first().copied().unwrap_or(f64::NAN) - 1.0),
+        lo,
+        hi,
+        rss.len(),
+        at_first_pass.unwrap_or_default(),
+        counters(&metrics)
     ));
     let _ = tokio::time::timeout(Duration::from_secs(2), session.close()).await;
     out

@@ -3,7 +3,11 @@
 //!
 //! A pass is written in one transaction with `synchronous = FULL`, so a result the
 //! station has published (it publishes only after the commit) survives a crash or a
-//! power cut. The full result is kept as JSON beside the columns the queries use, so
+//! power cut. The store is also the station's outbox: a row is marked published once
+//! it went out, so a crash between the commit and the publication is made good at the
+//! next start; a recording is named in the row only once its file is in place (until
+//! then the row holds it as pending); and the pass numbers handed out are reserved
+//! here, so that an id is never used twice. The full result is kept as JSON beside the columns the queries use, so
 //! that `GET /passes/{id}` returns exactly what was published. The store knows a pass
 //! by its row ([`PassRow`]: the columns, the axles' loads, the alarms and the result's
 //! JSON); the service makes the row from its result.
@@ -92,6 +96,15 @@ const MIGRATIONS: &[&str] = &[
         updated_ns INTEGER NOT NULL,
         PRIMARY KEY (point, side)
     );",
+    // 3: the outbox (published), recordings not yet in place, reserved pass numbers.
+    "ALTER TABLE passes ADD COLUMN published INTEGER NOT NULL DEFAULT 1;
+    ALTER TABLE passes ADD COLUMN pending_recording TEXT;
+    CREATE INDEX passes_unfinished ON passes(seq)
+        WHERE published = 0 OR pending_recording IS NOT NULL;
+    CREATE TABLE pass_numbers (
+        station TEXT PRIMARY KEY,
+        reserved INTEGER NOT NULL
+    );",
 ];
 
 /// One line of `GET /passes`.
@@ -178,8 +191,34 @@ impl Store {
         Ok(Store { conn })
     }
 
-    /// The number the next pass id takes (one past the highest stored).
+    /// The number the next pass id takes: past the highest stored and past every number
+    /// reserved.
     pub fn next_pass_number(&self, station: &str) -> Result<u64, StoreError> {
+        let reserved: Option<i64> = self
+            .conn
+            .query_row(
+                "SELECT reserved FROM pass_numbers WHERE station = ?1",
+                [station],
+                |r| r.get(0),
+            )
+            .optional()?;
+        Ok(self
+            .stored_pass_number(station)?
+            .max(reserved.map_or(1, |n| n as u64)))
+    }
+
+    /// Reserves the pass numbers below `upto`: the next start continues from there.
+    pub fn reserve_pass_numbers(&self, station: &str, upto: u64) -> Result<(), StoreError> {
+        self.conn.execute(
+            "INSERT INTO pass_numbers (station, reserved) VALUES (?1, ?2)
+             ON CONFLICT(station) DO UPDATE SET reserved = max(reserved, ?2)",
+            params![station, clamp_i64(upto)],
+        )?;
+        Ok(())
+    }
+
+    /// One past the highest pass number stored.
+    fn stored_pass_number(&self, station: &str) -> Result<u64, StoreError> {
         let prefix = format!("{station}-");
         let mut stmt = self
             .conn
@@ -197,14 +236,17 @@ impl Store {
         Ok(next)
     }
 
-    /// Stores a pass with its axles and alarms, in one durable transaction.
+    /// Stores a pass with its axles and alarms, in one durable transaction, as not yet
+    /// published and with its recording (`summary.recording`) pending until
+    /// [`Store::recording_written`].
     pub fn insert_pass(&mut self, r: &PassRow) -> Result<(), StoreError> {
         let tx = self.conn.transaction()?;
         let p = &r.summary;
         tx.execute(
             "INSERT INTO passes (id, station, train_id, status, trigger, time_ns, closed_ns,
-                speed_mps, axle_count, train_mass_t, alarm_count, recording, result)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)",
+                speed_mps, axle_count, train_mass_t, alarm_count, pending_recording, result,
+                published)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, 0)",
             params![
                 p.pass_id,
                 r.station,
@@ -255,6 +297,50 @@ impl Store {
         Ok(())
     }
 
+    /// Whether pass `pass_id` is stored.
+    pub fn has_pass(&self, pass_id: &str) -> Result<bool, StoreError> {
+        Ok(self
+            .conn
+            .query_row("SELECT 1 FROM passes WHERE id = ?1", [pass_id], |_| Ok(()))
+            .optional()?
+            .is_some())
+    }
+
+    /// Marks a pass as published.
+    pub fn mark_published(&self, pass_id: &str) -> Result<(), StoreError> {
+        self.conn
+            .execute("UPDATE passes SET published = 1 WHERE id = ?1", [pass_id])?;
+        Ok(())
+    }
+
+    /// The passes stored but not yet published, oldest first: (id, result JSON).
+    pub fn unpublished(&self) -> Result<Vec<(String, String)>, StoreError> {
+        let mut stmt = self
+            .conn
+            .prepare("SELECT id, result FROM passes WHERE published = 0 ORDER BY seq")?;
+        let rows = stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// The recordings stored passes wait for: (id, file).
+    pub fn pending_recordings(&self) -> Result<Vec<(String, String)>, StoreError> {
+        let mut stmt = self.conn.prepare(
+            "SELECT id, pending_recording FROM passes
+             WHERE pending_recording IS NOT NULL ORDER BY seq",
+        )?;
+        let rows = stmt.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?;
+        Ok(rows.collect::<Result<_, _>>()?)
+    }
+
+    /// The recording of a pass is in place: the row now names it.
+    pub fn recording_written(&self, pass_id: &str, file: &str) -> Result<(), StoreError> {
+        self.conn.execute(
+            "UPDATE passes SET recording = ?2, pending_recording = NULL WHERE id = ?1",
+            params![pass_id, file],
+        )?;
+        Ok(())
+    }
+
     /// Records (or, with `None`, forgets) the recording file of a pass.
     pub fn set_recording(&self, pass_id: &str, file: Option<&str>) -> Result<(), StoreError> {
         let current: Option<String> = self
@@ -275,7 +361,8 @@ impl Store {
             fields.insert("recording".into(), file.into());
         }
         self.conn.execute(
-            "UPDATE passes SET recording = ?2, result = ?3 WHERE id = ?1",
+            "UPDATE passes SET recording = ?2, pending_recording = NULL, result = ?3
+             WHERE id = ?1",
             params![
                 pass_id,
                 file,

@@ -62,6 +62,10 @@ pub struct StationSection {
     pub max_pass_s: f64,
     /// Bound on a graceful shutdown (closing open passes, draining results), s.
     pub shutdown_timeout_s: f64,
+    /// How far strain and axle times may run ahead of the station clock, s: clock
+    /// offsets between the amplifiers, the detector and the station, and a replay at
+    /// full speed running a pass ahead. Later input is refused (`clock`).
+    pub max_clock_lead_s: f64,
 }
 
 impl Default for StationSection {
@@ -71,6 +75,7 @@ impl Default for StationSection {
             status_period_s: 5.0,
             max_pass_s: 600.0,
             shutdown_timeout_s: 10.0,
+            max_clock_lead_s: 60.0,
         }
     }
 }
@@ -260,6 +265,7 @@ impl StationConfig {
             ("passes.trigger_ue", self.passes.trigger_ue),
             ("station.status_period_s", self.station.status_period_s),
             ("station.max_pass_s", self.station.max_pass_s),
+            ("station.max_clock_lead_s", self.station.max_clock_lead_s),
             (
                 "station.shutdown_timeout_s",
                 self.station.shutdown_timeout_s,

@@ -17,6 +17,7 @@ use schemars::JsonSchema;
 use serde::Serialize;
 use serde_json::json;
 
+use super::params::{listing, Listing};
 use super::shared::Shared;
 use crate::io::store::PassSummary;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
@@ -57,13 +58,16 @@ impl IntoResponse for ApiError {
     }
 }
 
-/// `GET /health`.
+/// `GET /health`: 200 with `ok`, or 503 with `degraded` and the problems, when the
+/// store, the recordings or the publication fail or results wait for the store.
 #[derive(Debug, Serialize, JsonSchema)]
 pub struct Health {
-    /// Always `ok` while the station answers.
+    /// `ok` or `degraded`.
     pub status: String,
     pub station: String,
     pub uptime_s: f64,
+    /// What is wrong, in words (empty when `ok`).
+    pub problems: Vec<String>,
 }
 
 /// The handlers' view of the station.
@@ -84,67 +88,35 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .with_state(shared)
 }
 
-async fn health(State(s): Station) -> Json<Health> {
-    Json(Health {
-        status: "ok".into(),
+async fn health(State(s): Station) -> (StatusCode, Json<Health>) {
+    let problems = s.outputs().problems();
+    let (code, status) = if problems.is_empty() {
+        (StatusCode::OK, "ok")
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "degraded")
+    };
+    let health = Health {
+        status: status.into(),
         station: s.config.station.id.clone(),
         uptime_s: s.started.elapsed().as_secs_f64(),
-    })
+        problems,
+    };
+    (code, Json(health))
 }
 
 async fn status(State(s): Station) -> Json<StatusMessage> {
     Json(s.status().await)
 }
 
-/// The query parameters, each at most once, none unknown.
-fn params<'a>(
-    q: &'a [(String, String)],
-    known: &[&str],
-) -> Result<impl Fn(&str) -> Option<&'a str> + 'a, ApiError> {
-    for (i, (k, _)) in q.iter().enumerate() {
-        if !known.contains(&k.as_str()) {
-            return Err(ApiError::bad(format!(
-                "unknown parameter `{k}` (known: {})",
-                known.join(", ")
-            )));
-        }
-        if q[..i].iter().any(|(j, _)| j == k) {
-            return Err(ApiError::bad(format!("parameter `{k}` given twice")));
-        }
-    }
-    Ok(move |name: &str| q.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str()))
-}
-
-fn time_param(name: &str, v: Option<&str>) -> Result<Option<u64>, ApiError> {
-    v.map(|v| parse_time(v).map_err(|e| ApiError::bad(format!("parameter `{name}` = {v:?}: {e}"))))
-        .transpose()
-}
-
-fn limit_param(v: Option<&str>, default: usize) -> Result<usize, ApiError> {
-    match v {
-        None => Ok(default),
-        Some(v) => match v.parse::<usize>() {
-            Ok(n) if (1..=1000).contains(&n) => Ok(n),
-            _ => Err(ApiError::bad(format!(
-                "parameter `limit` = {v:?}: must be an integer from 1 to 1000"
-            ))),
-        },
-    }
-}
-
 async fn passes(
     State(s): Station,
     Query(q): Query<Vec<(String, String)>>,
 ) -> Result<Json<Vec<PassSummary>>, ApiError> {
-    let get = params(&q, &["since", "until", "limit"])?;
-    let since = time_param("since", get("since"))?;
-    let until = time_param("until", get("until"))?;
-    let limit = limit_param(get("limit"), 100)?;
-    if let (Some(a), Some(b)) = (since, until) {
-        if b < a {
-            return Err(ApiError::bad("`until` is before `since`"));
-        }
-    }
+    let Listing {
+        since,
+        until,
+        limit,
+    } = listing(&q, &["since", "until", "limit"], 100).map_err(ApiError::bad)?;
     s.with_store(move |st| st.passes(since, until, limit))
         .await
         .map(Json)
@@ -210,9 +182,8 @@ async fn alarms(
     State(s): Station,
     Query(q): Query<Vec<(String, String)>>,
 ) -> Result<Json<Vec<AlarmMessage>>, ApiError> {
-    let get = params(&q, &["since", "limit"])?;
-    let since = time_param("since", get("since"))?;
-    let limit = limit_param(get("limit"), 100)?;
+    let Listing { since, limit, .. } =
+        listing(&q, &["since", "limit"], 100).map_err(ApiError::bad)?;
     let station = s.config.station.id.clone();
     let stored = s
         .with_store(move |st| st.alarms(since, limit))
@@ -244,24 +215,6 @@ async fn metrics(State(s): Station) -> Response {
 
 async fn openapi() -> Json<serde_json::Value> {
     Json(openapi_document())
-}
-
-/// Parses a time: integer ns since the Unix epoch, or RFC 3339
-/// (`2026-12-16T08:30:00Z`, `2026-12-16T09:30:00.250+01:00`; a space may stand for the
-/// `T`).
-pub fn parse_time(v: &str) -> Result<u64, String> {
-    if !v.is_empty() && v.bytes().all(|b| b.is_ascii_digit()) {
-        return v
-            .parse::<u64>()
-            .map_err(|_| "too large for ns since the Unix epoch".into());
-    }
-    let text = match v.as_bytes().get(10) {
-        Some(b' ') => format!("{}T{}", &v[..10], &v[11..]),
-        _ => v.to_string(),
-    };
-    let t = time::OffsetDateTime::parse(&text, &time::format_description::well_known::Rfc3339)
-        .map_err(|e| format!("not ns since the Unix epoch nor an RFC 3339 time ({e})"))?;
-    u64::try_from(t.unix_timestamp_nanos()).map_err(|_| "before the Unix epoch".to_string())
 }
 
 /// The OpenAPI 3.1 document of the HTTP interface.
@@ -304,8 +257,9 @@ pub fn openapi_document() -> serde_json::Value {
             "description": "A railway weigh-in-motion station: its status, the weighed passes, their raw recordings, alarms and metrics."
         },
         "paths": {
-            "/health": { "get": { "summary": "Liveness.", "responses": {
-                "200": json_body(&health, "The station answers.") } } },
+            "/health": { "get": { "summary": "Health: whether the station stores, records and publishes.", "responses": {
+                "200": json_body(&health, "The station works."),
+                "503": json_body(&health, "Degraded: an output fails, or results wait for the store.") } } },
             "/status": { "get": { "summary": "Uptime, Zenoh session, channels, basis bank, counts.", "responses": {
                 "200": json_body(&status, "The station status.") } } },
             "/passes": { "get": {
@@ -338,37 +292,6 @@ pub fn openapi_document() -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn times_parse_as_ns_or_rfc3339() {
-        assert_eq!(
-            parse_time("1767225600000000000").unwrap(),
-            1_767_225_600_000_000_000
-        );
-        assert_eq!(
-            parse_time("2026-01-01T00:00:00Z").unwrap(),
-            1_767_225_600_000_000_000
-        );
-        assert_eq!(
-            parse_time("2026-01-01T01:00:00.25+01:00").unwrap(),
-            1_767_225_600_250_000_000
-        );
-        assert_eq!(
-            parse_time("2026-01-01 00:00:00z").unwrap(),
-            1_767_225_600_000_000_000
-        );
-        for bad in [
-            "yesterday",
-            "2026-13-01T00:00:00Z",
-            "2026-02-30T00:00:00Z",
-            "2026-01-01T00:00:00",
-            "1969-12-31T23:59:59Z",
-            "99999999999999999999",
-            "",
-        ] {
-            assert!(parse_time(bad).is_err(), "{bad}");
-        }
-    }
 
     #[test]
     fn the_openapi_document_lists_every_route_and_resolves_its_schemas() {

@@ -9,10 +9,11 @@ use tokio::sync::mpsc;
 use zenoh::sample::Sample;
 
 use super::bus::{self, PayloadError};
+use super::recovery::RESERVE;
 use super::shared::{now_ns, Shared};
 use crate::station::events::{Event, Metrics, RejectReason};
 use crate::station::ingest::{BatchReport, Verdict};
-use crate::station::passes::{AssembledPass, AssemblyError, PassAssembler};
+use crate::station::passes::{AssembledPass, AssemblyError, PassAssembler, TrainTaken};
 
 /// Ingest's housekeeping period: wait deadlines, channel status.
 const TICK: Duration = Duration::from_millis(50);
@@ -31,9 +32,8 @@ pub(super) type Closed = (AssembledPass, Instant);
 struct Ingest {
     shared: Arc<Shared>,
     asm: PassAssembler,
-    /// Times beyond this lead over the station clock are refused: a replay at full speed
-    /// runs at most one pass ahead; a clock glitch must not restart a channel's history.
-    max_ahead_ns: u64,
+    /// Pass numbers below this are reserved in the store.
+    reserved: u64,
     window_start: Instant,
     window_counts: Vec<u64>,
 }
@@ -42,16 +42,15 @@ struct Ingest {
 /// the inputs (shutdown), closes what is in progress as it stands.
 pub(super) async fn run(
     shared: Arc<Shared>,
-    asm: PassAssembler,
+    (asm, reserved): (PassAssembler, u64),
     mut rx: mpsc::Receiver<Input>,
     tx: mpsc::Sender<Closed>,
 ) {
-    let max_ahead_ns = ((shared.config.station.max_pass_s + 60.0) * 1e9) as u64;
     let n = shared.channels.len();
     let mut ing = Ingest {
         shared,
         asm,
-        max_ahead_ns,
+        reserved,
         window_start: Instant::now(),
         window_counts: vec![0; n],
     };
@@ -89,31 +88,24 @@ impl Ingest {
             Err(e) => return reject(m, &c.key, &e),
             Ok(b) => b,
         };
-        if b.start_ns > now_ns().saturating_add(self.max_ahead_ns) {
-            return Event::MessageRejected {
-                key: &c.key,
-                reason: RejectReason::Clock,
-                detail:
-                    "start_ns is ahead of the station clock by more than station.max_pass_s + 60 s",
-            }
-            .emit(m);
-        }
-        let report =
-            match self
-                .asm
-                .push_strain(&c.point, c.side, b.start_ns, b.sample_rate_hz, &b.samples)
-            {
-                Err(e) => {
-                    return Event::MessageRejected {
-                        key: &c.key,
-                        reason: RejectReason::Mismatch,
-                        detail: &e.to_string(),
-                    }
-                    .emit(m)
-                }
-                Ok(report) => report,
-            };
+        let now = now_ns();
+        let report = match self.asm.push_strain(
+            &c.point,
+            c.side,
+            b.start_ns,
+            b.sample_rate_hz,
+            &b.samples,
+            now,
+        ) {
+            Err(e) => return refuse(m, &c.key, &e),
+            Ok(report) => report,
+        };
         let taken = taken(m, &c.key, &report, b.samples.len());
+        shared
+            .channel_status
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())[channel]
+            .last_received_ns = Some(now);
         if taken > 0 {
             Event::BatchAccepted {
                 key: &c.key,
@@ -139,33 +131,42 @@ impl Ingest {
             Err(e) => return reject(m, &key, &e),
             Ok(train) => train,
         };
-        if train.first_axle_time_ns > now_ns().saturating_add(self.max_ahead_ns) {
-            return Event::MessageRejected {
-                key: &key,
-                reason: RejectReason::Clock,
-                detail: "first_axle_time_ns is ahead of the station clock by more than station.max_pass_s + 60 s",
-            }
-            .emit(m);
-        }
         let (id, axles) = (train.train_id.clone(), train.axle_count());
-        match self.asm.push_train(train) {
+        match self.asm.push_train(train, now_ns()) {
+            Ok(TrainTaken::Duplicate(pass_id)) => Event::TrainDuplicate {
+                train_id: &id,
+                pass_id: &pass_id,
+            }
+            .emit(m),
             Ok(_) => Event::TrainAccepted {
                 train_id: &id,
                 axles,
             }
             .emit(m),
-            Err(e) => {
-                let reason = match e {
-                    AssemblyError::AbsurdSpeed(_) => RejectReason::AbsurdSpeed,
-                    _ => RejectReason::BadTrain,
-                };
-                Event::MessageRejected {
-                    key: &key,
-                    reason,
-                    detail: &e.to_string(),
-                }
-                .emit(m);
+            Err(e) => refuse(m, &key, &e),
+        }
+    }
+
+    /// Reserves further pass numbers in the store when few reserved are left, so that a
+    /// restart never hands out an id this run used.
+    async fn reserve(&mut self) {
+        let next = self.asm.next_number();
+        if next + RESERVE / 10 < self.reserved {
+            return;
+        }
+        let (station, upto) = (self.shared.config.station.id.clone(), next + RESERVE);
+        match self
+            .shared
+            .with_store(move |s| s.reserve_pass_numbers(&station, upto))
+            .await
+        {
+            Ok(()) => self.reserved = upto,
+            Err(e) => Event::OutputFailed {
+                what: "store",
+                pass_id: "",
+                error: &e.to_string(),
             }
+            .emit(&self.shared.metrics),
         }
     }
 
@@ -189,14 +190,18 @@ impl Ingest {
 
     /// The passes opened and closed since the last poll; false when `weigh` is gone.
     async fn poll(&mut self, tx: &mpsc::Sender<Closed>) -> bool {
-        let m = &self.shared.metrics;
-        for (id, trigger) in self.asm.take_opened() {
+        let opened = self.asm.take_opened();
+        for (id, trigger) in &opened {
             Event::PassOpened {
-                pass_id: &id,
+                pass_id: id,
                 trigger: trigger.as_str(),
             }
-            .emit(m);
+            .emit(&self.shared.metrics);
         }
+        if !opened.is_empty() {
+            self.reserve().await;
+        }
+        let m = &self.shared.metrics;
         let polled = Instant::now();
         for p in self.asm.poll(now_ns()) {
             if !hand_on(m, tx, p, polled).await {
@@ -224,27 +229,14 @@ fn taken(m: &Metrics, key: &str, report: &BatchReport, len: usize) -> usize {
         .emit(m);
     }
     match &report.verdict {
-        Verdict::Accepted => len,
-        Verdict::Gap { missing } => {
-            Event::Gap {
-                key,
-                missing: *missing,
-            }
-            .emit(m);
-            len
+        Verdict::Accepted | Verdict::Late { .. } => {}
+        Verdict::Gap { missing } => Event::Gap {
+            key,
+            missing: *missing,
         }
-        Verdict::Overlap { kept } => {
-            Event::Overlap { key, kept: *kept }.emit(m);
-            *kept
-        }
-        Verdict::Duplicate => {
-            Event::Duplicate { key }.emit(m);
-            0
-        }
-        Verdict::Late => {
-            Event::Late { key }.emit(m);
-            0
-        }
+        .emit(m),
+        Verdict::Overlap { kept } => Event::Overlap { key, kept: *kept }.emit(m),
+        Verdict::Duplicate => Event::Duplicate { key }.emit(m),
         Verdict::Rejected { reason } => {
             let r = if reason.starts_with("older") {
                 RejectReason::Stale
@@ -256,10 +248,31 @@ fn taken(m: &Metrics, key: &str, report: &BatchReport, len: usize) -> usize {
                 reason: r,
                 detail: reason,
             }
-            .emit(m);
-            0
+            .emit(m)
         }
     }
+    if let Verdict::Late { .. } = report.verdict {
+        Event::Late { key }.emit(m);
+    }
+    report.taken(len)
+}
+
+/// Input the assembler refused, counted under its reason.
+fn refuse(m: &Metrics, key: &str, e: &AssemblyError) {
+    let reason = match e {
+        AssemblyError::AbsurdSpeed(_) => RejectReason::AbsurdSpeed,
+        AssemblyError::Clock(_) => RejectReason::Clock,
+        AssemblyError::BatchTooLong { .. } => RejectReason::Oversized,
+        AssemblyError::Conflict { .. } => RejectReason::Conflict,
+        AssemblyError::UnknownChannel { .. } => RejectReason::Mismatch,
+        AssemblyError::Message(_) => RejectReason::BadTrain,
+    };
+    Event::MessageRejected {
+        key,
+        reason,
+        detail: &e.to_string(),
+    }
+    .emit(m);
 }
 
 /// Hands a closed pass to `weigh`; `complete` is when it was found complete (before

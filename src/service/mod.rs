@@ -8,7 +8,8 @@
 //! assembler and hands closed passes on; **weigh** checks channel health, estimates,
 //! raises alarms, commits the result to the store, publishes it and writes the
 //! recording; beside them the status publisher, the `wim/<station>/passes/**`
-//! queryable, the HTTP server and the retention sweep. [`run`] takes already-bound
+//! queryable, the HTTP server and the retention sweep. Before any input, recovery makes
+//! good what an earlier run left (partial recordings, results not yet published). [`run`] takes already-bound
 //! resources (the Zenoh session, the HTTP listener) so that tests run a station
 //! in-process, and shuts down on its `shutdown` future: the subscribers go first, the
 //! passes in progress are closed and weighed, every result is stored and published,
@@ -30,7 +31,9 @@ pub mod demo;
 mod error;
 pub mod http;
 mod ingest;
+pub mod params;
 mod queries;
+mod recovery;
 pub mod replay;
 pub mod retention;
 pub mod schemas;
@@ -96,18 +99,28 @@ pub async fn run(
         res.metrics.unwrap_or_default(),
     )?);
     let c = &shared.config;
-    let mut assembler =
-        PassAssembler::new(&c.station.id, &c.layout, &c.passes, c.station.max_pass_s);
-    let next = shared.with_store({
-        let id = c.station.id.clone();
-        move |s| s.next_pass_number(&id)
-    });
-    assembler.set_next_number(next.await?);
+    let mut assembler = PassAssembler::new(
+        &c.station.id,
+        &c.layout,
+        &c.passes,
+        c.station.max_pass_s,
+        c.station.max_clock_lead_s,
+    );
+    let next = recovery::recover(&shared).await?;
+    assembler.set_next_number(next);
     let session = res.session;
     let (tx_in, rx_in) = mpsc::channel::<Input>(INPUT_QUEUE);
     let subscribers = subscribe(&shared, &session, tx_in).await?;
     let (stop_tx, stop_rx) = watch::channel(false);
-    let tasks = spawn(&shared, res.bank, assembler, rx_in, res.http, &stop_rx);
+    let reserved = next + recovery::RESERVE;
+    let tasks = spawn(
+        &shared,
+        res.bank,
+        (assembler, reserved),
+        rx_in,
+        res.http,
+        &stop_rx,
+    );
     tracing::info!(
         station = %shared.config.station.id,
         zid = %session.zid(),
@@ -165,11 +178,12 @@ async fn subscribe(
     Ok(subscribers)
 }
 
-/// Starts every task: ingest, weigh, status, queryable, retention and HTTP.
+/// Starts every task: ingest (with the assembler and the pass numbers reserved below
+/// `reserved`), weigh, status, queryable, retention and HTTP.
 fn spawn(
     shared: &Arc<Shared>,
     bank: Arc<BasisBank>,
-    assembler: PassAssembler,
+    (assembler, reserved): (PassAssembler, u64),
     rx_in: mpsc::Receiver<Input>,
     listener: tokio::net::TcpListener,
     stop_rx: &watch::Receiver<bool>,
@@ -178,7 +192,12 @@ fn spawn(
     let app = http::router(shared.clone());
     let mut stop = stop_rx.clone();
     Tasks {
-        ingest: tokio::spawn(ingest::run(shared.clone(), assembler, rx_in, tx_closed)),
+        ingest: tokio::spawn(ingest::run(
+            shared.clone(),
+            (assembler, reserved),
+            rx_in,
+            tx_closed,
+        )),
         weigh: tokio::spawn(weigh::run(shared.clone(), bank, rx_closed)),
         background: vec![
             tokio::spawn(status::run(shared.clone(), stop_rx.clone())),

@@ -1,6 +1,8 @@
 //! The state the service's tasks and HTTP handlers share: the configuration, the store,
-//! the metrics, each channel's status, the tracked gain drift; and the station clock.
+//! the metrics, each channel's status, the tracked gain drift, the outputs' health; and
+//! the station clock.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
@@ -33,6 +35,32 @@ pub(super) struct ChannelInfo {
     pub side: Side,
 }
 
+/// Whether the station's outputs work: the last failure of each (`store`, `recording`,
+/// `publish`), cleared when it next succeeds, and the results waiting for the store.
+#[derive(Debug, Clone, Default)]
+pub struct Outputs {
+    pub failing: BTreeMap<&'static str, String>,
+    pub waiting_results: usize,
+}
+
+impl Outputs {
+    /// Every problem, in words; empty when all is well.
+    pub fn problems(&self) -> Vec<String> {
+        let mut out: Vec<String> = self
+            .failing
+            .iter()
+            .map(|(what, e)| format!("{what} failing: {e}"))
+            .collect();
+        if self.waiting_results > 0 {
+            out.push(format!(
+                "{} result(s) waiting for the store, not yet published",
+                self.waiting_results
+            ));
+        }
+        out
+    }
+}
+
 /// State the tasks and the HTTP handlers share.
 pub struct Shared {
     pub config: StationConfig,
@@ -49,6 +77,7 @@ pub struct Shared {
     pub(super) open_passes: Mutex<usize>,
     /// Each channel's sensitivity followed on reference vehicles (1 when never seen).
     pub drift: Mutex<Sensitivities>,
+    pub outputs: Mutex<Outputs>,
 }
 
 impl Shared {
@@ -101,6 +130,7 @@ impl Shared {
                 point: c.point.clone(),
                 side: c.side,
                 last_sample_ns: None,
+                last_received_ns: None,
                 rate_hz: 0.0,
                 health: "never".into(),
                 samples_total: 0,
@@ -119,8 +149,26 @@ impl Shared {
             channel_status: Mutex::new(channel_status),
             open_passes: Mutex::new(0),
             drift: Mutex::new(tracked),
+            outputs: Mutex::new(Outputs::default()),
             config,
         })
+    }
+
+    /// Output `what` worked (`Ok`) or failed (the error): kept for `/health`.
+    pub(super) fn output(&self, what: &'static str, outcome: Result<(), String>) {
+        let mut o = self.outputs.lock().unwrap_or_else(|e| e.into_inner());
+        match outcome {
+            Ok(()) => o.failing.remove(what),
+            Err(e) => o.failing.insert(what, e),
+        };
+    }
+
+    /// The outputs' health now.
+    pub fn outputs(&self) -> Outputs {
+        self.outputs
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// Runs `f` on the store on a blocking thread.
@@ -166,7 +214,7 @@ impl Shared {
                     .unwrap_or_else(|e| e.into_inner())
                     .clone();
                 for c in &mut list {
-                    c.health = match c.last_sample_ns {
+                    c.health = match c.last_received_ns {
                         None => "never".into(),
                         Some(t) if (now as f64 - t as f64) * 1e-9 > SILENT_S => "silent".into(),
                         Some(_) => "ok".into(),

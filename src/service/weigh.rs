@@ -1,8 +1,16 @@
 //! The weigh task: each closed pass in turn is weighed (on a blocking thread), its
-//! result committed to the store, then published with its alarms, then its raw samples
-//! recorded with the result; the tracked gain drift is updated, logged and stored.
+//! result committed to the store, then published with its alarms and marked published,
+//! then its raw samples recorded with the result (the row names the recording once the
+//! file is in place); the tracked gain drift is updated, logged and stored.
+//!
+//! Nothing goes out before it is stored. A result the store refuses (a full disk, a
+//! read-only directory) waits, in order, and is committed again every few seconds and
+//! before each new result; meanwhile `/health` is degraded. What still waits at the
+//! shutdown bound is logged whole, so that it can be recovered from the log.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
@@ -18,42 +26,114 @@ use crate::station::passes::AssembledPass;
 use crate::station::result::{recording_file, AlarmMessage, PassResult};
 use crate::station::weigh::{unweighed, weigh_pass};
 
+/// How often results waiting for the store are committed again.
+const RETRY: Duration = Duration::from_secs(2);
+/// Results that wait for the store at most; beyond, the oldest is logged and dropped.
+const MAX_WAITING: usize = 256;
+/// Waiting results that keep their raw samples for the recording; later ones are
+/// recorded without (their raw passes can be large).
+const MAX_WAITING_RAW: usize = 8;
+
+/// A weighed pass on its way out.
+struct Weighed {
+    result: PassResult,
+    /// The raw pass, for its recording (`None` once dropped while waiting).
+    pass: Option<Arc<AssembledPass>>,
+    closed_at: Instant,
+    estimate_s: f64,
+}
+
 /// Weighs, stores, publishes and records each closed pass in turn.
 pub(super) async fn run(shared: Arc<Shared>, bank: Arc<BasisBank>, mut rx: mpsc::Receiver<Closed>) {
-    while let Some((p, closed_at)) = rx.recv().await {
-        let p = Arc::new(p);
-        let (result, estimate_s) = weigh(&shared, &bank, &p).await;
-        let id = result.pass_id.clone();
-        if let Some(why) = &result.not_weighed {
-            Event::PassNotWeighed {
-                pass_id: &id,
-                reason: why,
-            }
-            .emit(&shared.metrics);
+    let mut waiting: VecDeque<Weighed> = VecDeque::new();
+    let mut retry = tokio::time::interval(RETRY);
+    retry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            msg = rx.recv() => match msg {
+                Some((p, closed_at)) => {
+                    let w = weigh(&shared, &bank, Arc::new(p), closed_at).await;
+                    wait(&shared, &mut waiting, w);
+                }
+                None => break,
+            },
+            _ = retry.tick(), if !waiting.is_empty() => {}
         }
-        keep_drift(&shared, &result).await;
-        // Durable first: a published result is in the store.
-        store(&shared, &result).await;
-        publish(&shared, &result).await;
-        Event::PassPublished {
-            pass_id: &id,
-            status: result.status.as_str(),
-            estimate_s,
-            latency_s: closed_at.elapsed().as_secs_f64(),
-        }
-        .emit(&shared.metrics);
-        record(&shared, p, result).await;
-        retention::expire(&shared).await;
+        deliver(&shared, &mut waiting).await;
+    }
+    deliver(&shared, &mut waiting).await;
+    for w in waiting {
+        lost(
+            &shared,
+            &w.result,
+            "the station stopped before the store took it",
+        );
     }
 }
 
-/// The result of one pass and the estimator's wall time, s. Even a failure inside the
-/// estimator gives a result, so the pass is still stored, published and recorded.
+/// Queues a result behind those already waiting, within the bounds.
+fn wait(shared: &Shared, waiting: &mut VecDeque<Weighed>, mut w: Weighed) {
+    if waiting.len() >= MAX_WAITING_RAW && w.pass.take().is_some() {
+        w.result.recording = None;
+    }
+    waiting.push_back(w);
+    while waiting.len() > MAX_WAITING {
+        if let Some(old) = waiting.pop_front() {
+            lost(shared, &old.result, "too many results wait for the store");
+        }
+    }
+    set_waiting(shared, waiting.len());
+}
+
+/// Commits the waiting results in order, publishing and recording each; stops at the
+/// first the store refuses.
+async fn deliver(shared: &Arc<Shared>, waiting: &mut VecDeque<Weighed>) {
+    while let Some(w) = waiting.front() {
+        if !store(shared, &w.result).await {
+            break;
+        }
+        let w = waiting.pop_front().expect("the front");
+        set_waiting(shared, waiting.len());
+        publish(shared, &w.result).await;
+        Event::PassPublished {
+            pass_id: &w.result.pass_id,
+            status: w.result.status.as_str(),
+            estimate_s: w.estimate_s,
+            latency_s: w.closed_at.elapsed().as_secs_f64(),
+        }
+        .emit(&shared.metrics);
+        match w.pass {
+            Some(p) if w.result.recording.is_some() => record(shared, p, w.result).await,
+            _ => {}
+        }
+        retention::expire(shared).await;
+    }
+}
+
+fn set_waiting(shared: &Shared, n: usize) {
+    shared
+        .outputs
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .waiting_results = n;
+    shared.metrics.set("railwim_results_waiting", n as f64);
+}
+
+/// A result given up: logged whole (so that it can be recovered) and counted.
+fn lost(shared: &Shared, result: &PassResult, why: &str) {
+    let json = serde_json::to_string(result).unwrap_or_default();
+    tracing::error!(pass_id = %result.pass_id, result = %json, "result lost: {why}");
+    shared.metrics.add("railwim_results_lost_total", &[], 1);
+}
+
+/// The result of one pass. Even a failure inside the estimator gives a result, so the
+/// pass is still stored, published and recorded.
 async fn weigh(
     shared: &Arc<Shared>,
     bank: &Arc<BasisBank>,
-    p: &Arc<AssembledPass>,
-) -> (PassResult, f64) {
+    p: Arc<AssembledPass>,
+    closed_at: Instant,
+) -> Weighed {
     let closed_ns = now_ns();
     let (sh, bk, held) = (shared.clone(), bank.clone(), p.clone());
     let tracked = shared.drift.lock().map(|d| d.clone()).unwrap_or_default();
@@ -61,11 +141,28 @@ async fn weigh(
         weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked)
     })
     .await;
-    weighed.unwrap_or_else(|e| {
+    let (result, estimate_s) = weighed.unwrap_or_else(|e| {
         let why = format!("the estimator failed: {e}");
         tracing::error!(pass_id = %p.recording.pass_id, "{why}");
-        (unweighed(&shared.config.weighing(), p, closed_ns, why), 0.0)
-    })
+        (
+            unweighed(&shared.config.weighing(), &p, closed_ns, why),
+            0.0,
+        )
+    });
+    if let Some(why) = &result.not_weighed {
+        Event::PassNotWeighed {
+            pass_id: &result.pass_id,
+            reason: why,
+        }
+        .emit(&shared.metrics);
+    }
+    keep_drift(shared, &result).await;
+    Weighed {
+        result,
+        pass: Some(p),
+        closed_at,
+        estimate_s,
+    }
 }
 
 /// The followed sensitivities: in memory for the next pass, logged, then stored.
@@ -101,11 +198,18 @@ async fn keep_drift(shared: &Arc<Shared>, result: &PassResult) {
     }
 }
 
-/// Commits the result to the store.
-async fn store(shared: &Arc<Shared>, result: &PassResult) {
+/// Commits the result to the store; false when the store refused it.
+async fn store(shared: &Arc<Shared>, result: &PassResult) -> bool {
     let row = row(result);
-    if let Err(e) = shared.with_store(move |s| s.insert_pass(&row)).await {
-        output_failed(shared, "store", &result.pass_id, &e.to_string());
+    match shared.with_store(move |s| s.insert_pass(&row)).await {
+        Ok(()) => {
+            shared.output("store", Ok(()));
+            true
+        }
+        Err(e) => {
+            output_failed(shared, "store", &result.pass_id, &e.to_string());
+            false
+        }
     }
 }
 
@@ -140,13 +244,12 @@ pub fn row(r: &PassResult) -> PassRow {
     }
 }
 
-/// Publishes the result on `wim/<station>/pass` and each alarm on `…/alarm`.
-async fn publish(shared: &Arc<Shared>, result: &PassResult) {
+/// Publishes a stored result on `wim/<station>/pass` and each alarm on `…/alarm`, then
+/// marks it published (a result not marked goes out again at the next start).
+pub(super) async fn publish(shared: &Arc<Shared>, result: &PassResult) {
     let id = &result.pass_id;
     let (session, keys) = (&shared.session, &shared.keys);
-    if let Err(e) = bus::put_json(session, &keys.pass(), "railwim.PassResult", result).await {
-        output_failed(shared, "publish", id, &e.to_string());
-    }
+    let mut sent = bus::put_json(session, &keys.pass(), "railwim.PassResult", result).await;
     for a in &result.alarms {
         let msg = AlarmMessage {
             station: result.station.clone(),
@@ -162,41 +265,61 @@ async fn publish(shared: &Arc<Shared>, result: &PassResult) {
             detail: &detail,
         }
         .emit(&shared.metrics);
-        if let Err(e) = bus::put_json(session, &keys.alarm(), "railwim.Alarm", &msg).await {
-            output_failed(shared, "publish", id, &e.to_string());
-        }
+        let put = bus::put_json(session, &keys.alarm(), "railwim.Alarm", &msg).await;
+        sent = sent.and(put);
+    }
+    if let Err(e) = sent {
+        return output_failed(shared, "publish", id, &e.to_string());
+    }
+    shared.output("publish", Ok(()));
+    let pid = id.clone();
+    if let Err(e) = shared.with_store(move |s| s.mark_published(&pid)).await {
+        output_failed(shared, "store", id, &e.to_string());
     }
 }
 
-/// Writes the raw pass with its result; a recording that fails is cleared in the store.
+/// Writes the raw pass with its result (to `.partial`, synced, renamed), then names the
+/// file in the store; a recording that fails is cleared there.
 async fn record(shared: &Arc<Shared>, p: Arc<AssembledPass>, result: PassResult) {
     let id = result.pass_id.clone();
-    let path = shared.recordings.join(recording_file(&id));
+    let file = recording_file(&id);
+    let path = shared.recordings.join(&file);
     let written = tokio::task::spawn_blocking(move || {
         let message = ResultMessage::new(&result, result.closed_ns)?;
         write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))
             .map(|()| std::fs::metadata(&path).map_or(0, |md| md.len()))
     })
-    .await;
-    match written {
-        Ok(Ok(bytes)) => Event::RecordingWritten {
-            pass_id: &id,
-            bytes,
+    .await
+    .map_err(|e| e.to_string())
+    .and_then(|w| w.map_err(|e| e.to_string()));
+    let pid = id.clone();
+    let named = match written {
+        Ok(bytes) => {
+            shared.output("recording", Ok(()));
+            Event::RecordingWritten {
+                pass_id: &id,
+                bytes,
+            }
+            .emit(&shared.metrics);
+            shared
+                .with_store(move |s| s.recording_written(&pid, &file))
+                .await
         }
-        .emit(&shared.metrics),
-        Ok(Err(e)) => {
-            output_failed(shared, "recording", &id, &e.to_string());
-            let pid = id.clone();
-            let _ = shared
+        Err(e) => {
+            output_failed(shared, "recording", &id, &e);
+            shared
                 .with_store(move |s| s.set_recording(&pid, None))
-                .await;
+                .await
         }
-        Err(_) => {}
+    };
+    if let Err(e) = named {
+        output_failed(shared, "store", &id, &e.to_string());
     }
 }
 
-/// An output that failed, logged and counted.
+/// An output that failed: logged, counted, and kept for `/health`.
 fn output_failed(shared: &Shared, what: &'static str, pass_id: &str, error: &str) {
+    shared.output(what, Err(error.to_string()));
     Event::OutputFailed {
         what,
         pass_id,

@@ -125,6 +125,9 @@ pub enum Alarm {
         sensitivity: f64,
         limit: f64,
     },
+    /// A train passed but could not be weighed (no axle message, no usable channel, or
+    /// the estimator refused the pass, e.g. on a damaged basis): `reason` says why.
+    NotWeighed { reason: String },
 }
 
 /// What is wrong with a channel.

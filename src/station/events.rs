@@ -35,8 +35,13 @@ pub enum RejectReason {
     AbsurdSpeed,
     /// The station's input queue was full.
     Overflow,
-    /// A time further ahead of the station clock than any pass can run.
+    /// A time further ahead of the station clock than `station.max_clock_lead_s`, or
+    /// older than the history the station keeps.
     Clock,
+    /// A strain batch longer than a batch may be (`MAX_BATCH_S`).
+    Oversized,
+    /// An axle message for a window another train's pass already holds.
+    Conflict,
 }
 
 impl RejectReason {
@@ -51,6 +56,8 @@ impl RejectReason {
             RejectReason::AbsurdSpeed => "absurd-speed",
             RejectReason::Overflow => "overflow",
             RejectReason::Clock => "clock",
+            RejectReason::Oversized => "oversized",
+            RejectReason::Conflict => "conflict",
         }
     }
 }
@@ -78,6 +85,8 @@ pub enum Event<'a> {
     Late { key: &'a str },
     /// An axle message was taken.
     TrainAccepted { train_id: &'a str, axles: usize },
+    /// An axle message that pass `pass_id` already has (a resend): dropped.
+    TrainDuplicate { train_id: &'a str, pass_id: &'a str },
     /// A pass opened, on an axle message or a strain trigger.
     PassOpened {
         pass_id: &'a str,
@@ -183,6 +192,10 @@ impl Event<'_> {
                 info!(train_id, axles, "axle message");
                 m.add("railwim_trains_in_total", &[], 1);
             }
+            Event::TrainDuplicate { train_id, pass_id } => {
+                info!(train_id, pass_id, "axle message again: already taken");
+                m.add("railwim_trains_duplicate_total", &[], 1);
+            }
             Event::PassOpened { pass_id, trigger } => {
                 info!(pass_id, trigger, "pass opened");
                 m.add("railwim_passes_opened_total", &[("trigger", trigger)], 1);
@@ -219,7 +232,7 @@ impl Event<'_> {
                 m.add("railwim_alarms_total", &[("kind", kind)], 1);
             }
             Event::RecordingWritten { pass_id, bytes } => {
-                debug!(pass_id, bytes, "recording written");
+                info!(pass_id, bytes, "recording written");
                 m.add("railwim_recordings_written_total", &[], 1);
                 m.add("railwim_recording_bytes_total", &[], bytes);
             }

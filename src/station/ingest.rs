@@ -14,10 +14,12 @@
 //! - a batch at another **rate**, or off the sample grid by more than a quarter sample,
 //!   is rejected.
 //!
-//! The history keeps at most `capacity` samples (the pre-trigger plus the longest pass);
-//! older samples are dropped from the front as new ones arrive.
-
-use std::collections::VecDeque;
+//! The history is a ring of `capacity` samples (the pre-trigger plus the longest pass
+//! plus the message wait), allocated and filled when the channel is made, so that the
+//! station's memory does not grow with the time it runs. Samples are kept as f32 (seven
+//! significant digits, far below the noise of any strain gauge); a missing sample is a
+//! NaN, and a sample not yet received (the hole a gap leaves, which a late batch may
+//! still fill) is a NaN of its own, so that a pass waits for it.
 
 use serde::Serialize;
 
@@ -27,12 +29,12 @@ use serde::Serialize;
 pub enum Verdict {
     /// Appended in sequence.
     Accepted,
-    /// Accepted after a gap of `missing` samples (held as NaN).
+    /// Accepted after a gap of `missing` samples (held as not yet received).
     Gap { missing: u64 },
     /// Part of the batch was already held: `kept` new samples appended.
     Overlap { kept: usize },
-    /// Filled a hole behind the newest sample.
-    Late,
+    /// Filled `filled` samples of a hole behind the newest sample.
+    Late { filled: usize },
     /// Every sample already held: dropped.
     Duplicate,
     /// Rejected: older than the history, at another rate, or off the sample grid.
@@ -46,31 +48,59 @@ pub struct BatchReport {
     pub non_finite: usize,
 }
 
+impl BatchReport {
+    /// Samples of the batch the channel took.
+    pub fn taken(&self, len: usize) -> usize {
+        match self.verdict {
+            Verdict::Accepted | Verdict::Gap { .. } => len,
+            Verdict::Overlap { kept } => kept,
+            Verdict::Late { filled } => filled,
+            Verdict::Duplicate | Verdict::Rejected { .. } => 0,
+        }
+    }
+}
+
+/// A sample the amplifier sent as missing (or not finite).
+const MISSING: u32 = 0x7fc0_0000;
+/// A sample not yet received: a hole behind a gap.
+const HOLE: u32 = 0x7fc0_0001;
+
 /// One channel's recent history.
 #[derive(Debug, Clone)]
 pub struct ChannelBuffer {
     rate: f64,
-    capacity: usize,
-    /// Time of sample index 0 (the first sample ever received), ns.
+    /// Time of sample index 0 (a history's length before the first batch), ns.
     origin_ns: Option<u64>,
-    /// Index of `samples[0]`.
+    /// Index of the oldest sample held.
     first: u64,
-    samples: VecDeque<f64>,
+    /// Samples held: indices `first..first + len`.
+    len: usize,
+    /// Sample `k` lives in `ring[k % ring.len()]`.
+    ring: Vec<f32>,
+    /// Every sample before this index has been received (none is a hole).
+    filled_to: u64,
 }
 
 impl ChannelBuffer {
+    /// A channel at `rate` Hz holding at most `capacity` samples, allocated now.
     pub fn new(rate: f64, capacity: usize) -> ChannelBuffer {
         ChannelBuffer {
             rate,
-            capacity: capacity.max(1),
             origin_ns: None,
             first: 0,
-            samples: VecDeque::new(),
+            len: 0,
+            ring: vec![f32::from_bits(HOLE); capacity.max(1)],
+            filled_to: 0,
         }
     }
 
     pub fn rate(&self) -> f64 {
         self.rate
+    }
+
+    /// The most samples the history holds.
+    pub fn capacity(&self) -> usize {
+        self.ring.len()
     }
 
     /// Index of the oldest sample held.
@@ -80,7 +110,7 @@ impl ChannelBuffer {
 
     /// Index one past the newest sample.
     pub fn end(&self) -> u64 {
-        self.first + self.samples.len() as u64
+        self.first + self.len as u64
     }
 
     /// Time of sample `k`, ns.
@@ -92,6 +122,52 @@ impl ChannelBuffer {
     /// Time just past the newest sample, ns (None before the first batch).
     pub fn end_time_ns(&self) -> Option<u64> {
         self.time_ns(self.end())
+    }
+
+    /// Time just past the samples received without a hole, ns: a window ending before
+    /// it has every sample it will get.
+    pub fn filled_end_time_ns(&self) -> Option<u64> {
+        self.time_ns(self.filled_to)
+    }
+
+    fn slot(&self, k: u64) -> usize {
+        (k % self.ring.len() as u64) as usize
+    }
+
+    fn bits(&self, k: u64) -> u32 {
+        self.ring[self.slot(k)].to_bits()
+    }
+
+    /// Appends one sample at index `end()`, dropping the oldest when full.
+    fn append(&mut self, bits: u32) {
+        let k = self.end();
+        let s = self.slot(k);
+        self.ring[s] = f32::from_bits(bits);
+        if self.len == self.ring.len() {
+            self.first += 1;
+        } else {
+            self.len += 1;
+        }
+    }
+
+    /// Moves the oldest index back to `k`, the samples before the old one not yet
+    /// received. The caller checks that the history holds them.
+    fn extend_back(&mut self, k: u64) {
+        for j in k..self.first {
+            let s = self.slot(j);
+            self.ring[s] = f32::from_bits(HOLE);
+        }
+        self.len += (self.first - k) as usize;
+        self.first = k;
+        self.filled_to = k;
+    }
+
+    /// Moves `filled_to` past every received sample.
+    fn advance_filled(&mut self) {
+        self.filled_to = self.filled_to.max(self.first);
+        while self.filled_to < self.end() && self.bits(self.filled_to) != HOLE {
+            self.filled_to += 1;
+        }
     }
 
     /// Places a batch starting at `start_ns` at `rate` Hz.
@@ -109,7 +185,13 @@ impl ChannelBuffer {
         if batch.is_empty() {
             return report(Verdict::Duplicate);
         }
-        let origin = *self.origin_ns.get_or_insert(start_ns);
+        // Index 0 lies a whole history before the first batch, so that the history can
+        // reach back from it.
+        let period_ns = 1e9 / self.rate;
+        let back = (self.ring.len() as f64).min((start_ns as f64 / period_ns).floor());
+        let origin = *self
+            .origin_ns
+            .get_or_insert(start_ns - ((back * period_ns).round() as u64).min(start_ns));
         // Position on the grid, in samples (may be negative for a batch before the origin).
         let pos = (start_ns as i128 - origin as i128) as f64 * 1e-9 * self.rate;
         let k = pos.round();
@@ -118,75 +200,75 @@ impl ChannelBuffer {
                 reason: "start time is off the channel's sample grid",
             });
         }
-        if k < self.first as f64 {
+        // Before the oldest sample: the history reaches back to it if it can still hold
+        // everything from there (the first batch may have come early).
+        let reach = self.end() as f64 - self.ring.len() as f64;
+        if k < self.first as f64 && (k < reach || k < 0.0) {
             return report(Verdict::Rejected {
                 reason: "older than the channel's history",
             });
         }
-        let k = k as u64;
-        let end = self.end();
-        let clean = |v: f64| if v.is_finite() { v } else { f64::NAN };
-        let verdict = if self.samples.is_empty() || k == end {
-            if self.samples.is_empty() {
-                self.first = k;
-            }
-            self.samples.extend(batch.iter().map(|&v| clean(v)));
-            Verdict::Accepted
-        } else if k > end {
-            let missing = k - end;
-            if missing as usize >= self.capacity {
-                // The gap outruns the history: restart it at this batch.
-                self.samples.clear();
-                self.first = k;
-            } else {
-                self.samples
-                    .extend(std::iter::repeat_n(f64::NAN, missing as usize));
-            }
-            self.samples.extend(batch.iter().map(|&v| clean(v)));
-            Verdict::Gap { missing }
-        } else {
-            // Starts inside the history.
-            let offset = (k - self.first) as usize;
-            let held = self.samples.len() - offset;
-            let mut filled = false;
-            let mut differs = false;
-            for (j, &v) in batch.iter().take(held).enumerate() {
-                let slot = &mut self.samples[offset + j];
-                if slot.is_nan() {
-                    if v.is_finite() {
-                        *slot = v;
-                        filled = true;
-                    }
-                } else if *slot != v {
-                    differs = true;
-                }
-            }
-            // Held samples win: a resend with other values is an overlap, not new data.
-            if batch.len() > held {
-                let kept = batch.len() - held;
-                self.samples.extend(batch[held..].iter().map(|&v| clean(v)));
-                Verdict::Overlap { kept }
-            } else if filled {
-                Verdict::Late
-            } else if differs {
-                Verdict::Overlap { kept: 0 }
-            } else {
-                Verdict::Duplicate
-            }
-        };
-        while self.samples.len() > self.capacity {
-            self.samples.pop_front();
-            self.first += 1;
+        if k < self.first as f64 {
+            self.extend_back(k as u64);
         }
+        let verdict = self.place(k as u64, batch);
+        self.advance_filled();
         report(verdict)
+    }
+
+    /// Places a batch at index `k` (not before the history).
+    fn place(&mut self, k: u64, batch: &[f64]) -> Verdict {
+        let end = self.end();
+        if self.len == 0 || k >= end {
+            let missing = if self.len == 0 { 0 } else { k - end };
+            if self.len == 0 || missing as usize >= self.ring.len() {
+                // The first batch, or a gap that outruns the history: start it here.
+                self.first = k;
+                self.len = 0;
+                self.filled_to = k;
+            } else {
+                (0..missing).for_each(|_| self.append(HOLE));
+            }
+            batch.iter().for_each(|&v| self.append(stored(v)));
+            return if missing == 0 {
+                Verdict::Accepted
+            } else {
+                Verdict::Gap { missing }
+            };
+        }
+        // Starts inside the history: held samples win, holes are filled.
+        let held = (end - k) as usize;
+        let (mut filled, mut differs) = (0, false);
+        for (j, &v) in batch.iter().take(held).enumerate() {
+            let s = self.slot(k + j as u64);
+            let new = stored(v);
+            let old = self.ring[s].to_bits();
+            if old == HOLE {
+                self.ring[s] = f32::from_bits(new);
+                filled += 1;
+            } else if old != new {
+                differs = true;
+            }
+        }
+        if batch.len() > held {
+            let kept = batch.len() - held;
+            batch[held..].iter().for_each(|&v| self.append(stored(v)));
+            Verdict::Overlap { kept }
+        } else if filled > 0 {
+            Verdict::Late { filled }
+        } else if differs {
+            Verdict::Overlap { kept: 0 }
+        } else {
+            Verdict::Duplicate
+        }
     }
 
     /// Sample `k`, NaN where missing or outside the history.
     pub fn sample(&self, k: u64) -> f64 {
-        k.checked_sub(self.first)
-            .and_then(|i| self.samples.get(i as usize))
-            .copied()
-            .unwrap_or(f64::NAN)
+        if k < self.first || k >= self.end() {
+            return f64::NAN;
+        }
+        self.ring[self.slot(k)] as f64
     }
 
     /// Samples `from..to` (indices), NaN where missing or outside the history.
@@ -201,6 +283,16 @@ impl ChannelBuffer {
     }
 }
 
+/// The bits a sample is held as: the f32 nearest, or [`MISSING`].
+fn stored(v: f64) -> u32 {
+    let f = v as f32;
+    if f.is_finite() {
+        f.to_bits()
+    } else {
+        MISSING
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -209,6 +301,12 @@ mod tests {
     /// Start time of sample k at 1 kHz.
     fn at(k: u64) -> u64 {
         T0 + k * 1_000_000
+    }
+
+    /// Samples `from..to`, counted from the sample at `at(0)`.
+    fn window(c: &ChannelBuffer, from: u64, to: u64) -> Vec<f64> {
+        let k0 = c.index_at(at(0)).unwrap() as u64;
+        c.window(k0 + from, k0 + to)
     }
 
     fn ramp(from: u64, n: usize) -> Vec<f64> {
@@ -222,8 +320,8 @@ mod tests {
             let r = c.push(at(100 * b), 1000.0, &ramp(100 * b, 100));
             assert_eq!(r.verdict, Verdict::Accepted);
         }
-        assert_eq!(c.end(), 500);
-        assert_eq!(c.window(0, 500), ramp(0, 500));
+        assert_eq!(c.end() - c.index_at(at(0)).unwrap() as u64, 500);
+        assert_eq!(window(&c, 0, 500), ramp(0, 500));
         assert_eq!(c.end_time_ns(), Some(at(500)));
     }
 
@@ -239,13 +337,19 @@ mod tests {
             c.push(at(150), 1000.0, &ramp(150, 100)).verdict,
             Verdict::Gap { missing: 50 }
         );
-        assert!(c.window(100, 150).iter().all(|v| v.is_nan()));
+        assert!(window(&c, 100, 150).iter().all(|v| v.is_nan()));
         // The missing batch arrives late and fills the hole.
         assert_eq!(
-            c.push(at(100), 1000.0, &ramp(100, 50)).verdict,
-            Verdict::Late
+            c.filled_end_time_ns(),
+            Some(at(100)),
+            "the hole is waited for"
         );
-        assert_eq!(c.window(0, 250), ramp(0, 250));
+        assert_eq!(
+            c.push(at(100), 1000.0, &ramp(100, 50)).verdict,
+            Verdict::Late { filled: 50 }
+        );
+        assert_eq!(c.filled_end_time_ns(), Some(at(250)));
+        assert_eq!(window(&c, 0, 250), ramp(0, 250));
         // A resend is a duplicate; an overlapping batch keeps its new tail.
         assert_eq!(
             c.push(at(100), 1000.0, &ramp(100, 50)).verdict,
@@ -255,7 +359,7 @@ mod tests {
             c.push(at(200), 1000.0, &ramp(200, 100)).verdict,
             Verdict::Overlap { kept: 50 }
         );
-        assert_eq!(c.window(0, 300), ramp(0, 300));
+        assert_eq!(window(&c, 0, 300), ramp(0, 300));
         // Off the grid, another rate, older than the history.
         assert!(matches!(
             c.push(at(300) + 400_000, 1000.0, &[1.0]).verdict,
@@ -271,7 +375,7 @@ mod tests {
             small.push(at(0), 1000.0, &ramp(0, 10)).verdict,
             Verdict::Rejected { reason } if reason.contains("older")
         ));
-        assert_eq!(small.window(200, 300), ramp(200, 100));
+        assert_eq!(window(&small, 200, 300), ramp(200, 100));
     }
 
     #[test]
@@ -282,8 +386,41 @@ mod tests {
         b[7] = f64::INFINITY;
         let r = c.push(at(0), 1000.0, &b);
         assert_eq!(r.non_finite, 2);
-        let w = c.window(0, 10);
+        let w = window(&c, 0, 10);
         assert!(w[3].is_nan() && w[7].is_nan());
         assert_eq!(w[8], 8.0);
+    }
+
+    #[test]
+    fn the_history_is_a_fixed_ring_that_reaches_back_from_an_early_first_batch() {
+        let mut c = ChannelBuffer::new(1000.0, 1000);
+        assert_eq!(c.capacity(), 1000);
+        // The first batch comes 0.5 s ahead of the stream; the stream then fills the
+        // hole it left, and the pass data ends up contiguous.
+        assert_eq!(
+            c.push(at(500), 1000.0, &ramp(500, 100)).verdict,
+            Verdict::Accepted
+        );
+        assert_eq!(c.filled_end_time_ns(), Some(at(600)));
+        let r = c.push(at(0), 1000.0, &ramp(0, 100));
+        assert_eq!(r.verdict, Verdict::Late { filled: 100 });
+        assert_eq!(c.filled_end_time_ns(), Some(at(100)), "waits for 100..500");
+        for b in 1..5 {
+            let r = c.push(at(100 * b), 1000.0, &ramp(100 * b, 100));
+            assert_eq!(r.verdict, Verdict::Late { filled: 100 });
+        }
+        assert_eq!(c.filled_end_time_ns(), Some(at(600)));
+        assert_eq!(window(&c, 0, 600), ramp(0, 600));
+        // Ten times round the ring: the newest 1000 samples, nothing older.
+        for b in 6..100 {
+            c.push(at(100 * b), 1000.0, &ramp(100 * b, 100));
+        }
+        assert_eq!(c.capacity(), 1000);
+        assert_eq!(window(&c, 9000, 10_000), ramp(9000, 1000));
+        assert!(window(&c, 8990, 9000).iter().all(|v| v.is_nan()));
+        assert!(matches!(
+            c.push(at(8000), 1000.0, &ramp(8000, 10)).verdict,
+            Verdict::Rejected { .. }
+        ));
     }
 }

@@ -126,6 +126,8 @@ struct Channel {
 struct OpenPass {
     id: String,
     train: Option<TrainMessage>,
+    /// Content hash of the axle message, once one came.
+    train_hash: Option<u64>,
     trigger: Trigger,
     start_ns: u64,
     /// Time of the first axle's detector passage (or the trigger): the quiet stretch
@@ -135,6 +137,23 @@ struct OpenPass {
     /// Strain-triggered: the last time a channel was outside the trigger band.
     last_active_ns: u64,
 }
+
+/// A closed pass with an axle message, remembered so that a resent message is known.
+struct ClosedTrain {
+    id: String,
+    train_id: String,
+    hash: u64,
+    /// First axle at the detector, and the window's end, ns.
+    first_ns: u64,
+    end_ns: u64,
+}
+
+/// The longest batch a channel takes, s: an amplifier sends batches of milliseconds; a
+/// longer one would be taken as that much signal in one go.
+pub const MAX_BATCH_S: f64 = 10.0;
+/// The highest speed an axle message may give, m/s (540 km/h, beyond any train in
+/// service at a weighing site).
+pub const MAX_SPEED_MPS: f64 = 150.0;
 
 /// How long a strain-triggered pass runs on after the strain last left the band, ns.
 const TRIGGER_HOLD_NS: u64 = 1_000_000_000;
@@ -154,11 +173,17 @@ pub struct PassAssembler {
     wait_ns: u64,
     /// Longest pass the history holds, ns.
     max_pass_ns: u64,
+    /// How far input times may run ahead of the station clock, ns.
+    lead_ns: u64,
+    /// How far back the history reaches, ns: older input cannot be used.
+    history_ns: u64,
     trigger_ue: f64,
     detector: f64,
     points: Vec<f64>,
     channels: Vec<Channel>,
     open: Vec<OpenPass>,
+    /// Closed passes with an axle message, newest last, within the history.
+    closed: std::collections::VecDeque<ClosedTrain>,
     next_id: u64,
     /// No trigger before this time: the end of the last closed pass, ns.
     quiet_after_ns: u64,
@@ -174,19 +199,64 @@ pub enum AssemblyError {
     Message(String),
     #[error("axle message: {0}: an absurd speed")]
     AbsurdSpeed(String),
+    /// A time outside what the station clock allows.
+    #[error("{0}")]
+    Clock(String),
+    #[error(
+        "a batch of {samples} samples at {rate_hz} Hz spans {seconds:.1} s, more than the \
+         {MAX_BATCH_S} s a batch may hold"
+    )]
+    BatchTooLong {
+        samples: usize,
+        rate_hz: f64,
+        seconds: f64,
+    },
+    /// An axle message for a window another train's pass already holds.
+    #[error(
+        "axle message of train {train_id:?} overlaps pass {pass_id} of train {other:?}: two \
+         trains cannot pass the measure points at once; the first message is kept"
+    )]
+    Conflict {
+        train_id: String,
+        pass_id: String,
+        other: String,
+    },
+}
+
+/// What became of an axle message the assembler took.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TrainTaken {
+    /// It opened pass `0`.
+    Opened(String),
+    /// It joined the strain-triggered pass `0` it explains.
+    Joined(String),
+    /// The same message again (a resend): pass `0` already has it; nothing changes.
+    Duplicate(String),
+}
+
+impl TrainTaken {
+    /// The pass the message belongs to.
+    pub fn pass_id(&self) -> &str {
+        match self {
+            TrainTaken::Opened(id) | TrainTaken::Joined(id) | TrainTaken::Duplicate(id) => id,
+        }
+    }
 }
 
 impl PassAssembler {
     /// An assembler for the channels of station `station` laid out as `layout`, its
-    /// passes opened and closed as `p` says; `max_pass_s` bounds the history kept.
+    /// passes opened and closed as `p` says; `max_pass_s` bounds the history kept, and
+    /// input times may run `max_lead_s` ahead of the station clock.
     pub fn new(
         station: &str,
         layout: &LayoutSection,
         p: &PassSection,
         max_pass_s: f64,
+        max_lead_s: f64,
     ) -> PassAssembler {
         let rate = layout.sample_rate_hz;
-        let capacity = ((p.pre_trigger_s + max_pass_s + p.message_wait_s) * rate).ceil() as usize;
+        let history_s = p.pre_trigger_s + max_pass_s + p.message_wait_s;
+        let capacity = (history_s * rate).ceil() as usize;
         let mut channels = Vec::new();
         for point in &layout.points {
             for side in Side::BOTH {
@@ -211,11 +281,14 @@ impl PassAssembler {
             margin_m: p.close_margin_m,
             wait_ns: (p.message_wait_s * 1e9) as u64,
             max_pass_ns: (max_pass_s * 1e9) as u64,
+            lead_ns: (max_lead_s * 1e9) as u64,
+            history_ns: (history_s * 1e9) as u64,
             trigger_ue: p.trigger_ue,
             detector: layout.detector_position,
             points: layout.points.iter().map(|p| p.position).collect(),
             channels,
             open: Vec::new(),
+            closed: std::collections::VecDeque::new(),
             next_id: 1,
             quiet_after_ns: 0,
             opened: Vec::new(),
@@ -225,6 +298,11 @@ impl PassAssembler {
     /// Pass ids continue from `n` (`<station>-<n>`), e.g. after the store's last pass.
     pub fn set_next_number(&mut self, n: u64) {
         self.next_id = n.max(1);
+    }
+
+    /// The number the next pass id takes.
+    pub fn next_number(&self) -> u64 {
+        self.next_id
     }
 
     fn new_id(&mut self) -> String {
@@ -239,7 +317,8 @@ impl PassAssembler {
     }
 
     /// Stores a strain batch of channel `point`/`side`, and opens a pass when its strain
-    /// leaves the trigger band outside any pass.
+    /// leaves the trigger band outside any pass. The batch must lie within the history
+    /// behind the station clock `now_ns` and at most the lead ahead of it.
     pub fn push_strain(
         &mut self,
         point: &str,
@@ -247,7 +326,19 @@ impl PassAssembler {
         start_ns: u64,
         rate: f64,
         samples: &[f64],
+        now_ns: u64,
     ) -> Result<BatchReport, AssemblyError> {
+        let seconds = samples.len() as f64 / rate;
+        // (NaN, from a rate of 0 or NaN, is refused too.)
+        if seconds.is_nan() || seconds > MAX_BATCH_S {
+            return Err(AssemblyError::BatchTooLong {
+                samples: samples.len(),
+                rate_hz: rate,
+                seconds,
+            });
+        }
+        let end_ns = start_ns.saturating_add((seconds * 1e9) as u64);
+        self.check_clock("the batch", start_ns, end_ns, now_ns)?;
         let ci = self
             .channels
             .iter()
@@ -257,6 +348,7 @@ impl PassAssembler {
                 side,
             })?;
         let report = self.channels[ci].buffer.push(start_ns, rate, samples);
+        // The trigger watches the samples appended at the newest end.
         let fresh = match report.verdict {
             Verdict::Accepted | Verdict::Gap { .. } => samples,
             Verdict::Overlap { kept } => &samples[samples.len() - kept..],
@@ -335,6 +427,7 @@ impl PassAssembler {
             self.open.push(OpenPass {
                 id,
                 train: None,
+                train_hash: None,
                 trigger: Trigger::Strain,
                 start_ns: t.saturating_sub(self.pre_ns),
                 quiet_end_ns: t,
@@ -344,9 +437,52 @@ impl PassAssembler {
         }
     }
 
-    /// Takes an axle message: it joins the strain-triggered pass it explains, or opens
-    /// a pass. Returns the pass id.
-    pub fn push_train(&mut self, msg: TrainMessage) -> Result<String, AssemblyError> {
+    /// Refuses input spanning `from_ns..to_ns` that ends more than the lead ahead of the
+    /// station clock, or ends before the history the station keeps.
+    fn check_clock(
+        &self,
+        what: &str,
+        from_ns: u64,
+        to_ns: u64,
+        now_ns: u64,
+    ) -> Result<(), AssemblyError> {
+        let s = |ns: u64| ns as f64 * 1e-9;
+        if to_ns > now_ns.saturating_add(self.lead_ns) {
+            return Err(AssemblyError::Clock(format!(
+                "{what} runs to {:.1} s ahead of the station clock, more than \
+                 station.max_clock_lead_s = {}",
+                s(to_ns - now_ns),
+                s(self.lead_ns)
+            )));
+        }
+        if to_ns.saturating_add(self.history_ns) < now_ns {
+            return Err(AssemblyError::Clock(format!(
+                "{what} starts {:.1} s before the station clock, older than the {:.0} s of \
+                 history the station keeps",
+                s(now_ns.saturating_sub(from_ns)),
+                s(self.history_ns)
+            )));
+        }
+        Ok(())
+    }
+
+    /// Takes an axle message at station clock `now_ns`: a resend of a message already
+    /// taken changes nothing; one for a window another train's pass holds is refused;
+    /// else it joins the strain-triggered pass it explains, or opens a pass.
+    pub fn push_train(
+        &mut self,
+        msg: TrainMessage,
+        now_ns: u64,
+    ) -> Result<TrainTaken, AssemblyError> {
+        let first = msg.first_axle_time_ns;
+        self.check_clock("the first axle's time", first, first, now_ns)?;
+        let speeds =
+            std::iter::once(msg.speed_mps).chain(msg.axle_speeds_mps.iter().flatten().copied());
+        if let Some(v) = speeds.into_iter().find(|v| v.abs() > MAX_SPEED_MPS) {
+            return Err(AssemblyError::AbsurdSpeed(format!(
+                "{v} m/s is beyond the {MAX_SPEED_MPS} m/s of any train"
+            )));
+        }
         let traj = trajectories(&msg, Timing::PerAxle)
             .map_err(|e| AssemblyError::Message(e.to_string()))?;
         let last = traj
@@ -364,15 +500,22 @@ impl PassAssembler {
                 "the last axle stops before the measure points".into(),
             ));
         }
-        let first = msg.first_axle_time_ns;
         let max_s = self.max_pass_ns as f64 * 1e-9;
         if !(t_end.is_finite() && t_end > 0.0 && t_end <= max_s) {
             return Err(AssemblyError::AbsurdSpeed(format!(
                 "the train would take {t_end:.1} s to pass, more than station.max_pass_s = {max_s}"
             )));
         }
-        let start = first.saturating_sub(self.pre_ns);
         let end = first.saturating_add((t_end * 1e9) as u64);
+        let hash = message_hash(&msg);
+        self.forget_closed(now_ns);
+        if let Some(known) = self.known_train(&msg, hash, first, end) {
+            return known;
+        }
+        // The window keeps the pre-trigger, but not the previous train.
+        let start = first
+            .saturating_sub(self.pre_ns)
+            .max(self.previous_end(first));
         // A strain-triggered pass whose trigger lies in this train's window is this train.
         if let Some(p) = self.open.iter_mut().find(|p| {
             p.train.is_none() && p.quiet_end_ns + self.pre_ns >= start && p.quiet_end_ns <= end
@@ -381,20 +524,80 @@ impl PassAssembler {
             p.quiet_end_ns = p.quiet_end_ns.min(first);
             p.end_ns = end;
             p.train = Some(msg);
-            return Ok(p.id.clone());
+            p.train_hash = Some(hash);
+            return Ok(TrainTaken::Joined(p.id.clone()));
         }
         let id = self.new_id();
         self.opened.push((id.clone(), Trigger::AxleMessage));
         self.open.push(OpenPass {
             id: id.clone(),
             train: Some(msg),
+            train_hash: Some(hash),
             trigger: Trigger::AxleMessage,
             start_ns: start,
             quiet_end_ns: first,
             end_ns: end,
             last_active_ns: first,
         });
-        Ok(id)
+        Ok(TrainTaken::Opened(id))
+    }
+
+    /// The message again (same content: a resend), or another train in a window a pass
+    /// already holds (open, or closed within the history).
+    fn known_train(
+        &self,
+        msg: &TrainMessage,
+        hash: u64,
+        first: u64,
+        end: u64,
+    ) -> Option<Result<TrainTaken, AssemblyError>> {
+        let open = self.open.iter().filter_map(|p| {
+            let t = p.train.as_ref()?;
+            Some((&p.id, &t.train_id, p.train_hash?, p.quiet_end_ns, p.end_ns))
+        });
+        let closed = self
+            .closed
+            .iter()
+            .map(|c| (&c.id, &c.train_id, c.hash, c.first_ns, c.end_ns));
+        for (id, train_id, h, f, e) in open.chain(closed) {
+            if h == hash {
+                return Some(Ok(TrainTaken::Duplicate(id.clone())));
+            }
+            if first < e && f < end {
+                return Some(Err(AssemblyError::Conflict {
+                    train_id: msg.train_id.clone(),
+                    pass_id: id.clone(),
+                    other: train_id.clone(),
+                }));
+            }
+        }
+        None
+    }
+
+    /// The latest end of a pass (open with a message, or closed) before `first`, ns.
+    fn previous_end(&self, first: u64) -> u64 {
+        let open = self
+            .open
+            .iter()
+            .filter(|p| p.train.is_some())
+            .map(|p| p.end_ns);
+        let closed = self.closed.iter().map(|c| c.end_ns);
+        open.chain(closed)
+            .chain([self.quiet_after_ns])
+            .filter(|&e| e <= first)
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Forgets the closed passes older than the history.
+    fn forget_closed(&mut self, now_ns: u64) {
+        while self
+            .closed
+            .front()
+            .is_some_and(|c| c.end_ns.saturating_add(self.history_ns) < now_ns)
+        {
+            self.closed.pop_front();
+        }
     }
 
     /// Closes every pass whose window is complete, or whose wait has run out at `now_ns`.
@@ -404,12 +607,12 @@ impl PassAssembler {
         let period = (1e9 / self.rate).ceil() as u64;
         while k < self.open.len() {
             let p = &self.open[k];
-            // Complete once every channel holds the sample at the window's end (its
-            // history reaches one sample period past it).
+            // Complete once every channel holds every sample to the window's end (its
+            // history, without a hole, reaches one sample period past it).
             let complete = p.train.is_some()
                 && self.channels.iter().all(|c| {
                     c.buffer
-                        .end_time_ns()
+                        .filled_end_time_ns()
                         .is_some_and(|t| t >= p.end_ns.saturating_add(period))
                 });
             if complete || now_ns >= p.end_ns.saturating_add(self.wait_ns) {
@@ -432,6 +635,15 @@ impl PassAssembler {
 
     fn assemble(&mut self, p: OpenPass, extra: Option<PassFlag>) -> AssembledPass {
         self.quiet_after_ns = self.quiet_after_ns.max(p.end_ns);
+        if let (Some(t), Some(hash)) = (&p.train, p.train_hash) {
+            self.closed.push_back(ClosedTrain {
+                id: p.id.clone(),
+                train_id: t.train_id.clone(),
+                hash,
+                first_ns: p.quiet_end_ns,
+                end_ns: p.end_ns,
+            });
+        }
         let mut flags: Vec<PassFlag> = extra.into_iter().collect();
         let mut channels = Vec::new();
         let mut raw_channels = Vec::new();
@@ -580,4 +792,9 @@ impl PassAssembler {
     pub fn channel_end(&self, k: usize) -> Option<u64> {
         self.channels.get(k).and_then(|c| c.buffer.end_time_ns())
     }
+}
+
+/// Content hash of an axle message: a resend has the same.
+fn message_hash(msg: &TrainMessage) -> u64 {
+    crate::estimate::basis::fnv1a(&serde_json::to_vec(msg).unwrap_or_default())
 }

@@ -78,7 +78,8 @@ pub struct PassResult {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub drift: Vec<crate::station::drift::DriftUpdate>,
     /// File name of the pass recording under the recordings directory (served at
-    /// `GET /passes/{id}/recording`); absent until written or once expired.
+    /// `GET /passes/{id}/recording`), written just after the result goes out; absent when it
+    /// could not be written, or once expired.
     pub recording: Option<String>,
 }
 
@@ -105,6 +106,7 @@ impl Alarm {
             Alarm::Unreliable { .. } => "unreliable",
             Alarm::SensorFault { .. } => "sensor-fault",
             Alarm::GainDrift { .. } => "gain-drift",
+            Alarm::NotWeighed { .. } => "not-weighed",
         }
     }
 }
@@ -117,9 +119,13 @@ pub struct ChannelStatus {
     pub side: crate::pass::Side,
     /// Time just past the newest sample, ns since the Unix epoch.
     pub last_sample_ns: Option<u64>,
+    /// When the station last received a batch, ns since the Unix epoch on its clock.
+    #[serde(default)]
+    pub last_received_ns: Option<u64>,
     /// Samples per second taken in over the last status period.
     pub rate_hz: f64,
-    /// `ok`, `silent` (nothing for 2 s) or `never` (no sample since start).
+    /// `ok`, `silent` (no batch received for 2 s, whatever times the batches carried) or
+    /// `never` (no sample since start).
     pub health: String,
     pub samples_total: u64,
 }

@@ -122,6 +122,11 @@ pub fn weigh_pass(
             }
         }
     }
+    if let (None, Some(why)) = (&estimate, &not_weighed) {
+        alarms.push(Alarm::NotWeighed {
+            reason: why.clone(),
+        });
+    }
     let status = match &estimate {
         None => PassStatus::NotWeighed,
         Some(e) if e.flags.is_empty() && faults.is_empty() && p.flags.is_empty() => {
@@ -157,8 +162,10 @@ pub fn unweighed(config: &Weighing, p: &AssembledPass, closed_ns: u64, why: Stri
         assembly_flags: p.flags.clone(),
         excluded_points: Vec::new(),
         estimate: None,
+        alarms: vec![Alarm::NotWeighed {
+            reason: why.clone(),
+        }],
         not_weighed: Some(why),
-        alarms: Vec::new(),
         references: Vec::new(),
         drift: Vec::new(),
         recording: Some(recording_file(&p.recording.pass_id)),

@@ -44,7 +44,10 @@ fn problem_wagons_raise_their_alarms_and_the_reference_wagon_none() {
             Alarm::BogieImbalance { vehicle, .. } | Alarm::VehicleOverMass { vehicle, .. } => {
                 *vehicle == v
             }
-            Alarm::Unreliable { .. } | Alarm::SensorFault { .. } | Alarm::GainDrift { .. } => false,
+            Alarm::Unreliable { .. }
+            | Alarm::SensorFault { .. }
+            | Alarm::GainDrift { .. }
+            | Alarm::NotWeighed { .. } => false,
         })
     };
     assert_eq!(

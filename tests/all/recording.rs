@@ -311,7 +311,7 @@ fn schemas_are_generated_json_and_documented_by_file() {
 
 /// A JSON Schema validator for the keywords `schemars` generates (a draft 2020-12 subset,
 /// local `$ref`s only). Any other keyword panics, so it cannot pass by ignoring one.
-fn validate(root: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
+pub fn validate(root: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
     let obj = match schema {
         Value::Bool(true) => return Ok(()),
         Value::Bool(false) => return Err(format!("{at}: the false schema")),

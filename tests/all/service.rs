@@ -12,7 +12,6 @@ use railwim::estimate::estimate;
 use railwim::io::recording::{read_pass, read_pass_from_bytes, read_result};
 use railwim::io::store::Store;
 use railwim::pass::{PassRecording, Side};
-use railwim::service::bus::ZenohSection;
 use railwim::service::bus::{self, json_encoding};
 use railwim::service::config::StationConfig;
 use railwim::service::replay::{
@@ -24,12 +23,11 @@ use railwim::station::events::Metrics;
 use railwim::station::passes::{PassFlag, Trigger};
 use railwim::station::result::{PassResult, PassStatus};
 use serde_json::Value;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::oneshot;
 use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
-use crate::common::fixture;
+use crate::common::{client_of, fixture, free_port, http_get};
 use crate::estimate::bank_10_40;
 
 fn bank() -> Arc<BasisBank> {
@@ -56,13 +54,6 @@ fn bank_between(lo: f64, hi: f64) -> Arc<BasisBank> {
         strain: full.strain[a * per_speed..b * per_speed].to_vec(),
         ..(*full).clone()
     })
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port()
 }
 
 /// The station's configuration for the tests: the embedded default, with short waits.
@@ -128,14 +119,7 @@ impl Station {
 
     /// A client session connected to the station.
     async fn client(&self) -> Session {
-        bus::open(&ZenohSection {
-            mode: "peer".into(),
-            listen: Vec::new(),
-            connect: vec![self.endpoint.clone()],
-            multicast_scouting: false,
-        })
-        .await
-        .expect("client session")
+        client_of(&self.endpoint).await
     }
 
     async fn stop(mut self) {
@@ -226,38 +210,6 @@ async fn wait_matching(p: &Publisher<'_>) {
         Ok(false) => panic!("{key}: the matching listener closed"),
         Err(_) => panic!("{key}: no matching subscriber within {WAIT:?}"),
     }
-}
-
-/// A plain HTTP/1.1 GET on loopback.
-async fn http_get(addr: SocketAddr, path: &str) -> (u16, Vec<u8>) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
-    s.write_all(req.as_bytes()).await.unwrap();
-    let mut buf = Vec::new();
-    s.read_to_end(&mut buf).await.unwrap();
-    let split = buf
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("a header");
-    let head = String::from_utf8_lossy(&buf[..split]).to_ascii_lowercase();
-    let code: u16 = head.split(' ').nth(1).unwrap().parse().unwrap();
-    let mut body = buf[split + 4..].to_vec();
-    if head.contains("transfer-encoding: chunked") {
-        let mut out = Vec::new();
-        let mut rest = &body[..];
-        loop {
-            let nl = rest.windows(2).position(|w| w == b"\r\n").unwrap();
-            let n = usize::from_str_radix(std::str::from_utf8(&rest[..nl]).unwrap().trim(), 16)
-                .unwrap();
-            if n == 0 {
-                break;
-            }
-            out.extend_from_slice(&rest[nl + 2..nl + 2 + n]);
-            rest = &rest[nl + 4 + n..];
-        }
-        body = out;
-    }
-    (code, body)
 }
 
 fn fixture_pass(name: &str) -> PassRecording {
@@ -360,10 +312,12 @@ async fn a_replayed_pass_is_weighed_published_stored_served_and_recorded() {
         assert!(
             c.samples.len() + 50 >= orig.samples.len() && c.samples.len() <= orig.samples.len()
         );
+        // The station holds its samples as f32: the recording has each one so rounded
+        // (and a replay of it gives the station the same input again).
         for (k, (a, b)) in c.samples.iter().zip(&orig.samples).enumerate() {
             assert_eq!(
                 a.to_bits(),
-                b.to_bits(),
+                (*b as f32 as f64).to_bits(),
                 "{}/{} sample {k}",
                 c.point,
                 c.side
@@ -447,7 +401,8 @@ async fn a_replayed_pass_is_weighed_published_stored_served_and_recorded() {
     {
         let store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
         assert_eq!(store.pass(&id).unwrap().as_ref(), Some(&r));
-        assert_eq!(store.next_pass_number("demo").unwrap(), 2);
+        // Numbers are reserved a hundred at a time: the next start goes on past them.
+        assert_eq!(store.next_pass_number("demo").unwrap(), 101);
     }
     let recorded: PassResult =
         read_result(&dir.path().join("recordings").join(format!("{id}.mcap")))
@@ -903,6 +858,63 @@ async fn a_pass_the_estimator_cannot_weigh_is_still_stored_published_once_and_re
     station.stop().await;
     let store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
     assert_eq!(store.pass(&id).unwrap().as_ref(), Some(&r));
+}
+
+#[test]
+fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
+    use railwim::io::store::{PassRow, PassSummary};
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = Store::open(&dir.path().join(STORE_FILE)).unwrap();
+    let row = |id: &str| PassRow {
+        summary: PassSummary {
+            pass_id: id.into(),
+            train_id: None,
+            status: "not-weighed".into(),
+            trigger: "strain".into(),
+            time_ns: 1,
+            closed_ns: 2,
+            speed_mps: None,
+            axle_count: None,
+            train_mass_t: None,
+            alarm_count: 0,
+            recording: Some(format!("{id}.mcap")),
+        },
+        station: "demo".into(),
+        axles: Vec::new(),
+        alarms: Vec::new(),
+        result: format!(r#"{{"pass_id": "{id}", "recording": "{id}.mcap"}}"#),
+    };
+    store.insert_pass(&row("demo-7")).unwrap();
+    store.insert_pass(&row("demo-8")).unwrap();
+    // Committed, not yet published, the recordings pending (not named in the list).
+    let ids = |v: Vec<(String, String)>| v.into_iter().map(|(id, _)| id).collect::<Vec<_>>();
+    assert_eq!(ids(store.unpublished().unwrap()), ["demo-7", "demo-8"]);
+    assert_eq!(
+        ids(store.pending_recordings().unwrap()),
+        ["demo-7", "demo-8"]
+    );
+    assert!(store
+        .passes(None, None, 10)
+        .unwrap()
+        .iter()
+        .all(|p| p.recording.is_none()));
+    store.mark_published("demo-7").unwrap();
+    store.recording_written("demo-7", "demo-7.mcap").unwrap();
+    store.set_recording("demo-8", None).unwrap();
+    assert_eq!(ids(store.unpublished().unwrap()), ["demo-8"]);
+    assert!(store.pending_recordings().unwrap().is_empty());
+    let listed = store.passes(None, None, 10).unwrap();
+    let named: Vec<_> = listed.iter().map(|p| p.recording.clone()).collect();
+    assert!(
+        named.contains(&Some("demo-7.mcap".into())) && named.contains(&None),
+        "{named:?}"
+    );
+    // Numbers: past the stored ones, and past every reservation, which never shrinks.
+    assert_eq!(store.next_pass_number("demo").unwrap(), 9);
+    store.reserve_pass_numbers("demo", 120).unwrap();
+    store.reserve_pass_numbers("demo", 50).unwrap();
+    assert_eq!(store.next_pass_number("demo").unwrap(), 120);
+    assert_eq!(store.next_pass_number("other").unwrap(), 1);
 }
 
 #[test]

@@ -2,12 +2,15 @@
 //! in the middle of the stream, make the same pass the estimator weighs the same.
 
 use railwim::estimate::{estimate, EstimatorConfig, PassEstimate};
-use railwim::io::recording::strain_batches;
+use railwim::io::recording::{strain_batches, StrainBatch};
 use railwim::layout::LayoutSection;
 use railwim::model::simulate::SimulationSpec;
 use railwim::pass::{PassRecording, Side};
 use railwim::service::config::StationConfig;
-use railwim::station::passes::{PassAssembler, PassFlag, PassSection};
+use railwim::station::ingest::BatchReport;
+use railwim::station::passes::{
+    AssembledPass, AssemblyError, PassAssembler, PassFlag, PassSection, TrainTaken,
+};
 
 use crate::estimate::{bank_10_40, simulate_benchmark};
 
@@ -36,6 +39,7 @@ fn feed(pass: &PassRecording, skip: impl Fn(&str, Side, usize) -> bool) -> (Pass
         &LayoutSection::default(),
         &PassSection::default(),
         120.0,
+        60.0,
     );
     let mut batches = strain_batches(pass, 100);
     for k in (0..batches.len() - 4).step_by(9) {
@@ -46,18 +50,18 @@ fn feed(pass: &PassRecording, skip: impl Fn(&str, Side, usize) -> bool) -> (Pass
     let mut last = 0;
     let mut late = 0;
     for (k, b) in batches.iter().enumerate() {
+        // The station clock: the newest batch so far.
+        let now = last.max(b.start_ns);
         if k == third {
-            asm.push_train(pass.train.clone()).unwrap();
+            asm.push_train(pass.train.clone(), now).unwrap();
         }
         if skip(&b.point, b.side, k) {
             continue;
         }
         let times = if k % 7 == 0 { 2 } else { 1 };
         for _ in 0..times {
-            let r = asm
-                .push_strain(&b.point, b.side, b.start_ns, b.sample_rate_hz, &b.samples)
-                .unwrap();
-            late += matches!(r.verdict, railwim::station::ingest::Verdict::Late) as usize;
+            let r = push(&mut asm, b, now);
+            late += matches!(r.verdict, railwim::station::ingest::Verdict::Late { .. }) as usize;
         }
         last = last.max(b.start_ns);
     }
@@ -119,15 +123,17 @@ fn unusable_messages_and_channels_are_errors() {
         &LayoutSection::default(),
         &PassSection::default(),
         120.0,
+        60.0,
     );
     let mut slow = pass.train.clone();
     slow.speed_mps = 1e-4;
     slow.axle_times_ns = None;
     slow.axle_speeds_mps = None;
-    let e = asm.push_train(slow).unwrap_err();
+    let now = pass.train.first_axle_time_ns;
+    let e = asm.push_train(slow, now).unwrap_err();
     assert!(e.to_string().contains("absurd speed"), "{e}");
     let e = asm
-        .push_strain("m9", Side::Left, 0, 1000.0, &[1.0])
+        .push_strain("m9", Side::Left, now, 1000.0, &[1.0], now)
         .unwrap_err();
     assert!(e.to_string().contains("m9/left"), "{e}");
     assert_eq!(asm.open_passes(), 0);
@@ -139,7 +145,13 @@ fn an_offset_step_opens_one_strain_pass_that_ends() {
     // opens, but the baseline starts again after 30 s out of band, so the pass ends and
     // later steps can open passes of their own.
     let config = StationConfig::default();
-    let mut asm = PassAssembler::new(&config.station.id, &config.layout, &config.passes, 120.0);
+    let mut asm = PassAssembler::new(
+        &config.station.id,
+        &config.layout,
+        &config.passes,
+        120.0,
+        60.0,
+    );
     let t0: u64 = 1_797_000_000_000_000_000;
     let ms = 1_000_000u64;
     let mut last = t0;
@@ -156,7 +168,7 @@ fn an_offset_step_opens_one_strain_pass_that_ends() {
             } else {
                 0.0
             };
-            asm.push_strain(point, side, start, 1000.0, &[level; 100])
+            asm.push_strain(point, side, start, 1000.0, &[level; 100], start)
                 .unwrap();
         }
         last = start + 100 * ms;
@@ -170,6 +182,210 @@ fn an_offset_step_opens_one_strain_pass_that_ends() {
     assert!(p.flags.contains(&PassFlag::NoAxleMessage));
     let span_s = (p.window_end_ns - p.window_start_ns) as f64 * 1e-9;
     assert!(span_s < 40.0, "the pass spans {span_s} s");
+}
+
+/// Pushes batch `b` at station clock `now`.
+fn push(asm: &mut PassAssembler, b: &StrainBatch, now: u64) -> BatchReport {
+    asm.push_strain(
+        &b.point,
+        b.side,
+        b.start_ns,
+        b.sample_rate_hz,
+        &b.samples,
+        now,
+    )
+    .unwrap()
+}
+
+fn assembler() -> PassAssembler {
+    PassAssembler::new(
+        "demo",
+        &LayoutSection::default(),
+        &PassSection::default(),
+        120.0,
+        60.0,
+    )
+}
+
+/// Feeds every batch of `pass` in order, the station clock at each batch's start;
+/// returns the passes closed on the way.
+fn stream(asm: &mut PassAssembler, pass: &PassRecording) -> Vec<AssembledPass> {
+    let mut done = Vec::new();
+    for b in strain_batches(pass, 100) {
+        push(asm, &b, b.start_ns);
+        done.extend(asm.poll(b.start_ns));
+    }
+    done
+}
+
+#[test]
+fn a_resent_axle_message_and_a_second_train_in_its_window_make_one_pass() {
+    // Failure 1 of #12: the same message twice 50 ms apart plus another train id in the
+    // same window gave three weighed passes of one train.
+    let pass = long_pass();
+    let mut asm = assembler();
+    let now = pass.train.first_axle_time_ns;
+    let first = asm.push_train(pass.train.clone(), now).unwrap();
+    assert!(matches!(first, TrainTaken::Opened(_)), "{first:?}");
+    let again = asm
+        .push_train(pass.train.clone(), now + 50_000_000)
+        .unwrap();
+    assert_eq!(again, TrainTaken::Duplicate(first.pass_id().to_string()));
+    let mut other = pass.train.clone();
+    other.train_id = "another train".into();
+    match asm.push_train(other.clone(), now + 60_000_000) {
+        Err(AssemblyError::Conflict { pass_id, other, .. }) => {
+            assert_eq!(pass_id, first.pass_id());
+            assert_eq!(other, pass.train.train_id);
+        }
+        r => panic!("a second train in the window was taken: {r:?}"),
+    }
+    let done = stream(&mut asm, &pass);
+    assert_eq!(done.len(), 1, "one pass");
+    assert_eq!(asm.open_passes(), 0);
+    // Once closed, a resend is still known, and another train in its window refused.
+    let end = done[0].window_end_ns;
+    assert_eq!(
+        asm.push_train(pass.train.clone(), end).unwrap(),
+        TrainTaken::Duplicate(first.pass_id().to_string())
+    );
+    assert!(matches!(
+        asm.push_train(other, end),
+        Err(AssemblyError::Conflict { .. })
+    ));
+    assert_eq!(asm.open_passes(), 0);
+    assert_eq!(asm.take_opened().len(), 1);
+}
+
+#[test]
+fn input_outside_the_station_clock_or_too_long_is_refused() {
+    let pass = long_pass();
+    let mut asm = assembler();
+    let now = pass.train.first_axle_time_ns;
+    // Failure 6 of #12: an axle message timed in 1970, and one far ahead.
+    for t in [0, now - 200_000_000_000, now + 61_000_000_000] {
+        let mut msg = pass.train.clone();
+        msg.first_axle_time_ns = t;
+        msg.axle_times_ns = None;
+        let e = asm.push_train(msg, now).unwrap_err();
+        assert!(matches!(e, AssemblyError::Clock(_)), "{e}");
+    }
+    // A speed of 1e6 m/s.
+    let mut fast = pass.train.clone();
+    fast.speed_mps = 1e6;
+    fast.axle_times_ns = None;
+    fast.axle_speeds_mps = None;
+    let e = asm.push_train(fast, now).unwrap_err();
+    assert!(matches!(e, AssemblyError::AbsurdSpeed(_)), "{e}");
+    // Failure 5: one batch of 1,000,000 samples (1000 s at 1 kHz) is refused...
+    let big = vec![0.0; 1_000_000];
+    let e = asm
+        .push_strain("m1", Side::Left, now, 1000.0, &big, now)
+        .unwrap_err();
+    assert!(matches!(e, AssemblyError::BatchTooLong { .. }), "{e}");
+    // ... as is a batch that ends beyond the lead, or before the history.
+    let e = asm
+        .push_strain(
+            "m1",
+            Side::Left,
+            now + 59_500_000_000,
+            1000.0,
+            &[0.0; 1000],
+            now,
+        )
+        .unwrap_err();
+    assert!(matches!(e, AssemblyError::Clock(_)), "{e}");
+    let e = asm
+        .push_strain("m1", Side::Left, 1_000_000, 1000.0, &[0.0; 100], now)
+        .unwrap_err();
+    assert!(matches!(e, AssemblyError::Clock(_)), "{e}");
+    assert_eq!(asm.open_passes(), 0);
+    // ... and the channel then takes the pass as if nothing had come.
+    asm.push_train(pass.train.clone(), now).unwrap();
+    let done = stream(&mut asm, &pass);
+    assert_eq!(done.len(), 1);
+    assert!(done[0].flags.is_empty(), "{:?}", done[0].flags);
+}
+
+#[test]
+fn a_batch_ahead_of_the_clock_leaves_a_hole_the_pass_waits_for() {
+    // A note of #12: a batch 30 s ahead made the later batches late; a pass must not
+    // close on the lead batch's end while its own samples are still coming.
+    let pass = long_pass();
+    let mut asm = assembler();
+    let now = pass.train.first_axle_time_ns;
+    let t0 = pass.channels[0].start_ns;
+    for c in &pass.channels {
+        asm.push_strain(
+            &c.point,
+            c.side,
+            t0 + 30_000_000_000,
+            1000.0,
+            &[0.0; 100],
+            t0,
+        )
+        .unwrap();
+    }
+    asm.push_train(pass.train.clone(), now).unwrap();
+    // Where the pass closes without the early batch.
+    let batches = strain_batches(&pass, 100);
+    let closes_at = |asm: &mut PassAssembler| {
+        batches.iter().enumerate().find_map(|(k, b)| {
+            let r = push(asm, b, b.start_ns);
+            assert_eq!(r.taken(b.samples.len()), b.samples.len(), "{:?}", r.verdict);
+            asm.poll(b.start_ns).pop().map(|p| (k, p))
+        })
+    };
+    let mut plain = assembler();
+    plain.push_train(pass.train.clone(), now).unwrap();
+    let (want, _) = closes_at(&mut plain).expect("the pass closes");
+    let (got, p) = closes_at(&mut asm).expect("the pass closes");
+    assert_eq!(got, want, "the pass closes on its own samples");
+    assert!(p.flags.is_empty(), "{:?}", p.flags);
+}
+
+#[test]
+fn back_to_back_trains_keep_the_previous_train_out_of_the_quiet_stretch() {
+    // A note of #12: with trains back to back, the pre-trigger window reached into the
+    // previous train, and the second pass was not weighed.
+    let pass = long_pass();
+    let mut asm = assembler();
+    asm.push_train(pass.train.clone(), pass.train.first_axle_time_ns)
+        .unwrap();
+    let first = stream(&mut asm, &pass);
+    assert_eq!(first.len(), 1);
+    // The same train again, its samples right after the first's, cut so that its first
+    // axle comes 0.7 s after its first sample: the 2 s pre-trigger would reach 0.9 s
+    // back into the first train's window.
+    let cut = 1500;
+    let data_end = pass.channels[0].sample_time_ns(pass.channels[0].samples.len());
+    let mut second = pass.clone();
+    let shift = data_end - second.channels[0].sample_time_ns(cut);
+    for c in &mut second.channels {
+        c.samples.drain(..cut);
+        c.start_ns = data_end;
+    }
+    second.train.first_axle_time_ns += shift;
+    if let Some(ts) = &mut second.train.axle_times_ns {
+        ts.iter_mut().for_each(|t| *t += shift);
+    }
+    assert!(second.train.first_axle_time_ns < first[0].window_end_ns + 2_000_000_000);
+    second.train.train_id = "second".into();
+    asm.push_train(second.train.clone(), second.train.first_axle_time_ns)
+        .unwrap();
+    let done = stream(&mut asm, &second);
+    assert_eq!(done.len(), 1);
+    let p = &done[0];
+    assert!(
+        p.window_start_ns >= first[0].window_end_ns,
+        "the window starts {:.2} s before the previous train's end",
+        (first[0].window_end_ns - p.window_start_ns) as f64 * 1e-9
+    );
+    assert!(p.flags.is_empty(), "{:?}", p.flags);
+    let config = EstimatorConfig::default();
+    let a = estimate(bank_10_40(), &first[0].recording, &config).unwrap();
+    let b = estimate(bank_10_40(), &p.recording, &config).unwrap();
+    assert_same_loads(&a, &b, 1e-3);
 }
 
 /// The channel verdicts and the zero of the assembled pass.
@@ -323,14 +539,19 @@ mod health {
         println!(
             "quiet stretch: raw mean {raw:.6} µε ({raw_cold:.6} µε without the offset), zeroed {zeroed:.2e} µε"
         );
-        assert!((raw - raw_cold - 40.0).abs() < 1e-9, "{raw} vs {raw_cold}");
+        // The history holds f32: half an ulp is 6e-8 of the value held.
+        let ulp = |v: f64| f32::EPSILON as f64 * (v.abs() + 40.0);
+        assert!(
+            (raw - raw_cold - 40.0).abs() < ulp(raw),
+            "{raw} vs {raw_cold}"
+        );
         assert!(zeroed.abs() < 1e-9, "{zeroed}");
         for (a, b) in hot.recording.channels[k]
             .samples
             .iter()
             .zip(&cold.recording.channels[k].samples)
         {
-            assert!((a - b).abs() < 1e-9, "{a} vs {b}");
+            assert!((a - b).abs() < ulp(*a), "{a} vs {b}");
         }
         // Weighed: the same loads as without the offset.
         let config = EstimatorConfig::default();
@@ -338,7 +559,8 @@ mod health {
             estimate(bank_10_40(), &cold.recording, &config).unwrap(),
             estimate(bank_10_40(), &hot.recording, &config).unwrap(),
         );
-        assert_same_loads(&a, &b, 1e-9);
+        // (1.0e-9 apart: the f32 rounding of the offset samples.)
+        assert_same_loads(&a, &b, 3e-9);
     }
 }
 

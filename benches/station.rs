@@ -407,6 +407,11 @@ async fn stream(
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
             (l.min(v), h.max(v))
         });
+    let series: Vec<String> = rss.iter().step_by(12).map(|v| format!("{v:.0}")).collect();
+    out.push_str(&format!(
+        "station RSS each minute, MiB: {}\n",
+        series.join(" ")
+    ));
     out.push_str(&format!(
         "station RSS: {:.0} MiB after the first pass, {:.0} MiB at the end ({:+.1} %), {:.0}–{:.0} MiB in between ({} samples)\n\
          counters after the first pass: {}\n\

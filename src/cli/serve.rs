@@ -90,7 +90,23 @@ pub fn station_bank(
     Ok((bank, format!("{} (built at start)", path.display())))
 }
 
+/// Keeps the station's resident memory from creeping up over a long run: glibc raises its
+/// mmap threshold each time a large block is freed, after which the per-pass windows
+/// (tens of MB at 10 kHz) come from the heap arenas and stay resident once freed. A fixed
+/// threshold keeps them mmapped, returned to the system when freed, and two arenas keep
+/// the worker threads from holding one each.
+fn bound_the_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; it is called before any thread
+    // starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 * 1024);
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
 pub fn run(a: ServeArgs) -> Result<()> {
+    bound_the_heap();
     init_logging(a.log_format);
     let config = StationConfig::load_files(&a.config, std::env::vars())?;
     let data_dir = PathBuf::from(&config.data.dir);

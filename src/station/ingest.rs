@@ -162,6 +162,15 @@ impl ChannelBuffer {
         self.filled_to = k;
     }
 
+    /// Stops waiting for the holes before index `k`: no pass needs them (a batch lost
+    /// for good must not hold up the passes after it).
+    pub fn settle_before(&mut self, k: u64) {
+        if k > self.filled_to {
+            self.filled_to = k.min(self.end());
+            self.advance_filled();
+        }
+    }
+
     /// Moves `filled_to` past every received sample.
     fn advance_filled(&mut self) {
         self.filled_to = self.filled_to.max(self.first);
@@ -422,5 +431,18 @@ mod tests {
             c.push(at(8000), 1000.0, &ramp(8000, 10)).verdict,
             Verdict::Rejected { .. }
         ));
+    }
+
+    #[test]
+    fn a_hole_no_pass_needs_is_no_longer_waited_for() {
+        let mut c = ChannelBuffer::new(1000.0, 10_000);
+        c.push(at(0), 1000.0, &ramp(0, 100));
+        // The batch at 100..200 is lost for good.
+        c.push(at(200), 1000.0, &ramp(200, 300));
+        assert_eq!(c.filled_end_time_ns(), Some(at(100)));
+        let k = c.index_at(at(250)).unwrap() as u64;
+        c.settle_before(k);
+        assert_eq!(c.filled_end_time_ns(), Some(at(500)));
+        assert!(window(&c, 100, 200).iter().all(|v| v.is_nan()), "still missing");
     }
 }

@@ -602,6 +602,19 @@ impl PassAssembler {
 
     /// Closes every pass whose window is complete, or whose wait has run out at `now_ns`.
     pub fn poll(&mut self, now_ns: u64) -> Vec<AssembledPass> {
+        // Holes before every open window (or, with none open, before the pre-trigger)
+        // are missing for good as far as any pass is concerned.
+        let keep_from = self
+            .open
+            .iter()
+            .map(|p| p.start_ns)
+            .min()
+            .unwrap_or(now_ns.saturating_sub(self.pre_ns));
+        for c in &mut self.channels {
+            if let Some(k) = c.buffer.index_at(keep_from) {
+                c.buffer.settle_before(k.max(0) as u64);
+            }
+        }
         let mut done = Vec::new();
         let mut k = 0;
         let period = (1e9 / self.rate).ceil() as u64;

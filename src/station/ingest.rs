@@ -443,6 +443,9 @@ mod tests {
         let k = c.index_at(at(250)).unwrap() as u64;
         c.settle_before(k);
         assert_eq!(c.filled_end_time_ns(), Some(at(500)));
-        assert!(window(&c, 100, 200).iter().all(|v| v.is_nan()), "still missing");
+        assert!(
+            window(&c, 100, 200).iter().all(|v| v.is_nan()),
+            "still missing"
+        );
     }
 }

@@ -18,7 +18,9 @@ use railwim::estimate::basis::{parameter_hash, BasisBank};
 use railwim::io::recording::{read_pass, read_pass_from_bytes};
 use railwim::pass::PassRecording;
 use railwim::service::bus;
-use railwim::service::replay::{pass_results, replay, wait_for_result, ReplayOptions};
+use railwim::service::replay::{
+    pass_results, replay, wait_for_result, ReplayOptions, ReplayReport,
+};
 use railwim::service::{now_ns, RECORDINGS_DIR};
 use railwim::station::result::{PassResult, PassStatus};
 use serde_json::{json, Value};
@@ -233,8 +235,6 @@ async fn send(client: &Session, pass: &PassRecording, clock: &mut u64) -> Replay
     *clock = report.end_ns;
     report
 }
-
-use railwim::service::replay::ReplayReport;
 
 /// Publishes `body` on `key` as JSON of schema `schema`.
 async fn put(client: &Session, key: &str, schema: &str, body: &Value) {
@@ -552,21 +552,34 @@ fn fill(path: &Path) {
     }
 }
 
-/// The station can no longer write: the next pass waits unpublished while `/health` is
-/// degraded, and goes out once, with a new id, when the disk takes writes again; after
-/// a restart the ids go on past it.
-async fn store_refuses_then_recovers(fs: &Tmpfs, refuse: impl Fn(), allow: impl Fn()) {
+/// A station on `<fs>/data` that has weighed and recorded one pass and is healthy:
+/// the station, its client, the pass sent, the channels' clock and the first result.
+async fn healthy_on(fs: &Tmpfs) -> (Station, Session, PassRecording, u64, PassResult) {
     let data = fs.path().join("data");
     std::fs::create_dir_all(&data).unwrap();
     let mut st = Station::start(&data).await;
     let client = st.client().await;
     let pass = fixture_pass("benchmark");
     let mut clock = 0;
-    let a = weigh(&client, &pass, &mut clock).await;
+    let first = weigh(&client, &pass, &mut clock).await;
     st.expect_log("recording written").await;
     let (code, h) = st.get_json("/health").await;
     assert_eq!(code, 200, "{h}");
-    refuse();
+    (st, client, pass, clock, first)
+}
+
+/// The disk fills: the next pass waits unpublished while `/health` is degraded, and goes
+/// out once, with a new id, when the disk takes writes again; after a restart the ids go
+/// on past it.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_full_disk_holds_results_until_the_store_takes_them() {
+    let Some(fs) = Tmpfs::mount("8m") else {
+        return;
+    };
+    let (mut st, client, pass, mut clock, a) = healthy_on(&fs).await;
+    let data = st.data.clone();
+    let filler = fs.path().join("filler");
+    fill(&filler);
     let results = pass_results(&client, "demo").await.unwrap();
     let report = send(&client, &pass, &mut clock).await;
     let failed = st.expect_log("output failed").await;
@@ -578,7 +591,7 @@ async fn store_refuses_then_recovers(fs: &Tmpfs, refuse: impl Fn(), allow: impl 
         results.try_recv().unwrap().is_none(),
         "published before it was stored"
     );
-    allow();
+    std::fs::remove_file(&filler).unwrap();
     let b = wait_for_result(&results, |r| report.is_result(r, true), WAIT)
         .await
         .expect("the waiting result goes out once the store takes it");
@@ -600,32 +613,12 @@ async fn store_refuses_then_recovers(fs: &Tmpfs, refuse: impl Fn(), allow: impl 
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn a_full_disk_holds_results_until_the_store_takes_them() {
-    let Some(fs) = Tmpfs::mount("8m") else {
-        return;
-    };
-    let filler = fs.path().join("filler");
-    store_refuses_then_recovers(
-        &fs,
-        || fill(&filler),
-        || std::fs::remove_file(&filler).unwrap(),
-    )
-    .await;
-}
-
-#[tokio::test(flavor = "multi_thread")]
 async fn read_only_recordings_degrade_the_health_and_a_read_only_store_stops_the_start() {
     let Some(fs) = Tmpfs::mount("8m") else {
         return;
     };
-    let data = fs.path().join("data");
-    std::fs::create_dir_all(&data).unwrap();
-    let mut st = Station::start(&data).await;
-    let client = st.client().await;
-    let pass = fixture_pass("benchmark");
-    let mut clock = 0;
-    weigh(&client, &pass, &mut clock).await;
-    st.expect_log("recording written").await;
+    let (mut st, client, pass, mut clock, _) = healthy_on(&fs).await;
+    let data = st.data.clone();
     // The recordings go read-only (a bind mount over them): the pass is still stored
     // and published, without a recording, and /health says why.
     let recordings = st.recordings();
@@ -668,17 +661,14 @@ struct ReadOnly(PathBuf);
 
 impl ReadOnly {
     fn mount(dir: &Path) -> ReadOnly {
-        let run = |args: &[&str]| {
-            let ok = Command::new("mount")
-                .args(args)
-                .arg(dir)
-                .arg(dir)
-                .status()
-                .unwrap()
-                .success();
-            assert!(ok, "mount {args:?}");
-        };
-        run(&["--bind"]);
+        let ok = Command::new("mount")
+            .arg("--bind")
+            .arg(dir)
+            .arg(dir)
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "mount --bind");
         let ok = Command::new("mount")
             .args(["-o", "remount,ro,bind"])
             .arg(dir)

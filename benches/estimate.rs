@@ -2,7 +2,7 @@
 //!
 //! Synthetic passes are superpositions of the bank's elementary functions (the linear
 //! model the estimator fits), so any train length is cheap to make: the benchmark train's
-//! 12 axles, and freight trains of 4-axle wagons with 100 and 400 axles, at 20 m/s and
+//! 12 axles, and freight trains of 4-axle wagons with 100, 134 and 400 axles, at 20 m/s and
 //! 1 kHz, over 9 and 2 measure points. For each, it prints the median wall time of:
 //! - `default`: the station's method end to end (`estimate::estimate`: signals, filtered
 //!   sparse columns, three banded fits with uncertainties and condition number, flags);
@@ -14,7 +14,7 @@
 
 use std::time::Instant;
 
-use railwim::estimate::assembly::{columns, point_signals, Rail};
+use railwim::estimate::assembly::{block_columns, block_signals, columns, point_signals, Rail};
 use railwim::estimate::basis::{BasisBank, BasisParams};
 use railwim::estimate::trajectory::{trajectories, Timing};
 use railwim::estimate::{estimate, paper, EstimatorConfig, Method};
@@ -146,6 +146,8 @@ fn main() {
     );
     let ours = EstimatorConfig {
         cutoff_hz: Some(CUTOFF),
+        drift: railwim::estimate::Drift::None,
+        refine_positions: std::env::var("NOREF").is_err(),
         ..EstimatorConfig::default()
     };
     let paper_cfg = EstimatorConfig {
@@ -156,8 +158,9 @@ fn main() {
         // For `perf record`: the 12-axle, 9-point case, many times.
         let pass = synthetic(&bank, &nine, 12);
         let traj = trajectories(&pass.train, Timing::PerAxle).expect("axles");
-        let signals = point_signals(&bank, &pass).expect("signals");
-        let cols = columns(&bank, &signals, &traj, Some(CUTOFF)).expect("columns");
+        let q = 5; // 10 cm at 20 m/s and 1 kHz
+        let signals = block_signals(point_signals(&bank, &pass).expect("signals"), q);
+        let (cols, _) = block_columns(&bank, &signals, &traj, Some(CUTOFF), true).expect("columns");
         let total: usize = cols
             .segments
             .iter()
@@ -165,29 +168,26 @@ fn main() {
             .flatten()
             .map(|s| s.values.len())
             .sum();
-        println!("column samples {total}, kd {}", cols.kd);
+        println!("column rows {total}, kd {}", cols.kd);
         let t = time(200, || {
-            columns(&bank, &signals, &traj, Some(CUTOFF)).expect("columns");
+            block_columns(&bank, &signals, &traj, Some(CUTOFF), true).expect("columns");
         });
-        let t2 = time(200, || {
-            columns(&bank, &signals, &traj, None).expect("columns");
-        });
-        println!(
-            "columns: {:.3} ms filtered, {:.3} ms unfiltered",
-            t * 1e3,
-            t2 * 1e3
-        );
         let ts = time(200, || {
-            point_signals(&bank, &pass).expect("signals");
+            block_signals(point_signals(&bank, &pass).expect("signals"), q);
         });
         let te = time(200, || {
             estimate(&bank, &pass, &ours).expect("estimate");
         });
+        let cold = time(50, || {
+            bank.chain.clear();
+            estimate(&bank, &pass, &ours).expect("estimate");
+        });
         println!(
-            "signals {:.3} ms; whole estimate {:.3} ms, of which after the columns {:.3} ms",
+            "columns with slopes {:.3} ms; signals {:.3} ms; whole estimate {:.3} ms, {:.3} ms with the chain functions made anew",
+            t * 1e3,
             ts * 1e3,
             te * 1e3,
-            (te - ts - t) * 1e3
+            cold * 1e3,
         );
         let iterations = std::env::var("RAILWIM_PROFILE_ITERATIONS")
             .ok()
@@ -204,6 +204,8 @@ fn main() {
         (12, &two),
         (100, &nine),
         (100, &two),
+        (134, &nine),
+        (134, &two),
         (400, &nine),
         (400, &two),
     ] {
@@ -216,7 +218,7 @@ fn main() {
             .sum();
         let runs = if n <= 12 {
             50
-        } else if n <= 100 {
+        } else if n <= 134 {
             10
         } else {
             3
@@ -232,7 +234,7 @@ fn main() {
                 .map(|(i, a)| ((a.wheel_load_n - expect(i)) / expect(i)).abs())
                 .fold(0.0, f64::max);
         });
-        let dense_ok = n <= 100 || points.len() == 2;
+        let dense_ok = n <= 134 || points.len() == 2;
         let (t_qr, t_ne) = if dense_ok {
             let qr = time(runs.min(3), || {
                 estimate(&bank, &pass, &paper_cfg).expect("paper");

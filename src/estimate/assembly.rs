@@ -13,6 +13,7 @@
 use std::borrow::Cow;
 
 use super::basis::BasisBank;
+use super::chain::{blend_at, tail_samples, Chain};
 use super::trajectory::AxleTrajectory;
 use super::EstimateError;
 use crate::model::measurement::Butterworth2;
@@ -25,9 +26,13 @@ pub struct PointSignal<'a> {
     pub position: f64,
     /// Index of the point in the basis bank.
     pub bank_point: usize,
-    /// Time of sample 0, s after the first axle's passage of the detector.
+    /// Time of sample 0, s after the first axle's passage of the detector (of block 0's
+    /// centre after [`block_signals`]).
     pub start: f64,
+    /// Rows per second: the sample rate, or the block rate after [`block_signals`].
     pub rate: f64,
+    /// The channels' own sample rate, Hz (what the measurement chain filters at).
+    pub sample_rate: f64,
     pub left: Cow<'a, [f64]>,
     pub right: Cow<'a, [f64]>,
     /// (left + right) / 2.
@@ -132,6 +137,7 @@ pub fn point_signals<'a>(
             bank_point,
             start: (l.start_ns as i128 - t_first as i128) as f64 * 1e-9,
             rate: l.sample_rate_hz,
+            sample_rate: l.sample_rate_hz,
             left: Cow::Borrowed(&l.samples),
             right: Cow::Borrowed(&r.samples),
             mean,
@@ -154,6 +160,9 @@ impl Segment {
     }
 }
 
+/// Each column's derivative along its axle's travel, as [`Columns::segments`].
+pub type Slopes = Vec<Vec<Option<Segment>>>;
+
 /// The sparse columns of A: `segments[point][axle]`.
 #[derive(Debug, Clone)]
 pub struct Columns {
@@ -165,19 +174,12 @@ pub struct Columns {
     pub speeds: Vec<f64>,
 }
 
-/// Relative level below which a filter tail is dropped.
-const TAIL_TOLERANCE: f64 = 1e-7;
-
-/// Builds the columns of A for `signals` and the axles' trajectories; with a `cutoff`
-/// (Hz), each column is filtered like the measured signal (Eq. 11, zero initial state:
-/// the column is zero before its segment starts).
-pub fn columns(
+/// Each axle's speed as it passes the middle of the station, checked against the bank.
+pub fn axle_speeds(
     bank: &BasisBank,
     signals: &[PointSignal],
     trajectories: &[AxleTrajectory],
-    cutoff: Option<f64>,
-) -> Result<Columns, EstimateError> {
-    let (before, after) = (bank.params.before, bank.params.after);
+) -> Result<Vec<f64>, EstimateError> {
     let (v_lo, v_hi) = bank.speed_range();
     let mid = 0.5
         * (signals.first().map(|s| s.position).unwrap_or(0.0)
@@ -198,6 +200,21 @@ pub fn columns(
         }
         speeds.push(v);
     }
+    Ok(speeds)
+}
+
+/// Builds the columns of A sample by sample for `signals` and the axles' trajectories;
+/// with a `cutoff` (Hz), each column is filtered like the measured signal (Eq. 11, zero
+/// initial state: the column is zero before its segment starts). The paper's method
+/// fits every sample on these; the station's fits block means on [`block_columns`].
+pub fn columns(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+) -> Result<Columns, EstimateError> {
+    let (before, after) = (bank.params.before, bank.params.after);
+    let speeds = axle_speeds(bank, signals, trajectories)?;
     let mut segments = Vec::with_capacity(signals.len());
     let mut kd = 0;
     for s in signals {
@@ -265,21 +282,7 @@ pub fn columns(
                 filter_zero_start(f, group);
             }
         }
-        for i in 0..per_axle.len() {
-            let Some(a) = &per_axle[i] else { continue };
-            // Axles reach the point in running order: the first later column that
-            // starts after this one ends closes the search (the Gram matrix keeps to
-            // the band it finds).
-            for (j, b) in per_axle.iter().enumerate().skip(i + 1) {
-                let Some(b) = b else { continue };
-                if b.first >= a.end() {
-                    break;
-                }
-                if a.first < b.end() {
-                    kd = kd.max(j - i);
-                }
-            }
-        }
+        kd = kd.max(half_bandwidth(&per_axle));
         segments.push(per_axle);
     }
     Ok(Columns {
@@ -288,6 +291,42 @@ pub fn columns(
         kd,
         speeds,
     })
+}
+
+impl Columns {
+    /// Moves every axle `shifts[i]` metres along its travel to first order: column +=
+    /// shift · slope (the slopes of [`block_columns`]).
+    pub fn shift_along(&mut self, slopes: &[Vec<Option<Segment>>], shifts: &[f64]) {
+        for (point, point_slopes) in self.segments.iter_mut().zip(slopes) {
+            for ((col, slope), d) in point.iter_mut().zip(point_slopes).zip(shifts) {
+                if let (Some(c), Some(g)) = (col, slope) {
+                    for (v, s) in c.values.iter_mut().zip(&g.values) {
+                        *v += d * s;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Largest |i − j| of two axles whose segments on one point overlap. Axles reach the
+/// point in running order: the first later column that starts after this one ends closes
+/// the search (the Gram matrix keeps to the band it finds).
+fn half_bandwidth(per_axle: &[Option<Segment>]) -> usize {
+    let mut kd = 0;
+    for i in 0..per_axle.len() {
+        let Some(a) = &per_axle[i] else { continue };
+        for (j, b) in per_axle.iter().enumerate().skip(i + 1) {
+            let Some(b) = b else { continue };
+            if b.first >= a.end() {
+                break;
+            }
+            if a.first < b.end() {
+                kd = kd.max(j - i);
+            }
+        }
+    }
+    kd
 }
 
 /// Samples per block mean: `travel_m` of travel at `v_max` at the slowest `rate` (1, i.e.
@@ -300,61 +339,158 @@ pub fn block_len(travel_m: f64, rate: f64, v_max: f64) -> usize {
     }
 }
 
-/// Block means of `q` consecutive samples, applied alike to the signals and to the
-/// columns of A: the same linear map on both sides keeps the model exact, white noise
-/// stays white (its variance divided by q), and every later step of the fit reads q
-/// times fewer rows. The columns are built and filtered at the full rate before, so the
-/// measurement-chain model is untouched. An incomplete last block is dropped.
-pub fn block_means<'a>(
-    signals: Vec<PointSignal<'a>>,
-    cols: Columns,
-    q: usize,
-) -> (Vec<PointSignal<'a>>, Columns) {
+/// Block means of `q` consecutive samples of every signal (an incomplete last block is
+/// dropped). The columns of A are taken on the same blocks by [`block_columns`]: the
+/// same linear map on both sides keeps the model exact, white noise stays white (its
+/// variance divided by q), and every later step of the fit reads q times fewer rows.
+pub fn block_signals(signals: Vec<PointSignal<'_>>, q: usize) -> Vec<PointSignal<'_>> {
     if q <= 1 {
-        return (signals, cols);
+        return signals;
     }
     let inv = 1.0 / q as f64;
     let means = |x: &[f64]| -> Vec<f64> { x.chunks_exact(q).map(|c| sum(c) * inv).collect() };
-    let mut segments = Vec::with_capacity(cols.segments.len());
-    let mut out = Vec::with_capacity(signals.len());
-    for (s, segs) in signals.into_iter().zip(cols.segments) {
-        let blocks = s.len() / q;
-        segments.push(
-            segs.into_iter()
-                .map(|seg| {
-                    let seg = seg?;
-                    let b0 = seg.first / q;
-                    let b1 = ((seg.end() - 1) / q).min(blocks.checked_sub(1)?);
-                    if b0 > b1 {
-                        return None;
-                    }
-                    let mut values = vec![0.0; b1 - b0 + 1];
-                    // Sample seg.first + k lies in block b0 + (seg.first % q + k) / q.
-                    let skip = seg.first % q;
-                    let usable = ((b1 + 1) * q - seg.first).min(seg.values.len());
-                    let (head, rest) = seg.values[..usable].split_at((q - skip).min(usable));
-                    values[0] = sum(head) * inv;
-                    for (out, chunk) in values[1..].iter_mut().zip(rest.chunks(q)) {
-                        *out = sum(chunk) * inv;
-                    }
-                    Some(Segment { first: b0, values })
-                })
-                .collect(),
-        );
-        let (left, right) = (means(&s.left), means(&s.right));
-        out.push(PointSignal {
-            point: s.point,
-            position: s.position,
-            bank_point: s.bank_point,
+    signals
+        .into_iter()
+        .map(|s| PointSignal {
             // Time of the first block's centre.
             start: s.start + 0.5 * (q - 1) as f64 / s.rate,
             rate: s.rate / q as f64,
             mean: means(&s.mean),
-            left: Cow::Owned(left),
-            right: Cow::Owned(right),
-        });
+            left: Cow::Owned(means(&s.left)),
+            right: Cow::Owned(means(&s.right)),
+            point: s.point,
+            position: s.position,
+            bank_point: s.bank_point,
+            sample_rate: s.sample_rate,
+        })
+        .collect()
+}
+
+/// The columns of A on the rows of `signals` (each row the mean over one block of
+/// samples, [`block_signals`]), from the bank's chain functions ([`Chain`]): row b of axle
+/// i at point k is the mean of the filtered elementary function over the axle's travel
+/// during the block, ∫y/Δs, at the axle's speed at the block's centre. With `gradients`,
+/// also each column's derivative along the axle's travel, (y(s_e) − y(s_s))/Δs (the
+/// position refinement's). The cost grows with the rows, not with the sample rate.
+pub fn block_columns(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+    gradients: bool,
+) -> Result<(Columns, Option<Slopes>), EstimateError> {
+    use rayon::prelude::*;
+    let speeds = axle_speeds(bank, signals, trajectories)?;
+    let before = bank.params.before;
+    // The points are independent: one task each, results in point order.
+    type PointColumns = (Vec<Option<Segment>>, Vec<Option<Segment>>);
+    let per_point: Vec<PointColumns> = signals
+        .par_iter()
+        .map(|s| {
+            let mut chain =
+                Chain::new(bank, s.sample_rate, cutoff).ok_or(EstimateError::Setting {
+                    field: "cutoff_hz",
+                    value: cutoff.unwrap_or(0.0),
+                    why: "must lie between 0 and half the sample rate",
+                })?;
+            Ok(trajectories
+                .iter()
+                .map(|tr| {
+                    let (c, g) = axle_column(tr, s, before, &mut chain, gradients).unzip();
+                    (c, g.flatten())
+                })
+                .unzip())
+        })
+        .collect::<Result<_, EstimateError>>()?;
+    let (segments, slopes): (Vec<_>, Vec<_>) = per_point.into_iter().unzip();
+    let kd = segments
+        .iter()
+        .map(|p| half_bandwidth(p))
+        .max()
+        .unwrap_or(0);
+    let cols = Columns {
+        n_axles: trajectories.len(),
+        segments,
+        kd,
+        speeds,
+    };
+    Ok((cols, gradients.then_some(slopes)))
+}
+
+/// Axle `tr`'s column (and slope) on the block rows of `s`: None when the axle is not
+/// within the chain functions' reach of the point during the recording.
+fn axle_column(
+    tr: &AxleTrajectory,
+    s: &PointSignal,
+    before: f64,
+    chain: &mut Chain,
+    gradients: bool,
+) -> Option<(Segment, Option<Segment>)> {
+    let point = s.bank_point;
+    let t_in = tr.time_past(s.position, -before)?;
+    let (j, k, _) = chain.bracket(tr.speed(t_in));
+    let reach = chain.entry(point, j).end().max(chain.entry(point, k).end());
+    let t_out = tr.time_past(s.position, reach).unwrap_or(f64::INFINITY);
+    let r = s.rate;
+    // Block b covers start + (b ± ½)/r.
+    let b0 = ((t_in - s.start) * r + 0.5).floor().max(0.0);
+    let b1 = ((t_out - s.start) * r + 0.5)
+        .floor()
+        .min(s.len() as f64 - 1.0);
+    // (NaN-safe: a NaN bound is no segment.)
+    if b0.partial_cmp(&b1).is_none_or(|o| o.is_gt()) {
+        return None;
     }
-    (out, Columns { segments, ..cols })
+    let (b0, b1) = (b0 as usize, b1 as usize);
+    let mut values = Vec::with_capacity(b1 - b0 + 1);
+    let mut slopes = Vec::with_capacity(if gradients { b1 - b0 + 1 } else { 0 });
+    let inv_r = 1.0 / r;
+    let edge = |b: usize| s.start + (b as f64 - 0.5) * inv_r;
+    let speed_at = |b: usize| tr.speed(s.start + b as f64 * inv_r);
+    let (mut jk, mut w) = {
+        let (j, k, w) = chain.bracket(speed_at(b0));
+        ((j, k), w)
+    };
+    let (mut lo, mut hi) = (chain.entry(point, jk.0), chain.entry(point, jk.1));
+    let mut rel_s = tr.past(s.position, edge(b0));
+    let mut at_s = blend_at(&lo, &hi, w, rel_s);
+    let dt = 1.0 / s.sample_rate;
+    for b in b0..=b1 {
+        let rel_e = tr.past(s.position, edge(b + 1));
+        let speed = speed_at(b);
+        if tr.a != 0.0 {
+            let (j, k, wb) = chain.bracket(speed);
+            w = wb;
+            if (j, k) != jk {
+                (jk, lo, hi) = ((j, k), chain.entry(point, j), chain.entry(point, k));
+                at_s = blend_at(&lo, &hi, w, rel_s);
+            }
+        }
+        let at_e = blend_at(&lo, &hi, w, rel_e);
+        let d = rel_e - rel_s;
+        if d > 1e-12 {
+            // The block's samples are the midpoints of its q steps of h = v·Δt: their
+            // mean is the integral's, less (h²/24)·Δy′ (Euler–Maclaurin).
+            let inv_d = 1.0 / d;
+            let h = speed * dt;
+            let mean = (at_e.integral - at_s.integral) - h * h / 24.0 * (at_e.slope - at_s.slope);
+            values.push(mean * inv_d);
+            if gradients {
+                slopes.push((at_e.value - at_s.value) * inv_d);
+            }
+        } else {
+            values.push(at_e.value);
+            if gradients {
+                slopes.push(0.0);
+            }
+        }
+        (rel_s, at_s) = (rel_e, at_e);
+    }
+    let slope = gradients.then_some(Segment {
+        first: b0,
+        values: slopes,
+    });
+    Some((Segment { first: b0, values }, slope))
 }
 
 /// Filters up to four columns at once from a zero state (direct form II transposed, as
@@ -389,17 +525,6 @@ fn filter_zero_start(f: &Butterworth2, xs: &mut [&mut [f64]]) {
             *v = y;
         }
     }
-}
-
-/// Samples after which the filter's impulse response has decayed below
-/// [`TAIL_TOLERANCE`] (the poles of a 2nd-order low-pass have radius √a₂).
-fn tail_samples(f: &Butterworth2) -> usize {
-    let r = f.a[2].abs().sqrt();
-    if !(r > 0.0 && r < 1.0) {
-        return 0;
-    }
-    // A double pole decays like k·rᵏ; a few extra samples cover the factor k.
-    ((TAIL_TOLERANCE.ln() / r.ln()) * 1.2).ceil() as usize + 8
 }
 
 /// Dot product of two segments over their overlap.

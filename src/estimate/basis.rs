@@ -11,6 +11,7 @@
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::chain::ChainCache;
 use crate::model::integrator::{run, Kinematics, RunRequest};
 use crate::model::track::{Mesh, MeshParams, Track, TrackParams};
 use crate::model::vehicle::{FictitiousLoad, Train};
@@ -146,6 +147,9 @@ pub struct BasisBank {
     pub strain: Vec<f64>,
     /// FNV-1a hash of the parameters and points.
     pub hash: u64,
+    /// The functions as the measurement chain delivers them, made as passes need them.
+    #[serde(skip)]
+    pub chain: ChainCache,
 }
 
 /// Distance run before the first stored position, so that the start-up transient has
@@ -237,7 +241,29 @@ impl BasisBank {
             len,
             strain,
             hash: parameter_hash(params, points),
+            chain: ChainCache::default(),
         })
+    }
+
+    /// A bank from its stored functions (`strain[(speed·points + point)·len + k]`, µε
+    /// under N_f at −before + k·spacing past the point), hashed as [`BasisBank::build_on`].
+    pub fn from_parts(
+        params: BasisParams,
+        points: Vec<f64>,
+        speeds: Vec<f64>,
+        len: usize,
+        strain: Vec<f64>,
+    ) -> BasisBank {
+        let hash = parameter_hash(&params, &points);
+        BasisBank {
+            params,
+            points,
+            speeds,
+            len,
+            strain,
+            hash,
+            chain: ChainCache::default(),
+        }
     }
 
     fn function(&self, speed_index: usize, point: usize) -> &[f64] {
@@ -548,6 +574,7 @@ impl BasisBank {
             len: h.len,
             strain,
             hash: h.hash,
+            chain: ChainCache::default(),
         })
     }
 

@@ -14,18 +14,15 @@
 //! the arrivals across the points a speed through the site that owes nothing to the
 //! wheel detector.
 
-use super::assembly::{block_len, block_means, columns, point_signals, Rail, Segment};
-use super::basis::BasisBank;
-use super::trajectory::{trajectories, AxleTrajectory};
-use super::{EstimateError, EstimatorConfig, PassEstimate};
-use crate::pass::{PassRecording, TrainMessage};
+use super::assembly::{dot, Columns, PointSignal, Rail, Segment};
+use super::fit::Loads;
+use super::trajectory::trajectories;
+use super::{EstimateError, EstimatorConfig};
+use crate::pass::TrainMessage;
 use serde::{Deserialize, Serialize};
 
 /// An axle's model derivative on one point's rows: first row and values.
 type Gradient = (usize, Vec<f64>);
-
-/// Step of the numerical derivative along the track, m.
-const H: f64 = 1e-4;
 
 /// Prior on an axle's shift at one point alone, m: weak, only so that the overlapping
 /// passages of close axles (a bogie) stay determined on a single point's rows.
@@ -44,79 +41,56 @@ pub struct AxleShifts {
     pub at_points: Vec<Vec<Option<f64>>>,
 }
 
-/// Each axle's position error in `pass`'s message, from the residual of `est`: over all
-/// points together, and at each point alone. `corrected` is how far each axle of `pass`
-/// has already been moved from the detector's word (the prior is on the total).
+/// Each axle's position error in the message the columns `cols` were built on, from the
+/// residual of `est`: over all points together, and at each point alone. `slopes` are the
+/// columns' derivatives along the travel ([`super::assembly::block_columns`]);
+/// `corrected` is how far each axle has already been moved from the detector's word (the
+/// prior is on the total).
 pub fn axle_shifts(
-    bank: &BasisBank,
-    pass: &PassRecording,
+    signals: &[PointSignal],
+    cols: &Columns,
+    slopes: &[Vec<Option<Segment>>],
     config: &EstimatorConfig,
-    est: &PassEstimate,
+    fit: &Loads,
     corrected: &[f64],
-) -> Result<AxleShifts, EstimateError> {
-    let traj = trajectories(&pass.train, config.timing)?;
-    let moved: Vec<AxleTrajectory> = traj
-        .iter()
-        .map(|t| AxleTrajectory {
-            x_ref: t.x_ref + t.dir * H,
-            ..*t
-        })
-        .collect();
-    let signals = point_signals(bank, pass)?;
-    let cols = columns(bank, &signals, &traj, config.cutoff_hz)?;
-    let cols_h = columns(bank, &signals, &moved, config.cutoff_hz)?;
-    let v_max = cols.speeds.iter().cloned().fold(0.0, f64::max);
-    let rate = signals.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
-    let q = block_len(config.block_travel_m, rate, v_max);
-    let (_, cols_h) = block_means(signals.clone(), cols_h, q);
-    let (signals, cols) = block_means(signals, cols, q);
-    let nf = bank.params.fictitious.load;
-    let loads: Vec<f64> = est.axles.iter().map(|a| a.wheel_load_n / nf).collect();
+) -> AxleShifts {
+    // The columns are under the fictitious load: the loads in its units.
+    let loads: Vec<f64> = fit.wheel_loads_n.iter().map(|w| w / fit.unit_n).collect();
     let n = loads.len();
-    // Residual of the mean rail per point, with the fitted offsets.
+    // Residual of the mean rail per point, with the fitted zero drift.
     let mut residual: Vec<Vec<f64>> = signals
         .iter()
         .enumerate()
         .map(|(p, s)| {
-            let o = est.fit.offsets_ue.get(p).copied().unwrap_or(0.0);
-            let mut r: Vec<f64> = s.rail(Rail::Mean).iter().map(|y| y - o).collect();
+            let mut r: Vec<f64> = s.rail(Rail::Mean).to_vec();
             for (i, seg) in cols.segments[p].iter().enumerate() {
                 if let Some(seg) = seg {
                     add(&mut r, seg, -loads[i]);
                 }
             }
+            if let Some(zero) = fit.zeros.get(p) {
+                super::fit::subtract_zero(&mut r, zero);
+            }
             r
         })
         .collect();
-    // g_i per point: N̂_i · (col_i(x + H) − col_i(x)) / H, dense over its segments' span.
-    let grads: Vec<Vec<Option<Gradient>>> = (0..signals.len())
-        .map(|p| {
-            (0..n)
-                .map(|i| {
-                    let (a, b) = (cols.segments[p][i].as_ref(), cols_h.segments[p][i].as_ref());
-                    let (a, b) = (a?, b?);
-                    let first = a.first.min(b.first);
-                    let end = a.end().max(b.end()).min(signals[p].len());
-                    let mut g = vec![0.0; end.saturating_sub(first)];
-                    let s = loads[i] / H;
-                    for (k, v) in b.values.iter().enumerate() {
-                        if let Some(x) = g.get_mut(b.first + k - first) {
-                            *x += s * v;
-                        }
-                    }
-                    for (k, v) in a.values.iter().enumerate() {
-                        if let Some(x) = g.get_mut(a.first + k - first) {
-                            *x -= s * v;
-                        }
-                    }
-                    Some((first, g))
+    // g_i per point: N̂_i · ∂col_i/∂x.
+    let grads: Vec<Vec<Option<Gradient>>> = slopes
+        .iter()
+        .map(|per_axle| {
+            per_axle
+                .iter()
+                .zip(&loads)
+                .map(|(g, l)| {
+                    let g = g.as_ref()?;
+                    Some((g.first, g.values.iter().map(|v| l * v).collect()))
                 })
                 .collect()
         })
         .collect();
     // The detector's precision as a prior: a weak signal (few points, noise) moves the
     // axles little, a strong one as far as it shows.
-    let sigma = est.fit.residual_rms_ue.max(1e-6);
+    let sigma = fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
     let all: Vec<usize> = (0..signals.len()).collect();
     let joint = gauss_seidel(&mut residual, &grads, &all, ridge, corrected);
@@ -131,14 +105,14 @@ pub fn axle_shifts(
             }
         }
     }
-    Ok(AxleShifts {
+    AxleShifts {
         joint,
         points: signals
             .iter()
             .map(|s| (s.point.clone(), s.position))
             .collect(),
         at_points,
-    })
+    }
 }
 
 /// The shifts of the axles that best explain `residual` on the rows of `points`, by
@@ -153,36 +127,47 @@ fn gauss_seidel(
 ) -> Vec<f64> {
     let n = before.len();
     let mut shifts = vec![0.0; n];
+    // ⟨g_i, g_i⟩ over the points: fixed through the sweeps.
+    let den: Vec<f64> = (0..n)
+        .map(|i| {
+            points
+                .iter()
+                .filter_map(|&p| grads[p][i].as_ref())
+                .map(|(_, g)| dot(g, g))
+                .sum()
+        })
+        .collect();
     for _sweep in 0..4 {
+        let mut moved = 0.0f64;
         for i in 0..n {
-            let (mut num, mut den) = (0.0, 0.0);
+            if den[i] <= 0.0 {
+                continue;
+            }
+            let mut num = 0.0;
             for &p in points {
                 if let Some((first, g)) = &grads[p][i] {
-                    let r = &residual[p];
-                    for (k, gk) in g.iter().enumerate() {
-                        num += gk * r[first + k];
-                        den += gk * gk;
-                    }
+                    num += dot(g, &residual[p][*first..]);
                 }
-            }
-            if den <= 0.0 {
-                continue;
             }
             // Gauss–Seidel on the system with the prior (b + δ) ~ N(0, σ_x²): the
             // residual without axle i's current shift, less the pull back to the
             // detector's word, over ⟨g, g⟩ + σ_ε²/σ_x².
-            let target = (num + den * shifts[i] - ridge * before[i]) / (den + ridge);
+            let target = (num + den[i] * shifts[i] - ridge * before[i]) / (den[i] + ridge);
             let d = target - shifts[i];
             shifts[i] = target;
+            moved = moved.max(d.abs());
             // The residual after moving axle i by d: r − g_i·d.
             for &p in points {
                 if let Some((first, g)) = &grads[p][i] {
-                    let r = &mut residual[p];
-                    for (k, gk) in g.iter().enumerate() {
-                        r[first + k] -= gk * d;
+                    for (r, gk) in residual[p][*first..].iter_mut().zip(g) {
+                        *r -= gk * d;
                     }
                 }
             }
+        }
+        // A sweep that moves no axle by a micrometre has converged.
+        if moved < 1e-6 {
+            break;
         }
     }
     shifts

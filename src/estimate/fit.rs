@@ -10,40 +10,53 @@
 //! residual sum of squares over the degrees of freedom.
 
 use super::assembly::{
-    block_len, block_means, columns, dot, overlap_dot, point_signals, signal_dot, sum, Columns,
-    PointSignal, Rail,
+    axle_speeds, block_columns, block_len, block_signals, columns, dot, overlap_dot, point_signals,
+    signal_dot, Columns, PointSignal, Rail, Slopes,
 };
 use super::basis::BasisBank;
 use super::grouping::group;
 use super::normal::NormalMatrix;
 use super::trajectory::{trajectories, Timing};
-use super::{AxleEstimate, EstimateError, EstimatorConfig, FitQuality, Flag, Method, PassEstimate};
+use super::{
+    AxleEstimate, Drift, EstimateError, EstimatorConfig, FitQuality, Flag, Method, PassEstimate,
+};
 use crate::model::vehicle::GRAVITY;
-use crate::pass::PassRecording;
+use crate::pass::{PassRecording, TrainMessage};
 
 /// Most rounds of the strain's position refinement (see [`estimate`]).
 const ROUNDS: usize = 8;
 
+/// Pass length from which [`Drift::Auto`] gives each channel's zero a quadratic term, s:
+/// a long freight pass's rail temperature need not change at a steady rate.
+const QUADRATIC_FROM_S: f64 = 20.0;
+
 /// The Gram matrix of the columns, per measure point: what AᵀWA is made of for any
-/// channel weights.
+/// channel weights, with the zero-drift columns Z (Legendre polynomials over the point's
+/// rows, [`zero_basis`]).
 struct Gram {
     /// (i, j, dot) for j ≥ i, per point.
     pairs: Vec<Vec<(usize, usize, f64)>>,
-    /// Σ column values per (point, axle): the coupling to that point's offset.
-    sums: Vec<Vec<f64>>,
+    /// Σ column · P_k per (point, axle, term k): the coupling to that point's zero.
+    zsums: Vec<Vec<Vec<f64>>>,
+    /// ZᵀZ per point, terms × terms.
+    zz: Vec<Vec<f64>>,
     counts: Vec<usize>,
 }
 
 impl Gram {
-    fn new(cols: &Columns, signals: &[PointSignal]) -> Gram {
+    fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Gram {
         let mut pairs = Vec::with_capacity(signals.len());
-        let mut sums = Vec::with_capacity(signals.len());
-        for segs in &cols.segments {
+        let mut zsums = Vec::with_capacity(signals.len());
+        let mut zz = Vec::with_capacity(signals.len());
+        for (segs, sig) in cols.segments.iter().zip(signals) {
+            let z = zero_basis(sig.len(), terms);
             let mut p = Vec::new();
-            let mut s = vec![0.0; cols.n_axles];
+            let mut s = vec![vec![0.0; terms]; cols.n_axles];
             for (i, a) in segs.iter().enumerate() {
                 let Some(a) = a else { continue };
-                s[i] = sum(&a.values);
+                for (k, zk) in z.iter().enumerate() {
+                    s[i][k] = signal_dot(a, zk);
+                }
                 for (j, b) in segs.iter().enumerate().skip(i).take(cols.kd + 1) {
                     let Some(b) = b else { continue };
                     let d = overlap_dot(a, b);
@@ -52,13 +65,57 @@ impl Gram {
                     }
                 }
             }
+            let mut g = vec![0.0; terms * terms];
+            for k in 0..terms {
+                for l in 0..terms {
+                    g[k * terms + l] = dot(&z[k], &z[l]);
+                }
+            }
             pairs.push(p);
-            sums.push(s);
+            zsums.push(s);
+            zz.push(g);
         }
         Gram {
             pairs,
-            sums,
+            zsums,
+            zz,
             counts: signals.iter().map(|s| s.len()).collect(),
+        }
+    }
+}
+
+/// The zero-drift columns of a point with `len` rows: the Legendre polynomials P_0..P_K−1
+/// of τ, the row's time mapped onto [−1, 1] (well conditioned, and P_0 is the offset).
+pub fn zero_basis(len: usize, terms: usize) -> Vec<Vec<f64>> {
+    let tau = |b: usize| {
+        if len > 1 {
+            2.0 * b as f64 / (len - 1) as f64 - 1.0
+        } else {
+            0.0
+        }
+    };
+    (0..terms)
+        .map(|k| {
+            (0..len)
+                .map(|b| {
+                    let t = tau(b);
+                    match k {
+                        0 => 1.0,
+                        1 => t,
+                        _ => 1.5 * t * t - 0.5,
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Subtracts a point's fitted zero (coefficients of [`zero_basis`]) from its rows.
+pub fn subtract_zero(rows: &mut [f64], terms: &[f64]) {
+    let z = zero_basis(rows.len(), terms.len());
+    for (c, zk) in terms.iter().zip(&z) {
+        for (r, v) in rows.iter_mut().zip(zk) {
+            *r -= c * v;
         }
     }
 }
@@ -69,14 +126,14 @@ impl Gram {
 struct Projections {
     /// [seg·left, seg·right] per (point, axle).
     dots: Vec<Vec<[f64; 2]>>,
-    /// [Σleft, Σright] per point.
-    sums: Vec<[f64; 2]>,
+    /// [P_k·left, P_k·right] per (point, zero term k).
+    zdots: Vec<Vec<[f64; 2]>>,
     /// [left·left, right·right, left·right] per point.
     squares: Vec<[f64; 3]>,
 }
 
 impl Projections {
-    fn new(cols: &Columns, signals: &[PointSignal]) -> Projections {
+    fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Projections {
         let mut dots = Vec::with_capacity(signals.len());
         for (p, s) in signals.iter().enumerate() {
             dots.push(
@@ -91,9 +148,14 @@ impl Projections {
         }
         Projections {
             dots,
-            sums: signals
+            zdots: signals
                 .iter()
-                .map(|s| [sum(&s.left), sum(&s.right)])
+                .map(|s| {
+                    zero_basis(s.len(), terms)
+                        .iter()
+                        .map(|z| [dot(z, &s.left), dot(z, &s.right)])
+                        .collect()
+                })
                 .collect(),
             squares: signals
                 .iter()
@@ -120,8 +182,8 @@ impl Projections {
         Self::pick(self.dots[p][i], rail)
     }
 
-    fn sum(&self, p: usize, rail: Rail) -> f64 {
-        Self::pick(self.sums[p], rail)
+    fn zdot(&self, p: usize, k: usize, rail: Rail) -> f64 {
+        Self::pick(self.zdots[p][k], rail)
     }
 
     /// bᵀb of point p.
@@ -135,13 +197,25 @@ impl Projections {
     }
 }
 
+/// A fit's mean wheel loads and each point's zero ([`zero_basis`] coefficients).
+#[derive(Debug, Clone)]
+pub struct Loads {
+    pub wheel_loads_n: Vec<f64>,
+    /// The fictitious load N_f the columns are under, N.
+    pub unit_n: f64,
+    pub zeros: Vec<Vec<f64>>,
+    pub residual_rms_ue: f64,
+}
+
 /// Options of one least-squares fit.
 struct FitSetup<'a> {
     cols: &'a Columns,
     gram: &'a Gram,
     proj: &'a Projections,
     signals: &'a [PointSignal<'a>],
-    offsets: bool,
+    /// Zero-drift terms per point (0: none, 1: an offset, 2: and a slope, 3: and a
+    /// quadratic).
+    terms: usize,
     /// Tikhonov pairs (i, i+1) and the weight relative to the mean diagonal.
     tikhonov: (&'a [usize], f64),
 }
@@ -151,7 +225,8 @@ struct FitSetup<'a> {
 struct RailFit {
     alpha: Vec<f64>,
     u_alpha: Vec<f64>,
-    offsets: Vec<f64>,
+    /// Zero-drift coefficients, `terms` per point.
+    zeros: Vec<f64>,
     /// Unweighted residual sum of squares per point.
     rss: Vec<f64>,
     /// Σ b² over all points.
@@ -163,8 +238,8 @@ struct RailFit {
 
 impl FitSetup<'_> {
     fn normal(&self, weights: &[f64]) -> NormalMatrix {
-        let (n, np) = (self.cols.n_axles, self.signals.len());
-        let m = if self.offsets { np } else { 0 };
+        let (n, np, t) = (self.cols.n_axles, self.signals.len(), self.terms);
+        let m = np * t;
         let kd = if self.tikhonov.0.is_empty() {
             self.cols.kd
         } else {
@@ -175,13 +250,17 @@ impl FitSetup<'_> {
             for &(i, j, d) in &self.gram.pairs[p] {
                 mat.add_band(j, i, w * d);
             }
-            if self.offsets {
-                for (i, s) in self.gram.sums[p].iter().enumerate() {
-                    if *s != 0.0 {
-                        mat.add_border(i, p, w * s);
+            for (i, s) in self.gram.zsums[p].iter().enumerate() {
+                for (k, v) in s.iter().enumerate() {
+                    if *v != 0.0 {
+                        mat.add_border(i, p * t + k, w * v);
                     }
                 }
-                mat.add_corner(p, p, w * self.gram.counts[p] as f64);
+            }
+            for k in 0..t {
+                for l in k..t {
+                    mat.add_corner(p * t + k, p * t + l, w * self.gram.zz[p][k * t + l]);
+                }
             }
         }
         let (pairs, lambda) = self.tikhonov;
@@ -199,29 +278,39 @@ impl FitSetup<'_> {
     }
 
     fn rhs(&self, rail: Rail, weights: &[f64]) -> Vec<f64> {
-        let (n, np) = (self.cols.n_axles, self.signals.len());
-        let m = if self.offsets { np } else { 0 };
-        let mut r = vec![0.0; n + m];
+        let (n, np, t) = (self.cols.n_axles, self.signals.len(), self.terms);
+        let mut r = vec![0.0; n + np * t];
         for (p, w) in weights.iter().enumerate() {
             for (i, v) in r[..n].iter_mut().enumerate() {
                 *v += w * self.proj.dot(p, i, rail);
             }
-            if self.offsets {
-                r[n + p] = w * self.proj.sum(p, rail);
+            for k in 0..t {
+                r[n + p * t + k] = w * self.proj.zdot(p, k, rail);
             }
         }
         r
     }
 
     /// Residual sum of squares of point p for coefficients `x`, from the Gram matrix
-    /// and the projections: ‖b − Aα − o‖² = bᵀb − 2αᵀAᵀb − 2oΣb + αᵀAᵀAα + 2oΣAα + N·o².
+    /// and the projections: ‖b − Aα − Zc‖² = bᵀb − 2αᵀAᵀb − 2cᵀZᵀb + αᵀAᵀAα + 2αᵀAᵀZc
+    /// + cᵀZᵀZc.
     fn rss(&self, p: usize, rail: Rail, x: &[f64]) -> f64 {
-        let n = self.cols.n_axles;
-        let o = if self.offsets { x[n + p] } else { 0.0 };
-        let mut v = self.proj.square(p, rail) - 2.0 * o * self.proj.sum(p, rail)
-            + self.gram.counts[p] as f64 * o * o;
+        let (n, t) = (self.cols.n_axles, self.terms);
+        let c = &x[n + p * t..n + (p + 1) * t];
+        let mut v = self.proj.square(p, rail);
+        for k in 0..t {
+            v -= 2.0 * c[k] * self.proj.zdot(p, k, rail);
+            for l in 0..t {
+                v += c[k] * c[l] * self.gram.zz[p][k * t + l];
+            }
+        }
         for (i, xi) in x[..n].iter().enumerate() {
-            v += 2.0 * xi * (o * self.gram.sums[p][i] - self.proj.dot(p, i, rail));
+            let zc: f64 = self.gram.zsums[p][i]
+                .iter()
+                .zip(c)
+                .map(|(a, b)| a * b)
+                .sum();
+            v += 2.0 * xi * (zc - self.proj.dot(p, i, rail));
         }
         for &(i, j, d) in &self.gram.pairs[p] {
             v += if i == j {
@@ -235,12 +324,14 @@ impl FitSetup<'_> {
 
     /// Residual series per point for coefficients `x` (axles then offsets).
     fn residual_series(&self, rail: Rail, x: &[f64]) -> Vec<Vec<f64>> {
-        let n = self.cols.n_axles;
+        let (n, t) = (self.cols.n_axles, self.terms);
         self.signals
             .iter()
             .enumerate()
             .map(|(p, s)| {
-                let mut fit = vec![if self.offsets { x[n + p] } else { 0.0 }; s.len()];
+                let mut fit = vec![0.0; s.len()];
+                subtract_zero(&mut fit, &x[n + p * t..n + (p + 1) * t]);
+                fit.iter_mut().for_each(|f| *f = -*f);
                 for (i, seg) in self.cols.segments[p].iter().enumerate() {
                     if let Some(seg) = seg {
                         for (f, v) in fit[seg.first..seg.end()].iter_mut().zip(&seg.values) {
@@ -256,6 +347,46 @@ impl FitSetup<'_> {
             .collect()
     }
 
+    /// The factorisation of the normal matrix; a singular one names the unknown.
+    fn factor(&self, mat: &NormalMatrix) -> Result<super::normal::Factor, EstimateError> {
+        let n = self.cols.n_axles;
+        mat.factor().map_err(|s| EstimateError::RankDeficient {
+            what: if s.index < n {
+                format!(
+                    "the load of axle {} (an axle at the same place as another, or barely seen)",
+                    s.index + 1
+                )
+            } else {
+                format!(
+                    "the zero of measure point {}",
+                    self.signals[(s.index - n) / self.terms.max(1)].point
+                )
+            },
+        })
+    }
+
+    /// The averaged rails' loads and zeros alone, unweighted: what a round of the
+    /// position refinement needs (no uncertainties, condition number or flags).
+    fn mean_loads(&self, nf: f64) -> Result<Loads, EstimateError> {
+        let (n, t) = (self.cols.n_axles, self.terms);
+        let ones = vec![1.0; self.signals.len()];
+        let factor = self.factor(&self.normal(&ones))?;
+        let mut x = self.rhs(Rail::Mean, &ones);
+        factor.solve(&mut x);
+        let rss: f64 = (0..self.signals.len())
+            .map(|p| self.rss(p, Rail::Mean, &x))
+            .sum();
+        let rows: usize = self.gram.counts.iter().sum();
+        Ok(Loads {
+            wheel_loads_n: x[..n].iter().map(|a| nf * a).collect(),
+            unit_n: nf,
+            zeros: (0..self.signals.len())
+                .map(|p| x[n + p * t..n + (p + 1) * t].to_vec())
+                .collect(),
+            residual_rms_ue: (rss / rows.max(1) as f64).sqrt(),
+        })
+    }
+
     /// Fits each of `rails` with the same channel weights: one factorisation serves them
     /// all. `solutions` overrides the banded solve (the paper method's dense QR); the
     /// uncertainties still come from the normal matrix.
@@ -267,19 +398,7 @@ impl FitSetup<'_> {
     ) -> Result<Vec<RailFit>, EstimateError> {
         let n = self.cols.n_axles;
         let mat = self.normal(weights);
-        let factor = mat.factor().map_err(|s| EstimateError::RankDeficient {
-            what: if s.index < n {
-                format!(
-                    "the load of axle {} (an axle at the same place as another, or barely seen)",
-                    s.index + 1
-                )
-            } else {
-                format!(
-                    "the offset of measure point {}",
-                    self.signals[s.index - n].point
-                )
-            },
-        })?;
+        let factor = self.factor(&mat)?;
         let inv = factor.inverse_diagonal();
         let condition = factor.condition_number(&mat);
         let samples: usize = self.gram.counts.iter().sum();
@@ -309,7 +428,7 @@ impl FitSetup<'_> {
                         .iter()
                         .map(|d| (sigma2 * d.max(0.0)).sqrt())
                         .collect(),
-                    offsets: x[n..].to_vec(),
+                    zeros: x[n..].to_vec(),
                     rss,
                     signal_ss: (0..self.signals.len())
                         .map(|p| self.proj.square(p, rail))
@@ -348,18 +467,34 @@ impl FitSetup<'_> {
 /// Weighs one pass with the basis bank and the estimator configuration. With
 /// `refine_positions` (not for the paper's method), the strain signals then correct each
 /// axle's position in the message (see [`super::crosscheck`]) and the pass is weighed
-/// again; a
-/// correction beyond `max_position_mismatch_m` flags the pass.
+/// again; a correction beyond `max_position_mismatch_m` flags the pass.
 pub fn estimate(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<PassEstimate, EstimateError> {
-    let mut est = estimate_once(bank, pass, config)?;
-    if config.method == Method::Paper || !config.refine_positions {
-        return Ok(est);
+    validate(config)?;
+    let raw = point_signals(bank, pass)?;
+    if config.method == Method::Paper {
+        // The paper's method: one speed, every sample, unfiltered columns.
+        let traj = trajectories(&pass.train, Timing::Constant)?;
+        let cols = columns(bank, &raw, &traj, None)?;
+        return weigh(bank, &raw, &cols, &traj, &pass.train, config);
     }
-    let n = est.axles.len();
+    let traj = trajectories(&pass.train, config.timing)?;
+    let v_max = axle_speeds(bank, &raw, &traj)?
+        .into_iter()
+        .fold(0.0, f64::max);
+    let rate = raw.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
+    // Block means over `block_travel_m` of travel at the fastest axle.
+    let q = block_len(config.block_travel_m, rate, v_max);
+    let signals = block_signals(raw, q);
+    let refine = config.refine_positions;
+    let (cols, slopes) = block_columns(bank, &signals, &traj, config.cutoff_hz, refine)?;
+    let (Some(slopes), true) = (slopes, refine) else {
+        return weigh(bank, &signals, &cols, &traj, &pass.train, config);
+    };
+    let n = pass.train.axle_distances_m.len();
     let speeds: Vec<f64> = pass
         .train
         .axle_speeds_mps
@@ -369,33 +504,70 @@ pub fn estimate(
     // Rounds until the corrections stop moving (0.5 mm; the detector's own errors take one
     // or two), at most `ROUNDS`: each re-linearises about the corrected positions, so a
     // large error (a misplaced detector) is followed as well as the detector's small ones.
-    let mut total = vec![0.0; n];
-    let mut moved = pass.clone();
-    let mut last = None;
+    // A round weighs the averaged rails only; the last weighs the pass in full.
+    let mut state = Refined {
+        loads: mean_loads(bank, &signals, &cols, &traj, &pass.train, config)?,
+        cols,
+        slopes,
+        traj,
+        msg: pass.train.clone(),
+        total: vec![0.0; n],
+        last: None,
+    };
     for _ in 0..ROUNDS {
-        let Ok(found) = super::crosscheck::axle_shifts(bank, &moved, config, &est, &total) else {
+        let found = super::crosscheck::axle_shifts(
+            &signals,
+            &state.cols,
+            &state.slopes,
+            config,
+            &state.loads,
+            &state.total,
+        );
+        let largest = found.joint.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        let next: Vec<f64> = state
+            .total
+            .iter()
+            .zip(&found.joint)
+            .map(|(t, d)| t + d)
+            .collect();
+        let msg = super::crosscheck::moved_message(&pass.train, &next, &speeds);
+        let Ok(traj) = trajectories_from(&msg, pass.train.first_axle_time_ns, config.timing) else {
             break;
         };
-        let largest = found.joint.iter().fold(0.0f64, |m, d| m.max(d.abs()));
-        let next: Vec<f64> = total.iter().zip(&found.joint).map(|(t, d)| t + d).collect();
-        // A round whose re-weighing fails is dropped whole: positions and loads stay
-        // those of the round before.
-        let before = std::mem::replace(
-            &mut moved.train,
-            super::crosscheck::moved_message(&pass.train, &next, &speeds),
-        );
-        match estimate_once(bank, &moved, config) {
-            Ok(e) => est = e,
-            Err(_) => {
-                moved.train = before;
-                break;
-            }
-        }
-        (total, last) = (next, Some(found));
         if largest < 5e-4 {
+            // The last, small move: the columns follow it to first order, δ·∂col/∂x
+            // (off by (δ/0.15 m)²/2 < 6·10⁻⁶ of the column).
+            state.cols.shift_along(&state.slopes, &found.joint);
+            (state.traj, state.msg, state.total, state.last) = (traj, msg, next, Some(found));
             break;
         }
+        // A round whose re-weighing fails is dropped whole: positions and loads stay
+        // those of the round before.
+        let round = || -> Result<_, EstimateError> {
+            let (c, g) = block_columns(bank, &signals, &traj, config.cutoff_hz, true)?;
+            let l = mean_loads(bank, &signals, &c, &traj, &msg, config)?;
+            Ok((c, g, l))
+        };
+        let Ok((c, Some(g), l)) = round() else { break };
+        state = Refined {
+            loads: l,
+            cols: c,
+            slopes: g,
+            traj,
+            msg,
+            total: next,
+            last: Some(found),
+        };
     }
+    let Refined {
+        cols,
+        traj,
+        msg: moved,
+        total,
+        last,
+        ..
+    } = state;
+    let mut est = weigh(bank, &signals, &cols, &traj, &moved, config)?;
     if let Some((i, t)) = total
         .iter()
         .enumerate()
@@ -410,10 +582,10 @@ pub fn estimate(
         }
     }
     est.position_corrections_m = total;
-    // Each axle's arrival at each point as the strain saw it, on the moved message the
-    // last shifts were found against.
+    // Each axle's arrival at each point as the strain saw it, on the message moved by the
+    // joint part of the last shifts.
     if let Some(found) = last {
-        if let Ok(arrivals) = super::crosscheck::arrivals(&moved.train, config.timing, &found) {
+        if let Ok(arrivals) = super::crosscheck::arrivals(&moved, config.timing, &found) {
             for (a, (list, v)) in est.axles.iter_mut().zip(arrivals) {
                 a.arrivals = list;
                 a.strain_speed_mps = v;
@@ -423,12 +595,163 @@ pub fn estimate(
     Ok(est)
 }
 
-fn estimate_once(
+/// Where the position refinement stands: the columns and slopes on the moved message, its
+/// averaged loads, each axle's total correction, and the shifts last found.
+struct Refined {
+    cols: Columns,
+    slopes: Slopes,
+    loads: Loads,
+    traj: Vec<super::trajectory::AxleTrajectory>,
+    msg: TrainMessage,
+    total: Vec<f64>,
+    last: Option<super::crosscheck::AxleShifts>,
+}
+
+/// The trajectories of `msg` on the time axis of a message whose first axle passed the
+/// detector at `first_ns` (the signals' own), so that a moved message can be weighed on
+/// signals prepared once.
+fn trajectories_from(
+    msg: &TrainMessage,
+    first_ns: u64,
+    timing: Timing,
+) -> Result<Vec<super::trajectory::AxleTrajectory>, EstimateError> {
+    let dt = (msg.first_axle_time_ns as i128 - first_ns as i128) as f64 * 1e-9;
+    Ok(trajectories(msg, timing)?
+        .into_iter()
+        .map(|t| super::trajectory::AxleTrajectory {
+            t_ref: t.t_ref + dt,
+            ..t
+        })
+        .collect())
+}
+
+/// Zero-drift terms per point for a pass of `duration_s` (see [`Drift`]).
+fn zero_terms(config: &EstimatorConfig, duration_s: f64) -> usize {
+    if !config.offsets {
+        return 0;
+    }
+    match config.drift {
+        Drift::None => 1,
+        Drift::Linear => 2,
+        Drift::Quadratic => 3,
+        Drift::Auto if duration_s >= QUADRATIC_FROM_S => 3,
+        Drift::Auto => 2,
+    }
+}
+
+/// What every fit of a pass is made of: the Gram matrix and projections of its rows and
+/// columns with the zero-drift terms, and the Tikhonov pairs.
+struct Parts {
+    terms: usize,
+    gram: Gram,
+    proj: Projections,
+    close: Vec<usize>,
+    samples: usize,
+    unknowns: usize,
+}
+
+impl Parts {
+    /// Checks that every axle is seen and that the rows outnumber the unknowns.
+    fn new(
+        signals: &[PointSignal],
+        cols: &Columns,
+        traj: &[super::trajectory::AxleTrajectory],
+        msg: &TrainMessage,
+        config: &EstimatorConfig,
+    ) -> Result<Parts, EstimateError> {
+        let paper = config.method == Method::Paper;
+        let duration = signals
+            .iter()
+            .map(|s| s.len() as f64 / s.rate)
+            .fold(0.0, f64::max);
+        let terms = if paper {
+            0
+        } else {
+            zero_terms(config, duration)
+        };
+        // Every axle must be seen, and must pass the middle of a point within the recording.
+        for (i, tr) in traj.iter().enumerate() {
+            let seen = signals.iter().enumerate().any(|(p, s)| {
+                cols.segments[p][i].is_some()
+                    && tr.time_past(s.position, 0.0).is_some_and(|t| {
+                        t >= s.start && t <= s.start + (s.len() as f64 - 1.0) / s.rate
+                    })
+            });
+            if !seen {
+                return Err(EstimateError::RankDeficient {
+                    what: format!(
+                        "the load of axle {} (the recording does not cover its passage of any measure point)",
+                        i + 1
+                    ),
+                });
+            }
+        }
+        let samples: usize = signals.iter().map(|s| s.len()).sum();
+        let unknowns = cols.n_axles + terms * signals.len();
+        if samples <= unknowns {
+            return Err(EstimateError::TooFewSamples { samples, unknowns });
+        }
+        let close = if config.tikhonov > 0.0 && !paper {
+            msg.axle_distances_m
+                .windows(2)
+                .enumerate()
+                .filter(|(_, w)| w[1] - w[0] < config.tikhonov_gap_m)
+                .map(|(i, _)| i)
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Ok(Parts {
+            terms,
+            gram: Gram::new(cols, signals, terms),
+            proj: Projections::new(cols, signals, terms),
+            close,
+            samples,
+            unknowns,
+        })
+    }
+
+    fn setup<'a>(
+        &'a self,
+        cols: &'a Columns,
+        signals: &'a [PointSignal<'a>],
+        config: &EstimatorConfig,
+    ) -> FitSetup<'a> {
+        FitSetup {
+            cols,
+            gram: &self.gram,
+            proj: &self.proj,
+            signals,
+            terms: self.terms,
+            tikhonov: (&self.close, config.tikhonov),
+        }
+    }
+}
+
+/// The averaged rails' loads and zeros on prepared rows and columns (a refinement round).
+fn mean_loads(
     bank: &BasisBank,
-    pass: &PassRecording,
+    signals: &[PointSignal],
+    cols: &Columns,
+    traj: &[super::trajectory::AxleTrajectory],
+    msg: &TrainMessage,
+    config: &EstimatorConfig,
+) -> Result<Loads, EstimateError> {
+    let parts = Parts::new(signals, cols, traj, msg, config)?;
+    parts
+        .setup(cols, signals, config)
+        .mean_loads(bank.params.fictitious.load)
+}
+
+/// Weighs the pass on prepared rows and columns: the three fits, loads, grouping, flags.
+fn weigh(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    cols: &Columns,
+    traj: &[super::trajectory::AxleTrajectory],
+    msg: &TrainMessage,
     config: &EstimatorConfig,
 ) -> Result<PassEstimate, EstimateError> {
-    validate(config)?;
     let method = config.method;
     let paper = method == Method::Paper;
     let timing = if paper {
@@ -437,69 +760,15 @@ fn estimate_once(
         config.timing
     };
     let cutoff = if paper { None } else { config.cutoff_hz };
-    let offsets = !paper && config.offsets;
-    let msg = &pass.train;
-    let traj = trajectories(msg, timing)?;
-    let signals = point_signals(bank, pass)?;
-    let cols = columns(bank, &signals, &traj, cutoff)?;
-    // Block means over `block_travel_m` of travel at the fastest axle (not for the
-    // paper's method, which fits every sample as the paper does).
-    let q = if paper {
-        1
-    } else {
-        let v_max = cols.speeds.iter().cloned().fold(0.0, f64::max);
-        let rate = signals.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
-        block_len(config.block_travel_m, rate, v_max)
-    };
-    let (signals, cols) = block_means(signals, cols, q);
     let n = cols.n_axles;
-    // Every axle must be seen, and must pass the middle of a point within the recording.
-    for (i, tr) in traj.iter().enumerate() {
-        let seen = signals.iter().enumerate().any(|(p, s)| {
-            cols.segments[p][i].is_some()
-                && tr
-                    .time_past(s.position, 0.0)
-                    .is_some_and(|t| t >= s.start && t <= s.start + (s.len() as f64 - 1.0) / s.rate)
-        });
-        if !seen {
-            return Err(EstimateError::RankDeficient {
-                what: format!(
-                    "the load of axle {} (the recording does not cover its passage of any measure point)",
-                    i + 1
-                ),
-            });
-        }
-    }
-    let samples: usize = signals.iter().map(|s| s.len()).sum();
-    let unknowns = n + if offsets { signals.len() } else { 0 };
-    if samples <= unknowns {
-        return Err(EstimateError::TooFewSamples { samples, unknowns });
-    }
-    let gram = Gram::new(&cols, &signals);
-    let proj = Projections::new(&cols, &signals);
-    let close: Vec<usize> = if config.tikhonov > 0.0 && !paper {
-        msg.axle_distances_m
-            .windows(2)
-            .enumerate()
-            .filter(|(_, w)| w[1] - w[0] < config.tikhonov_gap_m)
-            .map(|(i, _)| i)
-            .collect()
-    } else {
-        Vec::new()
-    };
-    let setup = FitSetup {
-        cols: &cols,
-        gram: &gram,
-        proj: &proj,
-        signals: &signals,
-        offsets,
-        tikhonov: (&close, config.tikhonov),
-    };
+    let parts = Parts::new(signals, cols, traj, msg, config)?;
+    let (terms, samples, unknowns) = (parts.terms, parts.samples, parts.unknowns);
+    let setup = parts.setup(cols, signals, config);
     let rails = [Rail::Mean, Rail::Left, Rail::Right];
     let ones = vec![1.0; signals.len()];
     let fits: Vec<RailFit> = match method {
         Method::Paper => {
-            let dense = super::paper::solve_dense(&cols, &signals, &rails);
+            let dense = super::paper::solve_dense(cols, signals, &rails);
             setup.fit(&rails, &ones, Some(dense))?
         }
         Method::Default => setup.fit(&rails, &ones, None)?,
@@ -583,7 +852,18 @@ fn estimate_once(
             condition_number: mean.condition,
             samples,
             unknowns,
-            offsets_ue: mean.offsets.clone(),
+            offsets_ue: (0..signals.len())
+                .filter(|_| terms > 0)
+                .map(|p| mean.zeros[p * terms])
+                .collect(),
+            // P_1 runs from −1 to 1 over the rows, and P_0, P_2 end where they start.
+            zero_drift_ue: (0..signals.len())
+                .filter(|_| terms > 1)
+                .map(|p| 2.0 * mean.zeros[p * terms + 1])
+                .collect(),
+            zeros: (0..signals.len())
+                .map(|p| mean.zeros[p * terms..(p + 1) * terms].to_vec())
+                .collect(),
         },
         axles,
         flags,

@@ -12,6 +12,7 @@
 pub mod assembly;
 pub mod basis;
 pub mod calibrate;
+pub mod chain;
 pub mod crosscheck;
 pub mod fit;
 pub mod grouping;
@@ -153,6 +154,8 @@ pub struct EstimatorConfig {
     /// An axle whose wheel load is below this is flagged (a phantom axle or a wrong
     /// axle message), N.
     pub min_wheel_load_n: f64,
+    /// How each channel's zero may change over the pass (with `offsets`).
+    pub drift: Drift,
     /// Correct each axle's position in the message from the strain signals.
     pub refine_positions: bool,
     /// Flag a pass whose strain and detector disagree on an axle by more than this, m.
@@ -177,6 +180,7 @@ impl Default for EstimatorConfig {
             max_local_residual_ratio: 2.5,
             residual_floor_ue: 1.0,
             min_wheel_load_n: 5000.0,
+            drift: Drift::Auto,
             refine_positions: true,
             max_position_mismatch_m: 0.05,
             position_uncertainty_m: 0.003,
@@ -294,8 +298,33 @@ pub struct FitQuality {
     pub condition_number: f64,
     pub samples: usize,
     pub unknowns: usize,
-    /// Fitted strain offset per measure point, µε (empty without offsets).
+    /// Fitted strain offset per measure point, µε (empty without offsets): the mean of
+    /// its zero over the pass.
     pub offsets_ue: Vec<f64>,
+    /// How far each measure point's fitted zero moved from the first row to the last, µε
+    /// (empty when the zero is held constant; see [`Drift`]).
+    #[serde(default)]
+    pub zero_drift_ue: Vec<f64>,
+    /// Each point's zero as Legendre coefficients over its rows (the estimator's own).
+    #[serde(skip)]
+    #[schemars(skip)]
+    pub zeros: Vec<Vec<f64>>,
+}
+
+/// How each channel's zero (its strain offset) may change over a pass: the gauges' zero
+/// drifts with the rail temperature, and a constant offset leaves that drift in the loads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Drift {
+    /// A constant offset.
+    None,
+    /// Offset plus slope over the pass.
+    Linear,
+    /// Offset, slope and a quadratic term.
+    Quadratic,
+    /// Linear, and quadratic for passes of 20 s or more.
+    #[default]
+    Auto,
 }
 
 /// Why a result must not be trusted as it stands.

@@ -236,7 +236,16 @@ fn calibrate_uniform(
             local_sleepers_m: 0.0,
             ..settings
         },
-        &|m| println!("{m}"),
+        &|m| {
+            println!("{m}");
+            // Every iteration says how far it has come and how long it has left.
+            if m.contains("iteration ") {
+                assert!(
+                    m.contains("] ") && m.contains(" %") && m.contains("s left"),
+                    "{m}"
+                );
+            }
+        },
     )
 }
 
@@ -298,16 +307,61 @@ fn a_fit_at_a_bound_is_refused_naming_the_parameter() {
             ..CalibrationSettings::default()
         },
     );
+    // Refused as soon as it has sat at the bound two iterations.
+    let at = |v: f64| (v - 1.02).abs() < 1e-9 || (v - 1.0 / 1.02).abs() < 1e-9;
     match &e {
-        CalibrationError::AtBound {
-            parameter, bound, ..
+        CalibrationError::RunsAway {
+            parameter,
+            how,
+            value,
+            iterations,
+            ..
         } => {
             assert!(parameter.contains("gain of m"), "{e}");
-            assert!((bound - 1.02).abs() < 1e-9 || (bound - 1.0 / 1.02).abs() < 1e-9);
+            assert_eq!(how, "at its bound");
+            assert!(at(*value), "{e}");
+            assert!(*iterations <= 4, "{e}");
         }
-        other => panic!("not refused at a bound: {other}"),
+        other => panic!("not refused at a bound early: {other}"),
     }
     assert!(e.to_string().contains("refused"), "{e}");
+}
+
+#[test]
+fn an_unfiltered_reference_for_a_filtered_chain_is_refused_early_naming_the_cut_off() {
+    // The station's chain is configured at 20 Hz, but the reference was recorded without
+    // the filter: f_n runs to its upper bound. Refused within a few iterations, saying so.
+    let track = TrackParams {
+        sleeper_stiffness: 6.0e7,
+        ..TrackParams::default()
+    };
+    let reference = simulate(
+        &benchmark_train(),
+        &layout("two-point"),
+        &SimulationSpec {
+            track,
+            speed: 25.0,
+            cutoff: None,
+            ..SimulationSpec::default()
+        },
+        &|_| {},
+    )
+    .expect("simulate")
+    .recording;
+    let known = KnownTrain::from_truth(&reference, 0.001).unwrap();
+    let started = std::time::Instant::now();
+    let e = refusal(&reference, &known, CalibrationSettings::default());
+    match &e {
+        CalibrationError::NotBandLimited {
+            cutoff_hz, ratio, ..
+        } => {
+            assert_eq!(*cutoff_hz, 20.0);
+            assert!(*ratio > 2.0, "{e}");
+        }
+        other => panic!("not refused early: {other}"),
+    }
+    assert!(e.to_string().contains("estimator.cutoff_hz"), "{e}");
+    println!("refused in {:.1} s", started.elapsed().as_secs_f64());
 }
 
 #[test]

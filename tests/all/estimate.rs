@@ -955,3 +955,109 @@ fn the_strain_gives_each_axles_arrival_at_each_point_and_its_speed_through_the_s
         assert!(worst_v < limit_v, "speed {} %", 100.0 * worst_v);
     }
 }
+
+/// `pass` with each channel's zero drifting linearly over the recording by
+/// `total(point, side)` µε from its first sample to its last (the rail warming or cooling
+/// under the gauges); points are counted in track order.
+fn with_drift(pass: &PassRecording, total: impl Fn(usize, Side) -> f64) -> PassRecording {
+    let mut out = pass.clone();
+    let mut points: Vec<(String, f64)> = Vec::new();
+    for c in &pass.channels {
+        if !points.iter().any(|(id, _)| *id == c.point) {
+            points.push((c.point.clone(), c.position_m));
+        }
+    }
+    points.sort_by(|a, b| a.1.total_cmp(&b.1));
+    for ch in out.channels.iter_mut() {
+        let last = (ch.samples.len() - 1) as f64;
+        let p = points.iter().position(|(id, _)| *id == ch.point).unwrap();
+        let d = total(p, ch.side);
+        for (k, v) in ch.samples.iter_mut().enumerate() {
+            *v += d * (k as f64 / last - 0.5);
+        }
+    }
+    out
+}
+
+#[test]
+fn a_zero_drifting_5_microstrain_over_the_pass_costs_under_0_1_percent_and_a_steady_one_nothing() {
+    use railwim::estimate::Drift;
+    // Nine points, 20 m/s, a 20 Hz chain; each channel's zero drifts by ±5 µε over the
+    // pass: up at one point, down at the next, 5 µε on the left rail and 3 on the right.
+    let clean = clean_benchmark(20.0);
+    let drift = |p: usize, side: Side| {
+        let up = if p.is_multiple_of(2) { 1.0 } else { -1.0 };
+        up * if side == Side::Left { 5.0 } else { 3.0 }
+    };
+    let config = |drift| EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        drift,
+        ..EstimatorConfig::default()
+    };
+    let (sloped, constant) = (config(Drift::Auto), config(Drift::None));
+    let worst_change = |a: &PassEstimate, b: &PassEstimate| {
+        a.axles
+            .iter()
+            .zip(&b.axles)
+            .map(|(x, y)| ((x.wheel_load_n - y.wheel_load_n) / x.wheel_load_n).abs())
+            .fold(0.0, f64::max)
+    };
+    let quiet = Disturbances {
+        strain_mean: 0.0,
+        strain_amplitude: 0.0,
+        ..Disturbances::default()
+    };
+    println!("noise     seed  drift cost: sloped zero / constant   e_max without drift: sloped / constant");
+    for (label, noise) in [("none", quiet), ("Table 6", Disturbances::default())] {
+        let (mut e_sloped, mut e_constant) = (0.0, 0.0);
+        for seed in 1..=3 {
+            let pass = clean
+                .measure(Some(20.0), Some(noise), seed)
+                .unwrap()
+                .recording;
+            let drifted = with_drift(&pass, drift);
+            let run =
+                |p: &PassRecording, c: &EstimatorConfig| estimate(bank_10_40(), p, c).unwrap();
+            let (steady, moved) = (run(&pass, &sloped), run(&drifted, &sloped));
+            let (steady_c, moved_c) = (run(&pass, &constant), run(&drifted, &constant));
+            let (cost, cost_c) = (
+                worst_change(&steady, &moved),
+                worst_change(&steady_c, &moved_c),
+            );
+            let (a, b) = (e_max(&steady, &pass), e_max(&steady_c, &pass));
+            println!(
+                "{label:<8} {seed:>5}  {:>12.4} % / {:>8.4} %   {:>14.4} % / {:>8.4} %",
+                100.0 * cost,
+                100.0 * cost_c,
+                100.0 * a,
+                100.0 * b
+            );
+            // The fitted drift is what was put in, per point (both rails' mean).
+            let fitted = &moved.fit.zero_drift_ue;
+            for (p, d) in fitted.iter().enumerate() {
+                let put = 0.5 * (drift(p, Side::Left) + drift(p, Side::Right));
+                let base = steady.fit.zero_drift_ue[p];
+                assert!(
+                    (d - base - put).abs() < 0.05,
+                    "point {p}: {d} − {base} vs {put}"
+                );
+            }
+            assert!(cost < 1e-3, "{label} seed {seed}: the drift costs {cost}");
+            assert!(
+                cost_c > 3.0 * cost,
+                "a constant zero must show the drift: {cost_c}"
+            );
+            e_sloped += a / 3.0;
+            e_constant += b / 3.0;
+        }
+        println!(
+            "{label:<8} mean e_max without drift: {:.4} % / {:.4} %",
+            100.0 * e_sloped,
+            100.0 * e_constant
+        );
+        assert!(
+            e_sloped <= 1.1 * e_constant + 1e-5,
+            "{label}: the sloped zero must not weigh worse ({e_sloped} vs {e_constant})"
+        );
+    }
+}

@@ -95,7 +95,9 @@ fn a_reordered_duplicated_stream_assembles_into_the_same_pass() {
             (x.wheel_load_n - y.wheel_load_n).abs() / x.wheel_load_n
         );
     }
-    assert_same_loads(&a, &b, 1e-5);
+    // Within 1e-5 with a constant zero; the zero's slope spans the recording, whose
+    // window differs (2e-5).
+    assert_same_loads(&a, &b, 4e-5);
 }
 
 #[test]
@@ -559,8 +561,8 @@ mod health {
             estimate(bank_10_40(), &cold.recording, &config).unwrap(),
             estimate(bank_10_40(), &hot.recording, &config).unwrap(),
         );
-        // (1.0e-9 apart: the f32 rounding of the offset samples.)
-        assert_same_loads(&a, &b, 3e-9);
+        // (8e-9 apart: the f32 rounding of the offset samples, in a zero with a slope.)
+        assert_same_loads(&a, &b, 2e-8);
     }
 }
 

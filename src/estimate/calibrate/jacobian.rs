@@ -1,5 +1,6 @@
 //! The Jacobian of the residual: the model parameters and the cut-off by forward
-//! differences (a basis bank rebuilt per model parameter, the banks built in parallel),
+//! differences (a basis bank rebuilt per model parameter on a coarser integration step,
+//! the banks built in parallel),
 //! the axle positions by one common forward shift, the gains, offsets, loads and priors
 //! analytic.
 
@@ -11,6 +12,18 @@ use faer::Mat;
 use super::problem::{Model, Problem, State};
 use super::CalibrationError;
 use crate::estimate::basis::{BasisBank, BasisParams};
+
+/// Integration step and travel per step of the Jacobian's banks: the pass simulator's
+/// defaults (the basis's own are four to five times finer).
+const COARSE_DT_S: f64 = 5e-4;
+const COARSE_TRAVEL_M: f64 = 0.01;
+
+/// `params` on the Jacobian's coarser integration step.
+fn coarse(mut params: BasisParams) -> BasisParams {
+    params.dt_max = params.dt_max.max(COARSE_DT_S);
+    params.max_step_travel = params.max_step_travel.max(COARSE_TRAVEL_M);
+    params
+}
 
 impl Problem<'_> {
     /// Banks for several parameter sets, built in parallel.
@@ -63,23 +76,37 @@ impl Problem<'_> {
         let n = self.index.n;
         let mut j = Mat::<f64>::zeros(rows, n);
         let h = 1e-3;
-        // Model parameters by forward differences.
+        // Model parameters by forward differences, every bank (the base one too) at the
+        // pass simulator's coarser integration step: the difference of two runs on one
+        // step keeps the derivative, at a quarter of the cost; the residual, and so the
+        // solution, stays on the bank's own step.
         let cutoff = self.params(st).1;
-        let variants: Vec<BasisParams> = (0..self.n_tuning())
+        let mut variants: Vec<BasisParams> = (0..self.n_tuning())
             .map(|k| {
                 let mut s = st.clone();
                 s.tuning[k] += h;
-                self.params(&s).0
+                coarse(self.params(&s).0)
             })
             .collect();
-        let banks = self.banks(&variants)?;
+        variants.push(coarse(self.params(st).0));
+        let mut banks = self.banks(&variants)?;
+        let base = banks.pop().map(|b| self.model(&b, cutoff, &st.shift));
+        let base = self.residual(
+            st,
+            &base.ok_or(CalibrationError::Setting {
+                field: "threads",
+                value: 0.0,
+                why: "a basis worker stopped",
+            })??,
+            weights,
+        );
         for (k, bank) in banks.iter().enumerate() {
             let mut s = st.clone();
             s.tuning[k] += h;
             let m = self.model(bank, cutoff, &st.shift)?;
             let rk = self.residual(&s, &m, weights);
             for row in 0..rows {
-                j[(row, k)] = (rk[row] - r0[row]) / h;
+                j[(row, k)] = (rk[row] - base[row]) / h;
             }
         }
         if let Some(ci) = self.index.cutoff {
@@ -110,9 +137,13 @@ impl Problem<'_> {
                     let k = st.gains[c].exp();
                     let w = weights[c];
                     let m = self.load_sum(st, model, r, p, side);
-                    for (b, mk) in m.iter().enumerate() {
+                    let n_ch = 2 * self.channels.len();
+                    for (b, (mk, tau)) in m.iter().zip(Problem::tau(m.len())).enumerate() {
                         j[(row + b, self.index.gain0 + c)] = -w * k * mk;
                         j[(row + b, self.index.offset0[r] + c)] = -w;
+                        if self.zero_terms > 1 {
+                            j[(row + b, self.index.offset0[r] + n_ch + c)] = -w * tau;
+                        }
                         if let Some(si) = self.index.scale {
                             j[(row + b, si)] = -w * k * mk / (1.0 + st.scale);
                         }

@@ -47,6 +47,7 @@ mod problem;
 mod report;
 mod setup;
 mod solve;
+mod watch;
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -113,6 +114,28 @@ pub enum CalibrationError {
         parameter: String,
         value: f64,
         bound: f64,
+    },
+    #[error(
+        "the fit sends {parameter} away ({how}, at {value:.6e} after {iterations} \
+         iterations): {cause}; refused"
+    )]
+    RunsAway {
+        parameter: String,
+        how: String,
+        value: f64,
+        iterations: usize,
+        cause: String,
+    },
+    #[error(
+        "reference pass {pass} does not look band-limited at {cutoff_hz} Hz \
+         (estimator.cutoff_hz): it fits {ratio:.0}× better without a filter. Were the \
+         reference passes recorded through the station's filter? Set estimator.cutoff_hz to \
+         the chain's cut-off, or leave it out for an unfiltered chain; refused"
+    )]
+    NotBandLimited {
+        pass: String,
+        cutoff_hz: f64,
+        ratio: f64,
     },
     #[error("the fit is ill-conditioned: {parameter} {why}; refused")]
     IllConditioned { parameter: String, why: String },
@@ -203,6 +226,7 @@ pub fn calibrate(
     let problem = Problem::set_up(passes, basis, estimator, settings)?;
     let start = problem.start();
     progress(&problem.summary());
+    problem.check_band_limit(estimator)?;
     let fit = problem.fit_in_two_rounds(start.clone(), progress)?;
     let cov = problem.posterior_covariance(&fit.jacobian)?;
     let (params, cutoff) = problem.params(&fit.state);

@@ -6,7 +6,9 @@
 
 use super::parameters::ModelParam;
 use super::{CalibrationError, CalibrationSettings, ReferencePass};
-use crate::estimate::assembly::{block_means, columns, point_signals, Columns, PointSignal};
+use crate::estimate::assembly::{
+    block_columns, block_signals, point_signals, Columns, PointSignal,
+};
 use crate::estimate::basis::{BasisBank, BasisParams};
 use crate::estimate::trajectory::AxleTrajectory;
 use crate::pass::Side;
@@ -38,7 +40,8 @@ pub(super) struct State {
     pub(super) cutoff: f64,
     /// ln k_c per channel.
     pub(super) gains: Vec<f64>,
-    /// Offset per pass and channel, µε.
+    /// Zero per pass and channel, µε: the offsets of every channel, then (with drift)
+    /// their slopes, the coefficient of τ ∈ [−1, 1] over the pass's rows.
     pub(super) offsets: Vec<Vec<f64>>,
     /// η per pass, axle, track side.
     pub(super) eta: Vec<Vec<[f64; 2]>>,
@@ -67,6 +70,8 @@ pub(super) struct Problem<'a> {
     pub(super) runs: Vec<Run>,
     pub(super) basis0: BasisParams,
     pub(super) cutoff0: Option<f64>,
+    /// Terms of each channel's zero: 1 (an offset) or 2 (and a slope over the pass).
+    pub(super) zero_terms: usize,
     pub(super) points: Vec<f64>,
     /// (point id, position) in track order: channel c = 2·point + side.
     pub(super) channels: Vec<(String, f64)>,
@@ -119,9 +124,9 @@ impl<'a> Problem<'a> {
                     ..*t
                 })
                 .collect();
-            let signals = point_signals(bank, rp.pass).map_err(err)?;
-            let cols = columns(bank, &signals, &traj, cutoff).map_err(err)?;
-            per_pass.push(block_means(signals, cols, run.q));
+            let signals = block_signals(point_signals(bank, rp.pass).map_err(err)?, run.q);
+            let (cols, _) = block_columns(bank, &signals, &traj, cutoff, false).map_err(err)?;
+            per_pass.push((signals, cols));
         }
         Ok(Model { per_pass })
     }
@@ -159,6 +164,24 @@ impl<'a> Problem<'a> {
         out
     }
 
+    /// τ of each of `rows` rows: −1 at the first, 1 at the last.
+    pub(super) fn tau(rows: usize) -> impl Iterator<Item = f64> {
+        let span = (rows.max(2) - 1) as f64;
+        (0..rows).map(move |b| 2.0 * b as f64 / span - 1.0)
+    }
+
+    /// Channel c's zero on the `rows` rows of pass r: offset + slope·τ.
+    fn zero_of(&self, st: &State, r: usize, c: usize, rows: usize) -> impl Iterator<Item = f64> {
+        let n_ch = 2 * self.channels.len();
+        let o = st.offsets[r][c];
+        let slope = if self.zero_terms > 1 {
+            st.offsets[r][n_ch + c]
+        } else {
+            0.0
+        };
+        Self::tau(rows).map(move |t| o + slope * t)
+    }
+
     /// The weighted strain residuals (pass, point, side, block in that order).
     pub(super) fn strain_residual(&self, st: &State, model: &Model, weights: &[f64]) -> Vec<f64> {
         let mut out = Vec::new();
@@ -170,9 +193,9 @@ impl<'a> Problem<'a> {
                     let y = if side == 0 { &s.left } else { &s.right };
                     let m = self.load_sum(st, model, r, p, side);
                     let k = st.gains[c].exp();
-                    let o = st.offsets[r][c];
-                    for (yk, mk) in y.iter().zip(&m) {
-                        out.push(weights[c] * (yk - k * mk - o));
+                    let zero = self.zero_of(st, r, c, m.len());
+                    for ((yk, mk), z) in y.iter().zip(&m).zip(zero) {
+                        out.push(weights[c] * (yk - k * mk - z));
                     }
                 }
             }
@@ -252,10 +275,12 @@ impl<'a> Problem<'a> {
         }
         if ix.load0.first().is_some_and(|&l| i < l) {
             let r = pass_of(&ix.offset0);
+            let k = i - ix.offset0[r];
+            let what = if k < n_ch { "offset" } else { "zero's slope" };
             return format!(
-                "pass {}'s offset of {}",
+                "pass {}'s {what} of {}",
                 self.passes[r].name,
-                channel(i - ix.offset0[r])
+                channel(k % n_ch)
             );
         }
         if ix.shift0.first().is_some_and(|&l| i < l) {

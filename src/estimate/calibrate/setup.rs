@@ -41,13 +41,29 @@ impl<'a> Problem<'a> {
             .iter()
             .map(|p| p.known.scale_uncertainty)
             .fold(0.0, f64::max);
-        let index = Index::lay_out(model_params.len(), fit_cutoff, n_ch, passes, &runs, scale_u);
+        // Each channel's zero per pass: an offset, and a slope over the pass unless the
+        // estimator holds its zeros constant.
+        let zero_terms = if estimator.drift == crate::estimate::Drift::None {
+            1
+        } else {
+            2
+        };
+        let index = Index::lay_out(
+            model_params.len(),
+            fit_cutoff,
+            n_ch,
+            n_ch * zero_terms,
+            passes,
+            &runs,
+            scale_u,
+        );
         Ok(Problem {
             passes,
             model_params,
             runs,
             basis0: basis.clone(),
             cutoff0: estimator.cutoff_hz,
+            zero_terms,
             points,
             channels,
             speeds,
@@ -69,7 +85,7 @@ impl<'a> Problem<'a> {
             tuning: vec![0.0; self.model_params.len()],
             cutoff: 0.0,
             gains: vec![0.0; n_ch],
-            offsets: vec![vec![0.0; n_ch]; self.passes.len()],
+            offsets: vec![vec![0.0; n_ch * self.zero_terms]; self.passes.len()],
             eta: self
                 .runs
                 .iter()
@@ -251,12 +267,14 @@ fn set_block_lengths(
 
 impl Index {
     /// The unknowns' columns in order: the model parameters, the cut-off (when fitted),
-    /// the gains, each pass's offsets, each pass's loads (axle, side), each pass's
+    /// the gains, each pass's zeros (every channel's offset, then every channel's slope),
+    /// each pass's loads (axle, side), each pass's
     /// positions, the common scale (when its uncertainty is not zero).
     fn lay_out(
         n_model: usize,
         fit_cutoff: bool,
         n_ch: usize,
+        n_zero: usize,
         passes: &[ReferencePass],
         runs: &[Run],
         scale_u: f64,
@@ -271,7 +289,7 @@ impl Index {
         let mut offset0 = Vec::new();
         for _ in passes {
             offset0.push(n);
-            n += n_ch;
+            n += n_zero;
         }
         let mut load0 = Vec::new();
         for rp in passes {

@@ -6,6 +6,7 @@ use faer::prelude::*;
 use faer::Mat;
 
 use super::problem::{dot, Model, Problem, State};
+use super::watch::Watch;
 use super::CalibrationError;
 use crate::estimate::basis::BasisBank;
 
@@ -58,6 +59,7 @@ impl<'a> Problem<'a> {
     ) -> Result<Solution<'a>, CalibrationError> {
         let (mut bank, mut model, mut r) = self.evaluate(&st, weights)?;
         let mut cost = dot(&r, &r);
+        let mut watch = Watch::new(self);
         let mut lambda: f64 = 1e-3;
         let (mut change, mut step) = (f64::INFINITY, f64::INFINITY);
         for it in 1..=self.settings.max_iterations {
@@ -101,9 +103,9 @@ impl<'a> Problem<'a> {
                     cost = c2;
                     lambda = (lambda / 3.0).max(1e-12);
                     accepted = true;
-                    progress(&format!(
-                        "  iteration {it}: cost {cost:.6e}, largest step {step:.2e}"
-                    ));
+                    watch.after_step(self, &st, &d, change, it)?;
+                    let (max_it, tol) = (self.settings.max_iterations, self.settings.tolerance);
+                    progress(&watch.line(it, cost, step, max_it, tol));
                     break;
                 }
                 lambda *= 4.0;

@@ -45,10 +45,12 @@ echo "|---|---|---|"
 for r in $rows; do
   case $r in
   simulate)
+    t=()
     for b in "$old" "$new"; do
-      seconds "sim-$(tag "$b").log" "$b" simulate --train "$F/trains/benchmark.toml" \
-        --layout "$F/layouts/two-point.toml" --speed 4.2778 --out "sim-$(tag "$b").mcap"
-    done | paste -sd' ' | { read -r a b; row "simulate, benchmark train, 15.4 km/h, 2 points (s)" "$a" "$b"; }
+      t+=("$(seconds "sim-$(tag "$b").log" "$b" simulate --train "$F/trains/benchmark.toml" \
+        --layout "$F/layouts/two-point.toml" --speed 4.2778 --out "sim-$(tag "$b").mcap")")
+    done
+    row "simulate, benchmark train, 15.4 km/h, 2 points (s)" "${t[0]}" "${t[1]}"
     ;;
   estimate)
     sim p12-9.mcap benchmark nine-point 20 --noise
@@ -78,10 +80,12 @@ TOML
         printf '[[layout.points]]\nid = "m%s"\nposition = %s\n' $k "$(echo "59.7 + 0.6 * $k" | bc)"
       done; } > nine-point.toml
     for p in c12-9 c12-9-noise; do
+      t=()
       for b in "$old" "$new"; do
-        printf '%s ' "$(seconds "$p-$(tag "$b").log" "$b" calibrate --config nine-point.toml --pass $p.mcap \
-          --loads known.toml --out "$p-$(tag "$b").toml")"
-      done | { read -r a b; row "calibrate $p (s)" "$a" "$b"; }
+        t+=("$(seconds "$p-$(tag "$b").log" "$b" calibrate --config nine-point.toml --pass $p.mcap \
+          --loads known.toml --out "$p-$(tag "$b").toml")")
+      done
+      row "calibrate $p (s; iterations and errors in $W/$p-*.log)" "${t[0]}" "${t[1]}"
     done
     ;;
   esac

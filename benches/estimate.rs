@@ -146,8 +146,6 @@ fn main() {
     );
     let ours = EstimatorConfig {
         cutoff_hz: Some(CUTOFF),
-        drift: railwim::estimate::Drift::None,
-        refine_positions: std::env::var("NOREF").is_err(),
         ..EstimatorConfig::default()
     };
     let paper_cfg = EstimatorConfig {

@@ -32,7 +32,7 @@ const QUADRATIC_FROM_S: f64 = 20.0;
 
 /// The Gram matrix of the columns, per measure point: what AᵀWA is made of for any
 /// channel weights, with the zero-drift columns Z (Legendre polynomials over the point's
-/// rows, [`zero_basis`]).
+/// rows, [`legendre`]).
 struct Gram {
     /// (i, j, dot) for j ≥ i, per point.
     pairs: Vec<Vec<(usize, usize, f64)>>,
@@ -49,13 +49,13 @@ impl Gram {
         let mut zsums = Vec::with_capacity(signals.len());
         let mut zz = Vec::with_capacity(signals.len());
         for (segs, sig) in cols.segments.iter().zip(signals) {
-            let z = zero_basis(sig.len(), terms);
+            let len = sig.len();
             let mut p = Vec::new();
             let mut s = vec![vec![0.0; terms]; cols.n_axles];
             for (i, a) in segs.iter().enumerate() {
                 let Some(a) = a else { continue };
-                for (k, zk) in z.iter().enumerate() {
-                    s[i][k] = signal_dot(a, zk);
+                for (k, v) in s[i].iter_mut().enumerate() {
+                    *v = zero_dot(&a.values, a.first, len, k);
                 }
                 for (j, b) in segs.iter().enumerate().skip(i).take(cols.kd + 1) {
                     let Some(b) = b else { continue };
@@ -66,9 +66,12 @@ impl Gram {
                 }
             }
             let mut g = vec![0.0; terms * terms];
-            for k in 0..terms {
-                for l in 0..terms {
-                    g[k * terms + l] = dot(&z[k], &z[l]);
+            for b in 0..len {
+                let t = tau(b, len);
+                for k in 0..terms {
+                    for l in 0..terms {
+                        g[k * terms + l] += legendre(k, t) * legendre(l, t);
+                    }
                 }
             }
             pairs.push(p);
@@ -84,39 +87,49 @@ impl Gram {
     }
 }
 
-/// The zero-drift columns of a point with `len` rows: the Legendre polynomials P_0..P_K−1
-/// of τ, the row's time mapped onto [−1, 1] (well conditioned, and P_0 is the offset).
-pub fn zero_basis(len: usize, terms: usize) -> Vec<Vec<f64>> {
-    let tau = |b: usize| {
-        if len > 1 {
-            2.0 * b as f64 / (len - 1) as f64 - 1.0
-        } else {
-            0.0
-        }
-    };
-    (0..terms)
-        .map(|k| {
-            (0..len)
-                .map(|b| {
-                    let t = tau(b);
-                    match k {
-                        0 => 1.0,
-                        1 => t,
-                        _ => 1.5 * t * t - 0.5,
-                    }
-                })
-                .collect()
-        })
-        .collect()
+/// τ of row b of `len`: the row's time mapped onto [−1, 1].
+#[inline]
+fn tau(b: usize, len: usize) -> f64 {
+    if len > 1 {
+        2.0 * b as f64 / (len - 1) as f64 - 1.0
+    } else {
+        0.0
+    }
 }
 
-/// Subtracts a point's fitted zero (coefficients of [`zero_basis`]) from its rows.
+/// The Legendre polynomial P_k(τ), k ≤ 2: the zero-drift columns of a point's rows (well
+/// conditioned, and P_0 is the offset).
+#[inline]
+fn legendre(k: usize, t: f64) -> f64 {
+    match k {
+        0 => 1.0,
+        1 => t,
+        _ => 1.5 * t * t - 0.5,
+    }
+}
+
+/// Σ_b P_k(τ_{first+b})·x_b over rows `first..` of a point with `len` rows.
+fn zero_dot(x: &[f64], first: usize, len: usize, k: usize) -> f64 {
+    match k {
+        0 => super::assembly::sum(x),
+        _ => x
+            .iter()
+            .enumerate()
+            .map(|(b, v)| legendre(k, tau(first + b, len)) * v)
+            .sum(),
+    }
+}
+
+/// Subtracts a point's fitted zero (Legendre coefficients over its rows) from its rows.
 pub fn subtract_zero(rows: &mut [f64], terms: &[f64]) {
-    let z = zero_basis(rows.len(), terms.len());
-    for (c, zk) in terms.iter().zip(&z) {
-        for (r, v) in rows.iter_mut().zip(zk) {
-            *r -= c * v;
-        }
+    let len = rows.len();
+    for (b, r) in rows.iter_mut().enumerate() {
+        let t = tau(b, len);
+        *r -= terms
+            .iter()
+            .enumerate()
+            .map(|(k, c)| c * legendre(k, t))
+            .sum::<f64>();
     }
 }
 
@@ -151,9 +164,9 @@ impl Projections {
             zdots: signals
                 .iter()
                 .map(|s| {
-                    zero_basis(s.len(), terms)
-                        .iter()
-                        .map(|z| [dot(z, &s.left), dot(z, &s.right)])
+                    let len = s.len();
+                    (0..terms)
+                        .map(|k| [zero_dot(&s.left, 0, len, k), zero_dot(&s.right, 0, len, k)])
                         .collect()
                 })
                 .collect(),
@@ -197,7 +210,7 @@ impl Projections {
     }
 }
 
-/// A fit's mean wheel loads and each point's zero ([`zero_basis`] coefficients).
+/// A fit's mean wheel loads and each point's zero ([`legendre`] coefficients).
 #[derive(Debug, Clone)]
 pub struct Loads {
     pub wheel_loads_n: Vec<f64>,

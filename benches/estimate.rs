@@ -240,7 +240,7 @@ fn main() {
             let ne = time(runs.min(3), || {
                 let traj = trajectories(&pass.train, Timing::Constant).expect("axles");
                 let signals = point_signals(&bank, &pass).expect("signals");
-                let cols = columns(&bank, &signals, &traj, None).expect("columns");
+                let cols = columns(&bank, &signals, &traj).expect("columns");
                 paper::solve_normal_dense(&cols, &signals, &[Rail::Mean]).expect("SPD");
             });
             (format!("{:>13.3}", qr * 1e3), format!("{:>20.3}", ne * 1e3))

@@ -13,10 +13,9 @@
 use std::borrow::Cow;
 
 use super::basis::BasisBank;
-use super::chain::{blend_at, tail_samples, Chain};
+use super::chain::{blend_at, Chain};
 use super::trajectory::AxleTrajectory;
 use super::EstimateError;
-use crate::model::measurement::Butterworth2;
 use crate::pass::{PassRecording, Side};
 
 /// The measured strain at one measure point, per rail and averaged (Eq. 4).
@@ -203,15 +202,13 @@ pub fn axle_speeds(
     Ok(speeds)
 }
 
-/// Builds the columns of A sample by sample for `signals` and the axles' trajectories;
-/// with a `cutoff` (Hz), each column is filtered like the measured signal (Eq. 11, zero
-/// initial state: the column is zero before its segment starts). The paper's method
-/// fits every sample on these; the station's fits block means on [`block_columns`].
+/// Builds the columns of A sample by sample for `signals` and the axles' trajectories,
+/// from the unfiltered elementary functions: the paper's method fits every sample on
+/// these; the station's fits block means of the filtered ones on [`block_columns`].
 pub fn columns(
     bank: &BasisBank,
     signals: &[PointSignal],
     trajectories: &[AxleTrajectory],
-    cutoff: Option<f64>,
 ) -> Result<Columns, EstimateError> {
     let (before, after) = (bank.params.before, bank.params.after);
     let speeds = axle_speeds(bank, signals, trajectories)?;
@@ -219,17 +216,6 @@ pub fn columns(
     let mut kd = 0;
     for s in signals {
         let len = s.len();
-        let filter = match cutoff {
-            Some(fc) => Some(
-                Butterworth2::low_pass(fc, s.rate).ok_or(EstimateError::Setting {
-                    field: "cutoff_hz",
-                    value: fc,
-                    why: "must lie between 0 and half the sample rate",
-                })?,
-            ),
-            None => None,
-        };
-        let tail = filter.as_ref().map(tail_samples).unwrap_or(0);
         let basis = bank.at_point(s.bank_point);
         let dt = 1.0 / s.rate;
         let mut per_axle: Vec<Option<Segment>> = Vec::with_capacity(trajectories.len());
@@ -247,40 +233,20 @@ pub fn columns(
                 continue;
             }
             let (k0, k1) = (k0 as usize, k1 as usize);
-            let total = if filter.is_some() {
-                (k1 - k0 + 1 + tail).min(len - k0)
-            } else {
-                k1 - k0 + 1
-            };
-            let mut values = vec![0.0; total];
+            let mut values = vec![0.0; k1 - k0 + 1];
             // rel(τ) = offset + v·τ + ½·a·τ², speed(τ) = v + a·τ, τ = t − t_ref.
             let offset = tr.past(s.position, tr.t_ref);
             let tau0 = s.start + k0 as f64 * dt - tr.t_ref;
             if tr.a == 0.0 {
-                basis.fill_constant_speed(
-                    tr.v,
-                    offset + tau0 * tr.v,
-                    tr.v * dt,
-                    &mut values[..=k1 - k0],
-                );
+                basis.fill_constant_speed(tr.v, offset + tau0 * tr.v, tr.v * dt, &mut values);
             } else {
-                for (k, v) in values[..=k1 - k0].iter_mut().enumerate() {
+                for (k, v) in values.iter_mut().enumerate() {
                     let tau = tau0 + k as f64 * dt;
                     let speed = tr.v + tr.a * tau;
                     *v = basis.eval(speed, offset + tau * (tr.v + 0.5 * tr.a * tau));
                 }
             }
             per_axle.push(Some(Segment { first: k0, values }));
-        }
-        if let Some(f) = &filter {
-            let mut segs: Vec<&mut [f64]> = per_axle
-                .iter_mut()
-                .flatten()
-                .map(|s| s.values.as_mut_slice())
-                .collect();
-            for group in segs.chunks_mut(4) {
-                filter_zero_start(f, group);
-            }
         }
         kd = kd.max(half_bandwidth(&per_axle));
         segments.push(per_axle);
@@ -491,40 +457,6 @@ fn axle_column(
         values: slopes,
     });
     Some((Segment { first: b0, values }, slope))
-}
-
-/// Filters up to four columns at once from a zero state (direct form II transposed, as
-/// [`Butterworth2::apply_in_place`]); interleaving independent columns hides the
-/// latency of the filter's recursion.
-#[allow(clippy::needless_range_loop)] // lanes of one sample index
-fn filter_zero_start(f: &Butterworth2, xs: &mut [&mut [f64]]) {
-    let [b0, b1, b2] = f.b;
-    let [_, a1, a2] = f.a;
-    let common = xs.iter().map(|x| x.len()).min().unwrap_or(0);
-    let mut z1 = [0.0; 4];
-    let mut z2 = [0.0; 4];
-    if xs.len() == 4 {
-        for k in 0..common {
-            for lane in 0..4 {
-                let xi = xs[lane][k];
-                let y = b0 * xi + z1[lane];
-                z1[lane] = b1 * xi - a1 * y + z2[lane];
-                z2[lane] = b2 * xi - a2 * y;
-                xs[lane][k] = y;
-            }
-        }
-    }
-    let done = if xs.len() == 4 { common } else { 0 };
-    for (lane, x) in xs.iter_mut().enumerate() {
-        let (mut s1, mut s2) = (z1[lane], z2[lane]);
-        for v in x[done..].iter_mut() {
-            let xi = *v;
-            let y = b0 * xi + s1;
-            s1 = b1 * xi - a1 * y + s2;
-            s2 = b2 * xi - a2 * y;
-            *v = y;
-        }
-    }
 }
 
 /// Dot product of two segments over their overlap.

@@ -31,7 +31,7 @@ const SUBSTEPS: usize = 4;
 const CAPACITY: usize = 512;
 
 /// Relative level below which a filter tail is dropped.
-pub const TAIL_TOLERANCE: f64 = 1e-7;
+const TAIL_TOLERANCE: f64 = 1e-7;
 
 /// One point's chain function at one speed: y on a uniform position grid from `x0` (see
 /// [`grid_spacing`]), with each node's slope and the running integral.
@@ -332,7 +332,7 @@ fn grid_spacing(bank_spacing: f64, v: f64, cutoff: Option<f64>) -> f64 {
 
 /// Samples after which the filter's impulse response has decayed below
 /// [`TAIL_TOLERANCE`] (the poles of a 2nd-order low-pass have radius √a₂).
-pub fn tail_samples(f: &Butterworth2) -> usize {
+fn tail_samples(f: &Butterworth2) -> usize {
     let r = f.a[2].abs().sqrt();
     if !(r > 0.0 && r < 1.0) {
         return 0;

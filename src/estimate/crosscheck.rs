@@ -54,8 +54,7 @@ pub fn axle_shifts(
     fit: &Loads,
     corrected: &[f64],
 ) -> AxleShifts {
-    // The columns are under the fictitious load: the loads in its units.
-    let loads: Vec<f64> = fit.wheel_loads_n.iter().map(|w| w / fit.unit_n).collect();
+    let loads: &[f64] = &fit.alpha;
     let n = loads.len();
     // Residual of the mean rail per point, with the fitted zero drift.
     let mut residual: Vec<Vec<f64>> = signals
@@ -80,7 +79,7 @@ pub fn axle_shifts(
         .map(|per_axle| {
             per_axle
                 .iter()
-                .zip(&loads)
+                .zip(loads)
                 .map(|(g, l)| {
                     let g = g.as_ref()?;
                     Some((g.first, g.values.iter().map(|v| l * v).collect()))

@@ -213,9 +213,8 @@ impl Projections {
 /// A fit's mean wheel loads and each point's zero ([`legendre`] coefficients).
 #[derive(Debug, Clone)]
 pub struct Loads {
-    pub wheel_loads_n: Vec<f64>,
-    /// The fictitious load N_f the columns are under, N.
-    pub unit_n: f64,
+    /// Mean wheel loads in units of the fictitious load N_f (the columns' unit).
+    pub alpha: Vec<f64>,
     pub zeros: Vec<Vec<f64>>,
     pub residual_rms_ue: f64,
 }
@@ -380,7 +379,7 @@ impl FitSetup<'_> {
 
     /// The averaged rails' loads and zeros alone, unweighted: what a round of the
     /// position refinement needs (no uncertainties, condition number or flags).
-    fn mean_loads(&self, nf: f64) -> Result<Loads, EstimateError> {
+    fn mean_loads(&self) -> Result<Loads, EstimateError> {
         let (n, t) = (self.cols.n_axles, self.terms);
         let ones = vec![1.0; self.signals.len()];
         let factor = self.factor(&self.normal(&ones))?;
@@ -391,8 +390,7 @@ impl FitSetup<'_> {
             .sum();
         let rows: usize = self.gram.counts.iter().sum();
         Ok(Loads {
-            wheel_loads_n: x[..n].iter().map(|a| nf * a).collect(),
-            unit_n: nf,
+            alpha: x[..n].to_vec(),
             zeros: (0..self.signals.len())
                 .map(|p| x[n + p * t..n + (p + 1) * t].to_vec())
                 .collect(),
@@ -491,7 +489,7 @@ pub fn estimate(
     if config.method == Method::Paper {
         // The paper's method: one speed, every sample, unfiltered columns.
         let traj = trajectories(&pass.train, Timing::Constant)?;
-        let cols = columns(bank, &raw, &traj, None)?;
+        let cols = columns(bank, &raw, &traj)?;
         return weigh(bank, &raw, &cols, &traj, &pass.train, config);
     }
     let traj = trajectories(&pass.train, config.timing)?;
@@ -519,7 +517,7 @@ pub fn estimate(
     // large error (a misplaced detector) is followed as well as the detector's small ones.
     // A round weighs the averaged rails only; the last weighs the pass in full.
     let mut state = Refined {
-        loads: mean_loads(bank, &signals, &cols, &traj, &pass.train, config)?,
+        loads: mean_loads(&signals, &cols, &traj, &pass.train, config)?,
         cols,
         slopes,
         traj,
@@ -558,7 +556,7 @@ pub fn estimate(
         // those of the round before.
         let round = || -> Result<_, EstimateError> {
             let (c, g) = block_columns(bank, &signals, &traj, config.cutoff_hz, true)?;
-            let l = mean_loads(bank, &signals, &c, &traj, &msg, config)?;
+            let l = mean_loads(&signals, &c, &traj, &msg, config)?;
             Ok((c, g, l))
         };
         let Ok((c, Some(g), l)) = round() else { break };
@@ -743,7 +741,6 @@ impl Parts {
 
 /// The averaged rails' loads and zeros on prepared rows and columns (a refinement round).
 fn mean_loads(
-    bank: &BasisBank,
     signals: &[PointSignal],
     cols: &Columns,
     traj: &[super::trajectory::AxleTrajectory],
@@ -751,9 +748,7 @@ fn mean_loads(
     config: &EstimatorConfig,
 ) -> Result<Loads, EstimateError> {
     let parts = Parts::new(signals, cols, traj, msg, config)?;
-    parts
-        .setup(cols, signals, config)
-        .mean_loads(bank.params.fictitious.load)
+    parts.setup(cols, signals, config).mean_loads()
 }
 
 /// Weighs the pass on prepared rows and columns: the three fits, loads, grouping, flags.

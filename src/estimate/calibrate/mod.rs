@@ -226,8 +226,9 @@ pub fn calibrate(
     let problem = Problem::set_up(passes, basis, estimator, settings)?;
     let start = problem.start();
     progress(&problem.summary());
-    problem.check_band_limit(estimator)?;
-    let fit = problem.fit_in_two_rounds(start.clone(), progress)?;
+    let start_bank = problem.bank(&problem.params(&start).0)?;
+    problem.check_band_limit(estimator, &start_bank)?;
+    let fit = problem.fit_in_two_rounds(start.clone(), start_bank, progress)?;
     let cov = problem.posterior_covariance(&fit.jacobian)?;
     let (params, cutoff) = problem.params(&fit.state);
     let fitted = problem.fitted_values(&fit.state, &cov, &params, cutoff);

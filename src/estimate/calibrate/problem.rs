@@ -243,9 +243,18 @@ impl<'a> Problem<'a> {
         st: &State,
         weights: &[f64],
     ) -> Result<(BasisBank, Model<'a>, Vec<f64>), CalibrationError> {
-        let (params, cutoff) = self.params(st);
-        let bank = self.bank(&params)?;
-        let model = self.model(&bank, cutoff, &st.shift)?;
+        let bank = self.bank(&self.params(st).0)?;
+        self.evaluate_on(bank, st, weights)
+    }
+
+    /// [`Problem::evaluate`] on `bank`, already built for the state's parameters.
+    pub(super) fn evaluate_on(
+        &self,
+        bank: BasisBank,
+        st: &State,
+        weights: &[f64],
+    ) -> Result<(BasisBank, Model<'a>, Vec<f64>), CalibrationError> {
+        let model = self.model(&bank, self.params(st).1, &st.shift)?;
         let r = self.residual(st, &model, weights);
         Ok((bank, model, r))
     }

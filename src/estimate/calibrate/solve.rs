@@ -20,18 +20,19 @@ pub(super) struct Solution<'a> {
 }
 
 impl<'a> Problem<'a> {
-    /// The fit from `start`: round 1 on a common weight (the noise floor), round 2
+    /// The fit from `start` (whose bank is `start_bank`): round 1 on a common weight (the noise floor), round 2
     /// weighted by each channel's residual noise in round 1, where that changes the
     /// weights. Its `iterations` are both rounds'.
     pub(super) fn fit_in_two_rounds(
         &self,
         start: State,
+        start_bank: BasisBank,
         progress: &dyn Fn(&str),
     ) -> Result<Solution<'a>, CalibrationError> {
         // Round 1 on a common weight; round 2 weighted by each channel's residual noise.
         let floor = self.settings.noise_floor_ue.max(1e-9);
         let w1 = vec![1.0 / floor; 2 * self.channels.len()];
-        let round1 = self.solve(start, &w1, progress)?;
+        let round1 = self.solve(start, start_bank, &w1, progress)?;
         let rms1 = self.channel_rms(&round1.state, &round1.model);
         let it1 = round1.iterations;
         progress(&format!("round 1: {it1} iterations"));
@@ -43,21 +44,22 @@ impl<'a> Problem<'a> {
                 ..round1
             }
         } else {
-            self.solve(round1.state, &w2, progress)?
+            self.solve(round1.state, round1.bank, &w2, progress)?
         };
         progress(&format!("round 2: {} iterations", fit.iterations));
         fit.iterations += it1;
         Ok(fit)
     }
 
-    /// Levenberg–Marquardt from `st` with fixed weights.
+    /// Levenberg–Marquardt from `st` with fixed weights; `bank` is the state's own.
     pub(super) fn solve(
         &self,
         mut st: State,
+        bank: BasisBank,
         weights: &[f64],
         progress: &dyn Fn(&str),
     ) -> Result<Solution<'a>, CalibrationError> {
-        let (mut bank, mut model, mut r) = self.evaluate(&st, weights)?;
+        let (mut bank, mut model, mut r) = self.evaluate_on(bank, &st, weights)?;
         let mut cost = dot(&r, &r);
         let mut watch = Watch::new(self);
         let mut lambda: f64 = 1e-3;

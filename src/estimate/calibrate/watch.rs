@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use super::problem::{Problem, State};
 use super::CalibrationError;
+use crate::estimate::basis::BasisBank;
 use crate::estimate::{estimate, EstimatorConfig};
 
 /// A reference that fits this many times better unfiltered than through the configured
@@ -19,21 +20,22 @@ impl Problem<'_> {
     /// cut-off and without a filter. A reference the unfiltered model explains far better
     /// did not pass through a chain band-limited at that cut-off, and no tuning of the
     /// track will make it: refused at once, naming the cut-off.
+    /// `bank` is the configured model's (the fit's start).
     pub(super) fn check_band_limit(
         &self,
         estimator: &EstimatorConfig,
+        bank: &BasisBank,
     ) -> Result<(), CalibrationError> {
         let Some(fc) = estimator.cutoff_hz else {
             return Ok(());
         };
-        let bank = self.bank(&self.basis0)?;
         let fit = |cutoff: Option<f64>, pass| {
             let config = EstimatorConfig {
                 cutoff_hz: cutoff,
                 refine_positions: false,
                 ..estimator.clone()
             };
-            estimate(&bank, pass, &config).map(|e| e.fit.relative_residual)
+            estimate(bank, pass, &config).map(|e| e.fit.relative_residual)
         };
         for rp in self.passes {
             let (Ok(filtered), Ok(unfiltered)) = (fit(Some(fc), rp.pass), fit(None, rp.pass))

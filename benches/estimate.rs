@@ -153,8 +153,12 @@ fn main() {
         ..EstimatorConfig::default()
     };
     if std::env::args().any(|a| a == "--profile") {
-        // For `perf record`: the 12-axle, 9-point case, many times.
-        let pass = synthetic(&bank, &nine, 12);
+        // For `perf record`: the 12-axle (or RAILWIM_PROFILE_AXLES), 9-point case, many times.
+        let axles = std::env::var("RAILWIM_PROFILE_AXLES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(12);
+        let pass = synthetic(&bank, &nine, axles);
         let traj = trajectories(&pass.train, Timing::PerAxle).expect("axles");
         let q = 5; // 10 cm at 20 m/s and 1 kHz
         let signals = block_signals(point_signals(&bank, &pass).expect("signals"), q);

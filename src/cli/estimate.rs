@@ -56,7 +56,12 @@ struct Output<'a> {
     truth_errors: Option<Vec<f64>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     e_max: Option<f64>,
+    /// Wall time of the estimate, ms.
     estimate_ms: f64,
+    /// Making the chain functions the pass needs (before the estimate), ms.
+    prepare_ms: f64,
+    /// How many chain functions that made.
+    chain_functions: usize,
 }
 
 pub fn run(a: EstimateArgs) -> Result<()> {
@@ -95,6 +100,12 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         }
         None => build_bank(&config, &pass)?,
     };
+    // The chain functions this pass needs, made before the clock starts, as a station's
+    // bank holds them (their cost is reported apart).
+    let started = Instant::now();
+    let prepared = crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
+        .with_context(|| format!("cannot weigh {}", a.pass.display()))?;
+    let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = Instant::now();
     let est = estimate(&bank, &pass, &config.estimator)
         .with_context(|| format!("cannot weigh {}", a.pass.display()))?;
@@ -127,11 +138,18 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             truth_errors,
             e_max,
             estimate_ms,
+            prepare_ms,
+            chain_functions: prepared,
         };
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
-    print_table(&pass, &est, truth_errors.as_deref(), estimate_ms);
+    print_table(
+        &pass,
+        &est,
+        truth_errors.as_deref(),
+        (estimate_ms, prepare_ms),
+    );
     if let Some(e) = e_max {
         println!(
             "max |e| against the ground truth: {:.4} % (Eq. 33)",
@@ -172,7 +190,8 @@ fn build_bank(config: &EstimationConfig, pass: &PassRecording) -> Result<BasisBa
     super::bank_covering(&config.basis, lo, hi, &points)
 }
 
-fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>, ms: f64) {
+/// `ms`: the estimate's wall time and the chain functions' before it.
+fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>, ms: (f64, f64)) {
     println!(
         "pass {} at station {}: {} axles, {:.3} m/s, method {}, timing {:?}, cut-off {}",
         pass.pass_id,
@@ -241,8 +260,8 @@ fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>,
     );
     let f = &est.fit;
     println!(
-        "fit: residual RMS {:.4} µε (relative {:.3e}), condition number {:.2}, {} samples, {} unknowns, estimated in {:.2} ms",
-        f.residual_rms_ue, f.relative_residual, f.condition_number, f.samples, f.unknowns, ms
+        "fit: residual RMS {:.4} µε (relative {:.3e}), condition number {:.2}, {} samples, {} unknowns, estimated in {:.2} ms (chain functions made before it in {:.2} ms)",
+        f.residual_rms_ue, f.relative_residual, f.condition_number, f.samples, f.unknowns, ms.0, ms.1
     );
     if !f.offsets_ue.is_empty() {
         println!(

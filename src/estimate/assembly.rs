@@ -82,67 +82,80 @@ pub fn point_signals<'a>(
     if points.is_empty() {
         return Err(EstimateError::NoChannels);
     }
+    // The points are independent: one task each; the first failing point in track order
+    // names the error.
+    use rayon::prelude::*;
+    let per_point: Vec<Result<PointSignal<'a>, EstimateError>> = points
+        .into_par_iter()
+        .map(|(id, position)| point_signal(bank, pass, id, position))
+        .collect();
+    per_point.into_iter().collect()
+}
+
+/// Point `id`'s signal: its two channels checked and averaged.
+fn point_signal<'a>(
+    bank: &BasisBank,
+    pass: &'a PassRecording,
+    id: &str,
+    position: f64,
+) -> Result<PointSignal<'a>, EstimateError> {
     let t_first = pass.train.first_axle_time_ns;
-    let mut out = Vec::with_capacity(points.len());
-    for (id, position) in points {
-        let bank_point = bank
-            .points
-            .iter()
-            .position(|p| (p - position).abs() < 1e-3)
-            .ok_or_else(|| EstimateError::PointNotInBank {
-                point: id.to_string(),
-                position,
-                bank: bank.points.clone(),
-            })?;
-        let find = |side: Side| {
-            pass.channel(id, side).ok_or(EstimateError::MissingChannel {
-                point: id.to_string(),
-                side,
-            })
-        };
-        let (l, r) = (find(Side::Left)?, find(Side::Right)?);
-        if l.start_ns != r.start_ns
-            || l.sample_rate_hz != r.sample_rate_hz
-            || l.samples.len() != r.samples.len()
-        {
-            return Err(EstimateError::MisalignedChannels {
-                point: id.to_string(),
-            });
-        }
-        if !(l.sample_rate_hz.is_finite() && l.sample_rate_hz > 0.0) {
-            return Err(EstimateError::AxleMessage {
-                field: "sample_rate_hz",
-                why: format!("channel {id} has rate {}", l.sample_rate_hz),
-            });
-        }
-        for c in [l, r] {
-            if let Some(index) = c.samples.iter().position(|v| !v.is_finite()) {
-                return Err(EstimateError::NonFinite {
-                    point: c.point.clone(),
-                    side: c.side,
-                    index,
-                });
-            }
-        }
-        let mean = l
-            .samples
-            .iter()
-            .zip(&r.samples)
-            .map(|(a, b)| 0.5 * (a + b))
-            .collect();
-        out.push(PointSignal {
+    let bank_point = bank
+        .points
+        .iter()
+        .position(|p| (p - position).abs() < 1e-3)
+        .ok_or_else(|| EstimateError::PointNotInBank {
             point: id.to_string(),
             position,
-            bank_point,
-            start: (l.start_ns as i128 - t_first as i128) as f64 * 1e-9,
-            rate: l.sample_rate_hz,
-            sample_rate: l.sample_rate_hz,
-            left: Cow::Borrowed(&l.samples),
-            right: Cow::Borrowed(&r.samples),
-            mean,
+            bank: bank.points.clone(),
+        })?;
+    let find = |side: Side| {
+        pass.channel(id, side).ok_or(EstimateError::MissingChannel {
+            point: id.to_string(),
+            side,
+        })
+    };
+    let (l, r) = (find(Side::Left)?, find(Side::Right)?);
+    if l.start_ns != r.start_ns
+        || l.sample_rate_hz != r.sample_rate_hz
+        || l.samples.len() != r.samples.len()
+    {
+        return Err(EstimateError::MisalignedChannels {
+            point: id.to_string(),
         });
     }
-    Ok(out)
+    if !(l.sample_rate_hz.is_finite() && l.sample_rate_hz > 0.0) {
+        return Err(EstimateError::AxleMessage {
+            field: "sample_rate_hz",
+            why: format!("channel {id} has rate {}", l.sample_rate_hz),
+        });
+    }
+    for c in [l, r] {
+        if let Some(index) = c.samples.iter().position(|v| !v.is_finite()) {
+            return Err(EstimateError::NonFinite {
+                point: c.point.clone(),
+                side: c.side,
+                index,
+            });
+        }
+    }
+    let mean = l
+        .samples
+        .iter()
+        .zip(&r.samples)
+        .map(|(a, b)| 0.5 * (a + b))
+        .collect();
+    Ok(PointSignal {
+        point: id.to_string(),
+        position,
+        bank_point,
+        start: (l.start_ns as i128 - t_first as i128) as f64 * 1e-9,
+        rate: l.sample_rate_hz,
+        sample_rate: l.sample_rate_hz,
+        left: Cow::Borrowed(&l.samples),
+        right: Cow::Borrowed(&r.samples),
+        mean,
+    })
 }
 
 /// One column of A on one point's rows.
@@ -313,10 +326,11 @@ pub fn block_signals(signals: Vec<PointSignal<'_>>, q: usize) -> Vec<PointSignal
     if q <= 1 {
         return signals;
     }
+    use rayon::prelude::*;
     let inv = 1.0 / q as f64;
     let means = |x: &[f64]| -> Vec<f64> { x.chunks_exact(q).map(|c| sum(c) * inv).collect() };
     signals
-        .into_iter()
+        .into_par_iter()
         .map(|s| PointSignal {
             // Time of the first block's centre.
             start: s.start + 0.5 * (q - 1) as f64 / s.rate,

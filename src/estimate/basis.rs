@@ -203,36 +203,48 @@ impl BasisBank {
         let track =
             Track::assemble(&track_params, mesh).map_err(|e| model(params.speed_min, e.into()))?;
         let train = Train::fictitious(&params.fictitious);
-        let mut strain = Vec::with_capacity(speeds.len() * points.len() * len);
-        for (si, &v) in speeds.iter().enumerate() {
-            // Samples every `spacing` of travel: the load sits at start + k·spacing.
-            let req = RunRequest {
-                track: &track,
-                vehicles: train.half_vehicles(Side::Left),
-                axles: &train.axles,
-                kinematics: Kinematics {
-                    first_axle: start,
-                    speed: v,
-                    accel: 0.0,
-                },
-                duration: (end - start) / v,
-                output_rate: v / params.spacing,
-                dt_max: params.dt_max,
-                max_step_travel: params.max_step_travel,
-                points,
-                record_contact: false,
-            };
-            let out = run(&req, &mut |_| {}).map_err(|e| model(v, e))?;
-            for (pi, &p) in points.iter().enumerate() {
-                let series = &out.strain[pi];
-                for k in 0..len {
-                    // Load position for stored sample k, as a fractional sample index.
-                    let x = p - params.before + k as f64 * params.spacing;
-                    let f = (x - start) / params.spacing;
-                    strain.push(1e6 * lerp_at(series, f));
+        // The speeds are independent runs: one task each, results in speed order.
+        use rayon::prelude::*;
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let per_speed: Vec<Result<Vec<f64>, BasisError>> = speeds
+            .par_iter()
+            .map(|&v| {
+                // Samples every `spacing` of travel: the load sits at start + k·spacing.
+                let req = RunRequest {
+                    track: &track,
+                    vehicles: train.half_vehicles(Side::Left),
+                    axles: &train.axles,
+                    kinematics: Kinematics {
+                        first_axle: start,
+                        speed: v,
+                        accel: 0.0,
+                    },
+                    duration: (end - start) / v,
+                    output_rate: v / params.spacing,
+                    dt_max: params.dt_max,
+                    max_step_travel: params.max_step_travel,
+                    points,
+                    record_contact: false,
+                };
+                let out = run(&req, &mut |_| {}).map_err(|e| model(v, e))?;
+                let mut strain = Vec::with_capacity(points.len() * len);
+                for (pi, &p) in points.iter().enumerate() {
+                    let series = &out.strain[pi];
+                    for k in 0..len {
+                        // Load position for stored sample k, as a fractional sample index.
+                        let x = p - params.before + k as f64 * params.spacing;
+                        let f = (x - start) / params.spacing;
+                        strain.push(1e6 * lerp_at(series, f));
+                    }
                 }
-            }
-            progress((si + 1) as f64 / speeds.len() as f64);
+                let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                progress(n as f64 / speeds.len() as f64);
+                Ok(strain)
+            })
+            .collect();
+        let mut strain = Vec::with_capacity(speeds.len() * points.len() * len);
+        for s in per_speed {
+            strain.extend(s?);
         }
         Ok(BasisBank {
             params: params.clone(),

@@ -231,6 +231,13 @@ impl<'a> Chain<'a> {
         (j, j + 1, s - j as f64)
     }
 
+    /// The fine speed indices whose functions a pass between speeds `lo` and `hi` uses.
+    pub fn span(&self, lo: f64, hi: f64) -> std::ops::RangeInclusive<usize> {
+        let (a, _, _) = self.bracket(lo.min(hi));
+        let (_, b, _) = self.bracket(lo.max(hi));
+        a..=b
+    }
+
     /// The function of bank point `point` at fine speed index `j`, made if no one has
     /// made it yet.
     pub fn entry(&mut self, point: usize, j: usize) -> ChainEntry {
@@ -315,6 +322,14 @@ fn chain_function(
         }
     }
     y.truncate(per_phase * phases / keep);
+    // The filter's tail ends where the function stays below TAIL_TOLERANCE of its peak
+    // (2 nodes kept beyond, for the last cell's slopes): rows past it would add nothing.
+    let peak = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let last = y
+        .iter()
+        .rposition(|v| v.abs() > TAIL_TOLERANCE * peak)
+        .map_or(0, |k| k + 3);
+    y.truncate(last);
     let dx = travel * keep as f64 / phases as f64;
     ChainFunction::from_values(-before, dx, &y)
 }

@@ -54,11 +54,13 @@ pub fn axle_shifts(
     fit: &Loads,
     corrected: &[f64],
 ) -> AxleShifts {
+    use rayon::prelude::*;
     let loads: &[f64] = &fit.alpha;
     let n = loads.len();
-    // Residual of the mean rail per point, with the fitted zero drift.
+    // Residual of the mean rail per point, with the fitted zero drift (the points are
+    // independent: one task each, results in point order, here and below).
     let mut residual: Vec<Vec<f64>> = signals
-        .iter()
+        .par_iter()
         .enumerate()
         .map(|(p, s)| {
             let mut r: Vec<f64> = s.rail(Rail::Mean).to_vec();
@@ -75,7 +77,7 @@ pub fn axle_shifts(
         .collect();
     // g_i per point: N̂_i · ∂col_i/∂x.
     let grads: Vec<Vec<Option<Gradient>>> = slopes
-        .iter()
+        .par_iter()
         .map(|per_axle| {
             per_axle
                 .iter()
@@ -95,9 +97,22 @@ pub fn axle_shifts(
     let joint = gauss_seidel(&mut residual, &grads, &all, ridge, corrected);
     // Each point alone, from the residual left by the joint shifts.
     let ridge_point = (sigma / POINT_PRIOR_M).powi(2);
+    let zero = vec![0.0; n];
+    let per_point: Vec<Vec<f64>> = residual
+        .par_iter_mut()
+        .zip(&grads)
+        .map(|(r, g)| {
+            gauss_seidel(
+                std::slice::from_mut(r),
+                std::slice::from_ref(g),
+                &[0],
+                ridge_point,
+                &zero,
+            )
+        })
+        .collect();
     let mut at_points = vec![vec![None; signals.len()]; n];
-    for p in 0..signals.len() {
-        let d = gauss_seidel(&mut residual, &grads, &[p], ridge_point, &vec![0.0; n]);
+    for (p, d) in per_point.into_iter().enumerate() {
         for (i, di) in d.into_iter().enumerate() {
             if grads[p][i].is_some() {
                 at_points[i][p] = Some(di);

@@ -11,7 +11,7 @@
 
 use super::assembly::{
     axle_speeds, block_columns, block_len, block_signals, columns, dot, overlap_dot, point_signals,
-    signal_dot, Columns, PointSignal, Rail, Slopes,
+    signal_dot, Columns, PointSignal, Rail, Segment, Slopes,
 };
 use super::basis::BasisBank;
 use super::grouping::group;
@@ -44,47 +44,105 @@ struct Gram {
 }
 
 impl Gram {
+    /// The points are independent: one task each, results in point order.
     fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Gram {
-        let mut pairs = Vec::with_capacity(signals.len());
-        let mut zsums = Vec::with_capacity(signals.len());
-        let mut zz = Vec::with_capacity(signals.len());
-        for (segs, sig) in cols.segments.iter().zip(signals) {
-            let len = sig.len();
-            let mut p = Vec::new();
-            let mut s = vec![vec![0.0; terms]; cols.n_axles];
-            for (i, a) in segs.iter().enumerate() {
-                let Some(a) = a else { continue };
-                for (k, v) in s[i].iter_mut().enumerate() {
-                    *v = zero_dot(&a.values, a.first, len, k);
-                }
-                for (j, b) in segs.iter().enumerate().skip(i).take(cols.kd + 1) {
-                    let Some(b) = b else { continue };
-                    let d = overlap_dot(a, b);
-                    if d != 0.0 {
-                        p.push((i, j, d));
-                    }
-                }
-            }
-            let mut g = vec![0.0; terms * terms];
-            for b in 0..len {
-                let t = tau(b, len);
-                for k in 0..terms {
-                    for l in 0..terms {
-                        g[k * terms + l] += legendre(k, t) * legendre(l, t);
-                    }
-                }
-            }
-            pairs.push(p);
-            zsums.push(s);
-            zz.push(g);
-        }
-        Gram {
-            pairs,
-            zsums,
-            zz,
+        use rayon::prelude::*;
+        type PointGram = (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>);
+        let per_point: Vec<PointGram> = cols
+            .segments
+            .par_iter()
+            .zip(signals)
+            .map(|(segs, sig)| Gram::point(segs, sig.len(), cols.kd, terms))
+            .collect();
+        let mut gram = Gram {
+            pairs: Vec::with_capacity(signals.len()),
+            zsums: Vec::with_capacity(signals.len()),
+            zz: Vec::with_capacity(signals.len()),
             counts: signals.iter().map(|s| s.len()).collect(),
+        };
+        for (p, s, g) in per_point {
+            gram.pairs.push(p);
+            gram.zsums.push(s);
+            gram.zz.push(g);
+        }
+        gram
+    }
+
+    /// One point's pairs, zero couplings and ZᵀZ, for columns `segs` on `len` rows.
+    #[allow(clippy::type_complexity)]
+    fn point(
+        segs: &[Option<Segment>],
+        len: usize,
+        kd: usize,
+        terms: usize,
+    ) -> (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>) {
+        let mut p = Vec::with_capacity(segs.len() * (kd + 1));
+        let mut s = vec![vec![0.0; terms]; segs.len()];
+        for (i, a) in segs.iter().enumerate() {
+            let Some(a) = a else { continue };
+            for (k, v) in s[i].iter_mut().enumerate() {
+                *v = zero_dot(&a.values, a.first, len, k);
+            }
+            for (j, b) in segs.iter().enumerate().skip(i).take(kd + 1) {
+                let Some(b) = b else { continue };
+                let d = overlap_dot(a, b);
+                if d != 0.0 {
+                    p.push((i, j, d));
+                }
+            }
+        }
+        (p, s, zero_gram(len, terms))
+    }
+}
+
+/// ZᵀZ of a point's `len` rows, terms × terms: the Legendre polynomials' sums in closed
+/// form on the uniform grid τ_b = 2b/(len−1) − 1 (Σ1 = N, Στ = Στ³ = 0 by symmetry,
+/// Στ² = N(N+1)/(3(N−1)), Στ⁴ from the power sums).
+fn zero_gram(len: usize, terms: usize) -> Vec<f64> {
+    let mut g = vec![0.0; terms * terms];
+    if len < 2 {
+        // One row or none: P_0 alone is 1 per row, the others are 0 at τ = 0 (P_2: −½).
+        for b in 0..len {
+            let t = tau(b, len);
+            for k in 0..terms {
+                for l in 0..terms {
+                    g[k * terms + l] += legendre(k, t) * legendre(l, t);
+                }
+            }
+        }
+        return g;
+    }
+    let n = len as f64;
+    let m = n - 1.0;
+    // Σ_b b^k for b = 0..N−1, and the even moments of τ = 2b/M − 1.
+    let s1 = m * n / 2.0;
+    let s2 = m * n * (2.0 * m + 1.0) / 6.0;
+    let s3 = s1 * s1;
+    let s4 = m * n * (2.0 * m + 1.0) * (3.0 * m * m + 3.0 * m - 1.0) / 30.0;
+    let (a, a2, a3, a4) = (
+        2.0 / m,
+        4.0 / (m * m),
+        8.0 / (m * m * m),
+        16.0 / (m * m * m * m),
+    );
+    let t2 = a2 * s2 - 2.0 * a * s1 + n;
+    let t4 = a4 * s4 - 4.0 * a3 * s3 + 6.0 * a2 * s2 - 4.0 * a * s1 + n;
+    // ⟨P_k, P_l⟩: P_0 = 1, P_1 = τ, P_2 = (3τ² − 1)/2; odd products vanish.
+    let p2 = 1.5 * t2 - 0.5 * n;
+    let p22 = 2.25 * t4 - 1.5 * t2 + 0.25 * n;
+    let moment = |k: usize, l: usize| match (k.min(l), k.max(l)) {
+        (0, 0) => n,
+        (1, 1) => t2,
+        (0, 2) => p2,
+        (2, 2) => p22,
+        _ => 0.0,
+    };
+    for k in 0..terms {
+        for l in 0..terms {
+            g[k * terms + l] = moment(k, l);
         }
     }
+    g
 }
 
 /// τ of row b of `len`: the row's time mapped onto [−1, 1].
@@ -147,18 +205,20 @@ struct Projections {
 
 impl Projections {
     fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Projections {
-        let mut dots = Vec::with_capacity(signals.len());
-        for (p, s) in signals.iter().enumerate() {
-            dots.push(
-                cols.segments[p]
-                    .iter()
+        use rayon::prelude::*;
+        let dots = cols
+            .segments
+            .par_iter()
+            .zip(signals)
+            .map(|(segs, s)| {
+                segs.iter()
                     .map(|seg| match seg {
                         Some(seg) => [signal_dot(seg, &s.left), signal_dot(seg, &s.right)],
                         None => [0.0; 2],
                     })
-                    .collect(),
-            );
-        }
+                    .collect()
+            })
+            .collect();
         Projections {
             dots,
             zdots: signals
@@ -410,27 +470,41 @@ impl FitSetup<'_> {
         let n = self.cols.n_axles;
         let mat = self.normal(weights);
         let factor = self.factor(&mat)?;
-        let inv = factor.inverse_diagonal();
-        let condition = factor.condition_number(&mat);
         let samples: usize = self.gram.counts.iter().sum();
         let dof = samples.saturating_sub(mat.size()).max(1) as f64;
-        let mut solutions = solutions.map(|v| v.into_iter());
-        rails
-            .iter()
-            .map(|&rail| {
-                let x = match solutions.as_mut().and_then(|s| s.next()) {
-                    Some(x) => x,
-                    None => {
-                        let mut r = self.rhs(rail, weights);
-                        factor.solve(&mut r);
-                        r
-                    }
-                };
-                let rss: Vec<f64> = (0..self.signals.len())
-                    .map(|p| self.rss(p, rail, &x))
-                    .collect();
-                // The series itself only for the averaged fit (its local misfit test).
-                let residual = (rail == Rail::Mean).then(|| self.residual_series(rail, &x));
+        let solutions: Vec<Option<Vec<f64>>> = match solutions {
+            Some(v) => v.into_iter().map(Some).collect(),
+            None => vec![None; rails.len()],
+        };
+        // The uncertainties and the condition number beside the rails' solutions, and the
+        // rails beside each other (independent; each result in its place).
+        let ((inv, condition), solved) = rayon::join(
+            || (factor.inverse_diagonal(), factor.condition_number(&mat)),
+            || {
+                use rayon::prelude::*;
+                rails
+                    .par_iter()
+                    .zip(solutions)
+                    .map(|(&rail, given)| {
+                        let x = given.unwrap_or_else(|| {
+                            let mut r = self.rhs(rail, weights);
+                            factor.solve(&mut r);
+                            r
+                        });
+                        let rss: Vec<f64> = (0..self.signals.len())
+                            .map(|p| self.rss(p, rail, &x))
+                            .collect();
+                        // The series itself only for the averaged fit (its local misfit
+                        // test).
+                        let residual = (rail == Rail::Mean).then(|| self.residual_series(rail, &x));
+                        (rail, x, rss, residual)
+                    })
+                    .collect::<Vec<_>>()
+            },
+        );
+        solved
+            .into_iter()
+            .map(|(rail, x, rss, residual)| {
                 let weighted: f64 = rss.iter().zip(weights).map(|(r, w)| r * w).sum();
                 let sigma2 = weighted / dof;
                 Ok(RailFit {
@@ -604,6 +678,41 @@ pub fn estimate(
         }
     }
     Ok(est)
+}
+
+/// Makes the chain functions (see [`super::chain`]) that weighing `pass` will use and
+/// keeps them in the bank, as a station's bank holds them once trains at those speeds
+/// have passed; returns how many there are. Weighing makes any that are missing itself.
+pub fn prepare(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<usize, EstimateError> {
+    use rayon::prelude::*;
+    if config.method == Method::Paper {
+        return Ok(0);
+    }
+    let signals = point_signals(bank, pass)?;
+    let traj = trajectories(&pass.train, config.timing)?;
+    let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
+    for s in &signals {
+        let end = s.start + s.len() as f64 / s.rate;
+        for v in traj.iter().flat_map(|t| [t.speed(s.start), t.speed(end)]) {
+            (lo, hi) = (lo.min(v), hi.max(v));
+        }
+    }
+    let made: Vec<usize> = signals
+        .par_iter()
+        .map(|s| {
+            let Some(mut chain) = super::chain::Chain::new(bank, s.sample_rate, config.cutoff_hz)
+            else {
+                return 0;
+            };
+            let span = chain.span(lo, hi);
+            span.map(|j| chain.entry(s.bank_point, j)).count()
+        })
+        .collect();
+    Ok(made.iter().sum())
 }
 
 /// Where the position refinement stands: the columns and slopes on the moved message, its
@@ -964,4 +1073,35 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
         return bad("min_wheel_load_n", c.min_wheel_load_n, "must be finite");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The closed-form ZᵀZ is the sum over the rows it replaces.
+    #[test]
+    fn the_zero_terms_gram_in_closed_form_is_the_sum_over_the_rows() {
+        for len in [0, 1, 2, 3, 4, 7, 50, 1001, 25_000] {
+            let direct = {
+                let mut g = [0.0; 9];
+                for b in 0..len {
+                    let t = tau(b, len);
+                    for k in 0..3 {
+                        for l in 0..3 {
+                            g[k * 3 + l] += legendre(k, t) * legendre(l, t);
+                        }
+                    }
+                }
+                g
+            };
+            let closed = zero_gram(len, 3);
+            for (a, b) in direct.iter().zip(&closed) {
+                assert!(
+                    (a - b).abs() <= 1e-9 * (len as f64).max(1.0),
+                    "len {len}: {direct:?} vs {closed:?}"
+                );
+            }
+        }
+    }
 }

@@ -4,9 +4,6 @@
 //! the axle positions by one common forward shift, the gains, offsets, loads and priors
 //! analytic.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
-
 use faer::Mat;
 
 use super::problem::{Model, Problem, State};
@@ -26,41 +23,13 @@ fn coarse(mut params: BasisParams) -> BasisParams {
 }
 
 impl Problem<'_> {
-    /// Banks for several parameter sets, built in parallel.
+    /// Banks for several parameter sets, built in parallel (with their speeds; results
+    /// in the order of `params`).
     pub(super) fn banks(&self, params: &[BasisParams]) -> Result<Vec<BasisBank>, CalibrationError> {
-        let threads = std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-            .min(params.len())
-            .max(1);
-        let next = AtomicUsize::new(0);
-        let out: Mutex<Vec<Option<Result<BasisBank, CalibrationError>>>> =
-            Mutex::new((0..params.len()).map(|_| None).collect());
-        std::thread::scope(|s| {
-            for _ in 0..threads {
-                s.spawn(|| loop {
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    if k >= params.len() {
-                        break;
-                    }
-                    let b = self.bank(&params[k]);
-                    if let Ok(mut o) = out.lock() {
-                        o[k] = Some(b);
-                    }
-                });
-            }
-        });
-        out.into_inner()
-            .unwrap_or_default()
-            .into_iter()
-            .map(|b| {
-                b.unwrap_or(Err(CalibrationError::Setting {
-                    field: "threads",
-                    value: 0.0,
-                    why: "a basis worker stopped",
-                }))
-            })
-            .collect()
+        use rayon::prelude::*;
+        let banks: Vec<Result<BasisBank, CalibrationError>> =
+            params.par_iter().map(|p| self.bank(p)).collect();
+        banks.into_iter().collect()
     }
 
     /// The Jacobian of the residual at `st` (whose bank, model and residual are given).

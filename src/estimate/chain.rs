@@ -27,62 +27,62 @@ use crate::model::measurement::Butterworth2;
 /// Fine speeds per bank speed step.
 const SUBSTEPS: usize = 4;
 
-/// Most functions a cache keeps (one point at one speed each; ~50 kB at 1 kHz).
+/// Most functions a cache keeps (one point at one speed each; about 30 kB at 20 m/s
+/// behind a 20 Hz chain, 100 kB at the slowest speeds without one).
 const CAPACITY: usize = 512;
 
 /// Relative level below which a filter tail is dropped.
 const TAIL_TOLERANCE: f64 = 1e-7;
 
 /// One point's chain function at one speed: y on a uniform position grid from `x0` (see
-/// [`grid_spacing`]), with each node's slope and the running integral.
+/// [`grid_spacing`]) as a cubic Hermite interpolant, kept per cell in power form with the
+/// running integral at the cell's start (40 bytes a cell, for the fewest operations per
+/// lookup: the columns are made of lookups).
 #[derive(Debug, Clone)]
 pub struct ChainFunction {
     x0: f64,
     dx: f64,
     inv_dx: f64,
-    /// Per node: y, dx·dy/ds (central differences), ∫ from x0 of the interpolant.
-    nodes: Vec<[f64; 3]>,
+    /// Per cell k (from node k to k + 1; the last one runs down to zero): ∫ from x0 to
+    /// node k, then the cubic's coefficients a + b·t + c·t² + d·t³ in t = (x − x_k)/dx.
+    cells: Vec<[f64; 5]>,
+    /// ∫ over the whole function.
+    total: f64,
 }
 
 impl ChainFunction {
-    /// From values on a uniform grid: the slopes by central differences, the integral of
-    /// the cubic Hermite interpolant cell by cell (the trapezoid, end-corrected).
+    /// From values on a uniform grid: the slopes by central differences (dx·dy/ds), the
+    /// cubic Hermite interpolant's coefficients and integral cell by cell.
     fn from_values(x0: f64, dx: f64, y: &[f64]) -> ChainFunction {
         let at = |i: usize| y.get(i).copied().unwrap_or(0.0);
         let m = |k: usize| 0.5 * (at(k + 1) - if k > 0 { at(k - 1) } else { 0.0 });
-        let mut nodes = Vec::with_capacity(y.len());
+        let mut cells = Vec::with_capacity(y.len());
         let mut acc = 0.0;
-        for k in 0..y.len() {
-            if k > 0 {
-                acc += dx * (0.5 * (y[k - 1] + y[k]) + (m(k - 1) - m(k)) / 12.0);
-            }
-            nodes.push([y[k], m(k), acc]);
+        for (k, &y0) in y.iter().enumerate() {
+            let (m0, y1, m1) = (m(k), at(k + 1), m(k + 1));
+            let c = 3.0 * (y1 - y0) - 2.0 * m0 - m1;
+            let d = 2.0 * (y0 - y1) + m0 + m1;
+            cells.push([acc, y0, m0, c, d]);
+            // ∫₀¹ of the cubic: the trapezoid, end-corrected.
+            acc += dx * (0.5 * (y0 + y1) + (m0 - m1) / 12.0);
         }
         ChainFunction {
             x0,
             dx,
             inv_dx: 1.0 / dx,
-            nodes,
+            cells,
+            total: acc,
         }
     }
 
     /// Position past the point beyond which the function is zero, m.
     pub fn end(&self) -> f64 {
-        self.x0 + (self.nodes.len().saturating_sub(1)) as f64 * self.dx
-    }
-
-    /// Node k, or the function's flat end beyond its last node.
-    #[inline]
-    fn node(&self, k: usize) -> [f64; 3] {
-        match self.nodes.get(k) {
-            Some(n) => *n,
-            None => [0.0, 0.0, self.nodes.last().map(|n| n[2]).unwrap_or(0.0)],
-        }
+        self.x0 + self.cells.len() as f64 * self.dx
     }
 
     /// (y, ∫ from the start to `rel` of y, dy/ds) at `rel` metres past the point, on the
-    /// cubic Hermite interpolant of the grid: its error is of fourth order in the
-    /// spacing, where a linear one's would be of second.
+    /// cubic Hermite interpolant of the grid (its error is of fourth order in the
+    /// spacing, where a linear one's would be of second), by Horner's rule.
     #[inline(always)]
     pub fn at(&self, rel: f64) -> Point {
         let u = (rel - self.x0) * self.inv_dx;
@@ -91,25 +91,18 @@ impl ChainFunction {
             return Point::default();
         }
         let k = u as usize;
-        let ([y0, m0, c0], [y1, m1, _]) = (self.node(k), self.node(k + 1));
+        let Some(&[c0, a, b, c, d]) = self.cells.get(k) else {
+            return Point {
+                value: 0.0,
+                integral: self.total,
+                slope: 0.0,
+            };
+        };
         let t = u - k as f64;
-        let (t2, t3) = (t * t, t * t * t);
-        let t4 = t2 * t2;
-        let value = (2.0 * t3 - 3.0 * t2 + 1.0) * y0
-            + (t3 - 2.0 * t2 + t) * m0
-            + (3.0 * t2 - 2.0 * t3) * y1
-            + (t3 - t2) * m1;
-        let integral = (0.5 * t4 - t3 + t) * y0
-            + (0.25 * t4 - 2.0 / 3.0 * t3 + 0.5 * t2) * m0
-            + (t3 - 0.5 * t4) * y1
-            + (0.25 * t4 - t3 / 3.0) * m1;
-        let slope = (6.0 * t2 - 6.0 * t) * (y0 - y1)
-            + (3.0 * t2 - 4.0 * t + 1.0) * m0
-            + (3.0 * t2 - 2.0 * t) * m1;
         Point {
-            value,
-            integral: c0 + self.dx * integral,
-            slope: slope * self.inv_dx,
+            value: a + t * (b + t * (c + t * d)),
+            integral: c0 + self.dx * t * (a + t * (0.5 * b + t * (c * (1.0 / 3.0) + 0.25 * t * d))),
+            slope: (b + t * (2.0 * c + 3.0 * t * d)) * self.inv_dx,
         }
     }
 }

@@ -6,9 +6,9 @@
 
 use faer::Mat;
 
-use super::problem::{Model, Problem, State};
+use super::problem::{Banks, Model, Problem, State};
 use super::CalibrationError;
-use crate::estimate::basis::{BasisBank, BasisParams};
+use crate::estimate::basis::BasisParams;
 
 /// Integration step and travel per step of the Jacobian's banks: the pass simulator's
 /// defaults (the basis's own are four to five times finer).
@@ -25,9 +25,9 @@ fn coarse(mut params: BasisParams) -> BasisParams {
 impl Problem<'_> {
     /// Banks for several parameter sets, built in parallel (with their speeds; results
     /// in the order of `params`).
-    pub(super) fn banks(&self, params: &[BasisParams]) -> Result<Vec<BasisBank>, CalibrationError> {
+    pub(super) fn banks(&self, params: &[BasisParams]) -> Result<Vec<Banks>, CalibrationError> {
         use rayon::prelude::*;
-        let banks: Vec<Result<BasisBank, CalibrationError>> =
+        let banks: Vec<Result<Banks, CalibrationError>> =
             params.par_iter().map(|p| self.bank(p)).collect();
         banks.into_iter().collect()
     }
@@ -36,7 +36,7 @@ impl Problem<'_> {
     pub(super) fn jacobian(
         &self,
         st: &State,
-        bank: &BasisBank,
+        bank: &Banks,
         model: &Model,
         r0: &[f64],
         weights: &[f64],

@@ -1,7 +1,7 @@
 //! The least-squares problem: its unknowns (the log model parameters and cut-off, the
 //! channels' log sensitivities and offsets, the true loads' η and s, the axle-position
-//! errors) and their index, the forward model (a basis bank at the passes' grid speeds,
-//! the strain columns of every pass), and the residual: the channel-weighted strain
+//! errors) and their index, the forward model (basis banks at the passes' grid speeds, one
+//! per run of consecutive speeds; the strain columns of every pass), and the residual: the channel-weighted strain
 //! residual of Eqs. 19–22 with the loads given, then the priors' rows.
 
 use super::parameters::ModelParam;
@@ -75,11 +75,26 @@ pub(super) struct Problem<'a> {
     pub(super) points: Vec<f64>,
     /// (point id, position) in track order: channel c = 2·point + side.
     pub(super) channels: Vec<(String, f64)>,
-    pub(super) speeds: Vec<f64>,
+    /// The runs of consecutive grid speeds the passes need, and each pass's run.
+    pub(super) spans: Vec<Vec<f64>>,
+    pub(super) span_of: Vec<usize>,
     pub(super) settings: &'a CalibrationSettings,
     pub(super) index: Index,
     pub(super) wheel_u: Vec<f64>,
     pub(super) scale_u: f64,
+}
+
+/// The basis banks of one parameter set: one per run of grid speeds, and each pass's.
+pub(super) struct Banks {
+    banks: Vec<BasisBank>,
+    of_pass: Vec<usize>,
+}
+
+impl Banks {
+    /// The bank pass `r` is weighed on.
+    pub(super) fn of(&self, r: usize) -> &BasisBank {
+        &self.banks[self.of_pass[r]]
+    }
 }
 
 /// The side's offset in a channel index (c = 2·point + side).
@@ -91,26 +106,39 @@ pub(super) fn side_index(s: Side) -> usize {
 }
 
 impl<'a> Problem<'a> {
-    /// The basis bank of `params` at the measure points and the passes' grid speeds.
-    pub(super) fn bank(&self, params: &BasisParams) -> Result<BasisBank, CalibrationError> {
-        Ok(BasisBank::build_on(
-            params,
-            &self.points,
-            self.speeds.clone(),
-            &|_| {},
-        )?)
+    /// The basis banks of `params` at the measure points, one per run of grid speeds
+    /// the passes need (built in parallel).
+    pub(super) fn bank(&self, params: &BasisParams) -> Result<Banks, CalibrationError> {
+        use rayon::prelude::*;
+        let built: Vec<Result<BasisBank, CalibrationError>> = self
+            .spans
+            .par_iter()
+            .map(|speeds| {
+                Ok(BasisBank::build_on(
+                    params,
+                    &self.points,
+                    speeds.clone(),
+                    &|_| {},
+                )?)
+            })
+            .collect();
+        Ok(Banks {
+            banks: built.into_iter().collect::<Result<_, _>>()?,
+            of_pass: self.span_of.clone(),
+        })
     }
 
     /// The columns of every pass with each axle moved `shifts[pass][axle]` metres ahead
     /// along its travel (the axle-position errors of the message).
     pub(super) fn model(
         &self,
-        bank: &BasisBank,
+        banks: &Banks,
         cutoff: Option<f64>,
         shifts: &[Vec<f64>],
     ) -> Result<Model<'a>, CalibrationError> {
         let mut per_pass = Vec::with_capacity(self.passes.len());
-        for ((rp, run), shift) in self.passes.iter().zip(&self.runs).zip(shifts) {
+        for (r, ((rp, run), shift)) in self.passes.iter().zip(&self.runs).zip(shifts).enumerate() {
+            let bank = banks.of(r);
             let err = |source| CalibrationError::Pass {
                 pass: rp.name.clone(),
                 source,
@@ -242,7 +270,7 @@ impl<'a> Problem<'a> {
         &self,
         st: &State,
         weights: &[f64],
-    ) -> Result<(BasisBank, Model<'a>, Vec<f64>), CalibrationError> {
+    ) -> Result<(Banks, Model<'a>, Vec<f64>), CalibrationError> {
         let bank = self.bank(&self.params(st).0)?;
         self.evaluate_on(bank, st, weights)
     }
@@ -250,10 +278,10 @@ impl<'a> Problem<'a> {
     /// [`Problem::evaluate`] on `bank`, already built for the state's parameters.
     pub(super) fn evaluate_on(
         &self,
-        bank: BasisBank,
+        bank: Banks,
         st: &State,
         weights: &[f64],
-    ) -> Result<(BasisBank, Model<'a>, Vec<f64>), CalibrationError> {
+    ) -> Result<(Banks, Model<'a>, Vec<f64>), CalibrationError> {
         let model = self.model(&bank, self.params(st).1, &st.shift)?;
         let r = self.residual(st, &model, weights);
         Ok((bank, model, r))

@@ -392,8 +392,8 @@ impl<'a> Problem<'a> {
                 source,
             };
             let corrected = apply_sensitivities(rp.pass, gains);
-            let before = estimate(&bank0, rp.pass, estimator).map_err(err)?;
-            let after = estimate(&fit.bank, &corrected, &after_config).map_err(err)?;
+            let before = estimate(bank0.of(r), rp.pass, estimator).map_err(err)?;
+            let after = estimate(fit.bank.of(r), &corrected, &after_config).map_err(err)?;
             // Residual with the known loads: before with the configured model, the
             // sensitivities at 1 and offsets fitted as in the start state (zero), after
             // with the fit.

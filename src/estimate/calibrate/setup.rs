@@ -32,7 +32,7 @@ impl<'a> Problem<'a> {
             points.last().copied().unwrap_or(0.0),
         );
         let mut runs = reference_runs(passes, basis, estimator, (p_lo, p_hi))?;
-        let speeds = needed_speeds(basis, &runs, passes)?;
+        let (spans, span_of) = needed_speeds(basis, &runs, passes)?;
         set_block_lengths(&mut runs, passes, estimator, (p_lo, p_hi));
         let fit_cutoff = settings.fit_cutoff && estimator.cutoff_hz.is_some();
         let n_ch = 2 * channels.len();
@@ -66,7 +66,8 @@ impl<'a> Problem<'a> {
             zero_terms,
             points,
             channels,
-            speeds,
+            spans,
+            span_of,
             settings,
             index,
             wheel_u: passes
@@ -102,13 +103,17 @@ impl<'a> Problem<'a> {
 
     /// The progress line of the set-up: passes, channels, the basis's grid speeds.
     pub(super) fn summary(&self) -> String {
+        let spans: Vec<String> = self
+            .spans
+            .iter()
+            .map(|s| format!("{:.1}–{:.1}", s[0], s[s.len() - 1]))
+            .collect();
         format!(
-            "{} reference pass(es), {} channels, basis at {} grid speed(s) {:.1}–{:.1} m/s",
+            "{} reference pass(es), {} channels, basis at {} grid speed(s) {} m/s",
             self.passes.len(),
             2 * self.channels.len(),
-            self.speeds.len(),
-            self.speeds[0],
-            self.speeds[self.speeds.len() - 1]
+            self.spans.iter().map(Vec::len).sum::<usize>(),
+            spans.join(", ")
         )
     }
 }
@@ -193,32 +198,63 @@ fn known_by_track_side(known: &KnownTrain, direction: Direction) -> Vec<[f64; 2]
         .collect()
 }
 
-/// The bank's speed step and the grid speeds `passes` need.
+/// The runs of consecutive grid speeds the passes need (each at least two; passes whose
+/// runs overlap share one), and each pass's run. Passes at 12 and 25 m/s need 12–13 and
+/// 25–26 m/s, not every grid speed between.
+#[allow(clippy::type_complexity)]
 fn needed_speeds(
     basis: &BasisParams,
     runs: &[Run],
     passes: &[ReferencePass],
-) -> Result<Vec<f64>, CalibrationError> {
+) -> Result<(Vec<Vec<f64>>, Vec<usize>), CalibrationError> {
     let grid = basis.speed_grid();
+    let mut ranges = Vec::with_capacity(runs.len());
+    for (run, rp) in runs.iter().zip(passes) {
+        ranges.push(grid_range(&grid, run, rp)?);
+    }
+    // Merge overlapping ranges, in order of their first speed.
+    let mut order: Vec<usize> = (0..ranges.len()).collect();
+    order.sort_by_key(|&r| ranges[r]);
+    let mut merged: Vec<(usize, usize)> = Vec::new();
+    let mut span_of = vec![0; ranges.len()];
+    for r in order {
+        let (i0, i1) = ranges[r];
+        match merged.last_mut() {
+            Some(last) if i0 <= last.1 => last.1 = last.1.max(i1),
+            _ => merged.push((i0, i1)),
+        }
+        span_of[r] = merged.len() - 1;
+    }
+    let spans = merged
+        .iter()
+        .map(|&(i0, i1)| grid[i0..=i1].to_vec())
+        .collect();
+    Ok((spans, span_of))
+}
+
+/// The grid indices of the speeds one pass needs (at least two).
+fn grid_range(
+    grid: &[f64],
+    run: &Run,
+    rp: &ReferencePass,
+) -> Result<(usize, usize), CalibrationError> {
     let (min, max) = (grid[0], grid[grid.len() - 1]);
     let (mut lo, mut hi) = (f64::INFINITY, 0.0f64);
-    for (run, rp) in runs.iter().zip(passes) {
-        for (i, tr) in run.traj.iter().enumerate() {
-            for x in [run.span.0, run.span.1] {
-                let t = tr.time_past(x, 0.0).unwrap_or(tr.t_ref);
-                let v = tr.speed(t);
-                if !(v >= min - 1e-9 && v <= max + 1e-9) {
-                    return Err(CalibrationError::SpeedOutsideBank {
-                        pass: rp.name.clone(),
-                        axle: i + 1,
-                        speed: v,
-                        min,
-                        max,
-                    });
-                }
-                lo = lo.min(v);
-                hi = hi.max(v);
+    for (i, tr) in run.traj.iter().enumerate() {
+        for x in [run.span.0, run.span.1] {
+            let t = tr.time_past(x, 0.0).unwrap_or(tr.t_ref);
+            let v = tr.speed(t);
+            if !(v >= min - 1e-9 && v <= max + 1e-9) {
+                return Err(CalibrationError::SpeedOutsideBank {
+                    pass: rp.name.clone(),
+                    axle: i + 1,
+                    speed: v,
+                    min,
+                    max,
+                });
             }
+            lo = lo.min(v);
+            hi = hi.max(v);
         }
     }
     let i0 = grid.iter().rposition(|&g| g <= lo + 1e-9).unwrap_or(0);
@@ -226,16 +262,16 @@ fn needed_speeds(
         .iter()
         .position(|&g| g >= hi - 1e-9)
         .unwrap_or(grid.len() - 1);
-    let mut speeds = grid[i0..=i1.max(i0)].to_vec();
-    if speeds.len() == 1 && grid.len() > 1 {
+    let i1 = i1.max(i0);
+    if i1 == i0 && grid.len() > 1 {
         // Two grid speeds keep the bank's interpolation as the station does it.
-        speeds = if i0 + 1 < grid.len() {
-            grid[i0..=i0 + 1].to_vec()
+        return Ok(if i0 + 1 < grid.len() {
+            (i0, i0 + 1)
         } else {
-            grid[i0 - 1..=i0].to_vec()
-        };
+            (i0 - 1, i0)
+        });
     }
-    Ok(speeds)
+    Ok((i0, i1))
 }
 
 /// Block length as the estimator chooses it, from the fastest axle (its speed at the

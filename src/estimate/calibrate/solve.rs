@@ -5,15 +5,14 @@
 use faer::prelude::*;
 use faer::Mat;
 
-use super::problem::{dot, Model, Problem, State};
+use super::problem::{dot, Banks, Model, Problem, State};
 use super::watch::Watch;
 use super::CalibrationError;
-use crate::estimate::basis::BasisBank;
 
 /// A converged round: state, its bank and model, Jacobian, iterations.
 pub(super) struct Solution<'a> {
     pub(super) state: State,
-    pub(super) bank: BasisBank,
+    pub(super) bank: Banks,
     pub(super) model: Model<'a>,
     pub(super) jacobian: Mat<f64>,
     /// Whether `jacobian` was made at `state` (else at the state one small step before).
@@ -28,7 +27,7 @@ impl<'a> Problem<'a> {
     pub(super) fn fit_in_two_rounds(
         &self,
         start: State,
-        start_bank: BasisBank,
+        start_bank: Banks,
         progress: &dyn Fn(&str),
     ) -> Result<Solution<'a>, CalibrationError> {
         // Round 1 on a common weight; round 2 weighted by each channel's residual noise.
@@ -66,7 +65,7 @@ impl<'a> Problem<'a> {
     pub(super) fn solve(
         &self,
         mut st: State,
-        bank: BasisBank,
+        bank: Banks,
         weights: &[f64],
         first: Option<Mat<f64>>,
         progress: &dyn Fn(&str),
@@ -138,7 +137,7 @@ impl<'a> Problem<'a> {
     fn finish(
         &self,
         st: State,
-        bank: BasisBank,
+        bank: Banks,
         model: Model<'a>,
         j: Mat<f64>,
         since: &[f64],
@@ -160,7 +159,7 @@ impl<'a> Problem<'a> {
     fn solution(
         &self,
         state: State,
-        bank: BasisBank,
+        bank: Banks,
         model: Model<'a>,
         jacobian: Mat<f64>,
         iterations: usize,

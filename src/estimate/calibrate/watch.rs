@@ -6,9 +6,9 @@
 
 use std::time::Instant;
 
+use super::problem::Banks;
 use super::problem::{Problem, State};
 use super::CalibrationError;
-use crate::estimate::basis::BasisBank;
 use crate::estimate::{estimate, EstimatorConfig};
 
 /// A reference that fits this many times better unfiltered than through the configured
@@ -24,21 +24,21 @@ impl Problem<'_> {
     pub(super) fn check_band_limit(
         &self,
         estimator: &EstimatorConfig,
-        bank: &BasisBank,
+        bank: &Banks,
     ) -> Result<(), CalibrationError> {
         let Some(fc) = estimator.cutoff_hz else {
             return Ok(());
         };
-        let fit = |cutoff: Option<f64>, pass| {
+        let fit = |cutoff: Option<f64>, pass, r: usize| {
             let config = EstimatorConfig {
                 cutoff_hz: cutoff,
                 refine_positions: false,
                 ..estimator.clone()
             };
-            estimate(bank, pass, &config).map(|e| e.fit.relative_residual)
+            estimate(bank.of(r), pass, &config).map(|e| e.fit.relative_residual)
         };
-        for rp in self.passes {
-            let (Ok(filtered), Ok(unfiltered)) = (fit(Some(fc), rp.pass), fit(None, rp.pass))
+        for (r, rp) in self.passes.iter().enumerate() {
+            let (Ok(filtered), Ok(unfiltered)) = (fit(Some(fc), rp.pass, r), fit(None, rp.pass, r))
             else {
                 continue;
             };

@@ -60,7 +60,7 @@ struct Output<'a> {
     estimate_ms: f64,
     /// Making the chain functions the pass needs (before the estimate), ms.
     prepare_ms: f64,
-    /// How many chain functions that made.
+    /// How many chain functions the pass uses (made then, or already held).
     chain_functions: usize,
 }
 

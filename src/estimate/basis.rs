@@ -205,7 +205,7 @@ impl BasisBank {
         let train = Train::fictitious(&params.fictitious);
         // The speeds are independent runs: one task each, results in speed order.
         use rayon::prelude::*;
-        let done = std::sync::atomic::AtomicUsize::new(0);
+        let done = std::sync::Mutex::new(0usize);
         let per_speed: Vec<Result<Vec<f64>, BasisError>> = speeds
             .par_iter()
             .map(|&v| {
@@ -237,8 +237,11 @@ impl BasisBank {
                         strain.push(1e6 * lerp_at(series, f));
                     }
                 }
-                let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-                progress(n as f64 / speeds.len() as f64);
+                // Counted and reported under one lock, so the fraction only rises.
+                if let Ok(mut n) = done.lock() {
+                    *n += 1;
+                    progress(*n as f64 / speeds.len() as f64);
+                }
                 Ok(strain)
             })
             .collect();

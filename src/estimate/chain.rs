@@ -59,7 +59,9 @@ impl ChainFunction {
         let mut cells = Vec::with_capacity(y.len());
         let mut acc = 0.0;
         for (k, &y0) in y.iter().enumerate() {
-            let (m0, y1, m1) = (m(k), at(k + 1), m(k + 1));
+            // The last cell runs flat into the zero beyond (slope 0 at its end).
+            let m1 = if k + 1 < y.len() { m(k + 1) } else { 0.0 };
+            let (m0, y1) = (m(k), at(k + 1));
             let c = 3.0 * (y1 - y0) - 2.0 * m0 - m1;
             let d = 2.0 * (y0 - y1) + m0 + m1;
             cells.push([acc, y0, m0, c, d]);
@@ -277,7 +279,8 @@ impl<'a> Chain<'a> {
 
 /// y_v at one point: the bank function at speed `v`, sampled at `rate` over as many
 /// phases as put the outputs at most one [`grid_spacing`] apart, each phase filtered from
-/// a zero state at −before (where the function has died away), the filter's tail kept.
+/// a zero state at −before (where the function has died away), the filter's tail kept
+/// down to [`TAIL_TOLERANCE`] of the peak.
 fn chain_function(
     basis: &PointBasis,
     bank: &BasisBank,
@@ -422,7 +425,7 @@ mod tests {
             "{}",
             f.at(0.2).slope
         );
-        // A low-pass keeps the area (unit DC gain) and the tail is kept.
+        // A low-pass keeps the area (unit DC gain): the tail is kept down to 1e-7.
         let mut filtered = Chain::new(&bank, 1000.0, Some(20.0)).unwrap();
         let g = &filtered.entry(0, 0);
         let area = g.at(g.end() + 1.0).integral;

@@ -472,10 +472,11 @@ impl FitSetup<'_> {
         let factor = self.factor(&mat)?;
         let samples: usize = self.gram.counts.iter().sum();
         let dof = samples.saturating_sub(mat.size()).max(1) as f64;
-        let solutions: Vec<Option<Vec<f64>>> = match solutions {
-            Some(v) => v.into_iter().map(Some).collect(),
-            None => vec![None; rails.len()],
-        };
+        // Given solutions for the first rails; the others solved here.
+        let mut solutions: Vec<Option<Vec<f64>>> = solutions
+            .map(|v| v.into_iter().map(Some).collect())
+            .unwrap_or_default();
+        solutions.resize(rails.len(), None);
         // The uncertainties and the condition number beside the rails' solutions, and the
         // rails beside each other (independent; each result in its place).
         let ((inv, condition), solved) = rayon::join(
@@ -689,6 +690,7 @@ pub fn prepare(
     config: &EstimatorConfig,
 ) -> Result<usize, EstimateError> {
     use rayon::prelude::*;
+    validate(config)?;
     if config.method == Method::Paper {
         return Ok(0);
     }

@@ -59,16 +59,9 @@ impl Problem<'_> {
             .collect();
         variants.push(coarse(self.params(st).0));
         let mut banks = self.banks(&variants)?;
-        let base = banks.pop().map(|b| self.model(&b, cutoff, &st.shift));
-        let base = self.residual(
-            st,
-            &base.ok_or(CalibrationError::Setting {
-                field: "threads",
-                value: 0.0,
-                why: "a basis worker stopped",
-            })??,
-            weights,
-        );
+        // (`banks` holds one per variant, the base last.)
+        let base_bank = banks.split_off(self.n_tuning());
+        let base = self.residual(st, &self.model(&base_bank[0], cutoff, &st.shift)?, weights);
         for (k, bank) in banks.iter().enumerate() {
             let mut s = st.clone();
             s.tuning[k] += h;

@@ -31,7 +31,7 @@
 //! Levenberg–Marquardt on the log parameters, the Jacobian of the model parameters by
 //! forward differences (each a basis bank rebuilt at the few grid speeds the passes
 //! use, in parallel), the rest analytic; every step solved by QR of the damped system,
-//! and a fresh Jacobian's step followed by a chord step on it.
+//! and a fresh Jacobian's step followed by chord steps on it while they gain.
 //!
 //! The code, in the order [`calibrate`] runs it: `known` parses and checks the reference's
 //! loads; `setup` prepares the passes and lays out the unknowns, `parameters` the fitted

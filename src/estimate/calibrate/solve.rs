@@ -57,10 +57,11 @@ impl<'a> Problem<'a> {
     /// Levenberg–Marquardt from `st` with fixed weights; `bank` is the state's own.
     ///
     /// The Jacobian costs a basis bank per model parameter, the step's trial one bank. So
-    /// after a step on a fresh Jacobian, the next step first reuses it on the new
-    /// residual (a chord step, as in Shamanskii's method): taken if it lowers the cost by
-    /// more than the tolerance, else dropped and the Jacobian made afresh at the same
-    /// state. Convergence is judged on fresh Jacobians only. `first` is the Jacobian at
+    /// after a step on a fresh Jacobian, the next steps first reuse it on the new
+    /// residual (chord steps, as in Shamanskii's method), while each lowers the cost by
+    /// more than the tolerance; one that does not is dropped and the Jacobian made
+    /// afresh at the same state. Chord steps count as iterations, not as looks for the
+    /// runaway watch. Convergence is judged on fresh Jacobians only. `first` is the Jacobian at
     /// `st` on these weights, if known.
     pub(super) fn solve(
         &self,
@@ -115,7 +116,7 @@ impl<'a> Problem<'a> {
             }
             since.iter_mut().zip(&dx).for_each(|(s, d)| *s += d);
             (st, bank, model, r, cost) = (trial, b2, m2, r2, c2);
-            watch.after_step(self, &st, &dx, change, it)?;
+            watch.after_step(self, &st, &dx, change, it, fresh)?;
             let max_it = self.settings.max_iterations;
             progress(&watch.line(it, cost, step, max_it, tol));
             if fresh && (change < tol || step < 1e-6) {

@@ -109,8 +109,14 @@ impl Watch {
         d: &[f64],
         change: f64,
         it: usize,
+        fresh: bool,
     ) -> Result<(), CalibrationError> {
         self.changes.push(change);
+        // The counts are of linearisations: a chord step on the same Jacobian is not a
+        // new look at the parameters (the next fresh step sees where it left them).
+        if !fresh {
+            return Ok(());
+        }
         // Every watched unknown that has run away: (column, how, upward).
         let mut away = Vec::new();
         for w in &mut self.watched {

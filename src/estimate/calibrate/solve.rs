@@ -21,9 +21,9 @@ pub(super) struct Solution<'a> {
 }
 
 impl<'a> Problem<'a> {
-    /// The fit from `start` (whose bank is `start_bank`): round 1 on a common weight (the noise floor), round 2
-    /// weighted by each channel's residual noise in round 1, where that changes the
-    /// weights. Its `iterations` are both rounds'.
+    /// The fit from `start` (whose banks are `start_bank`): round 1 on a common weight
+    /// (the noise floor), round 2 weighted by each channel's residual noise in round 1,
+    /// where that changes the weights. Its `iterations` are both rounds'.
     pub(super) fn fit_in_two_rounds(
         &self,
         start: State,
@@ -61,8 +61,8 @@ impl<'a> Problem<'a> {
     /// residual (chord steps, as in Shamanskii's method), while each lowers the cost by
     /// more than the tolerance; one that does not is dropped and the Jacobian made
     /// afresh at the same state. Chord steps count as iterations, not as looks for the
-    /// runaway watch. Convergence is judged on fresh Jacobians only. `first` is the Jacobian at
-    /// `st` on these weights, if known.
+    /// runaway watch. Convergence is judged on fresh Jacobians only. `first` is the
+    /// Jacobian at `st` on these weights, if known.
     pub(super) fn solve(
         &self,
         mut st: State,

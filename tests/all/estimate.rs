@@ -1061,3 +1061,38 @@ fn a_zero_drifting_5_microstrain_over_the_pass_costs_under_0_1_percent_and_a_ste
         );
     }
 }
+
+/// The estimate is bit-for-bit the same whatever the threads: the points' columns, Gram
+/// products, signals and fits run in parallel, so a reduction that followed the
+/// scheduling would show here. Weighed on the global pool, then on one thread and on
+/// three, each time with the chain functions made anew.
+#[test]
+fn the_estimate_is_the_same_bits_on_one_two_or_three_threads() {
+    let clean = clean_benchmark(20.5);
+    let sim = clean
+        .measure(Some(20.0), Some(Disturbances::default()), 7)
+        .unwrap();
+    let pass = sim.recording;
+    let bank = bank_10_40();
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let weigh = || {
+        bank.chain.clear();
+        let est = estimate(bank, &pass, &config).expect("estimate");
+        serde_json::to_string(&est).expect("json")
+    };
+    let global = weigh();
+    for threads in [1, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        let other = pool.install(weigh);
+        assert!(other == global, "{threads} thread(s) weighed differently");
+    }
+    // The position refinement ran (the message's axles are millimetres off).
+    let est: PassEstimate = serde_json::from_str(&global).expect("json");
+    assert!(est.position_corrections_m.iter().any(|c| c.abs() > 1e-4));
+}

@@ -47,7 +47,6 @@ impl Gram {
     /// The points are independent: one task each, results in point order.
     fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Gram {
         use rayon::prelude::*;
-        type PointGram = (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>);
         let per_point: Vec<PointGram> = cols
             .segments
             .par_iter()
@@ -69,13 +68,7 @@ impl Gram {
     }
 
     /// One point's pairs, zero couplings and ZᵀZ, for columns `segs` on `len` rows.
-    #[allow(clippy::type_complexity)]
-    fn point(
-        segs: &[Option<Segment>],
-        len: usize,
-        kd: usize,
-        terms: usize,
-    ) -> (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>) {
+    fn point(segs: &[Option<Segment>], len: usize, kd: usize, terms: usize) -> PointGram {
         let mut p = Vec::with_capacity(segs.len() * (kd + 1));
         let mut s = vec![vec![0.0; terms]; segs.len()];
         for (i, a) in segs.iter().enumerate() {
@@ -94,6 +87,9 @@ impl Gram {
         (p, s, zero_gram(len, terms))
     }
 }
+
+/// One point's part of [`Gram`]: its pairs, zero couplings and ZᵀZ.
+type PointGram = (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>);
 
 /// ZᵀZ of a point's `len` rows, terms × terms: the Legendre polynomials' sums in closed
 /// form on the uniform grid τ_b = 2b/(len−1) − 1 (Σ1 = N, Στ = Στ³ = 0 by symmetry,
@@ -145,9 +141,10 @@ fn zero_gram(len: usize, terms: usize) -> Vec<f64> {
     g
 }
 
-/// τ of row b of `len`: the row's time mapped onto [−1, 1].
+/// τ of row b of `len`: the row's time mapped onto [−1, 1] (the zero-drift terms' axis,
+/// in the estimator and the calibration alike).
 #[inline]
-fn tau(b: usize, len: usize) -> f64 {
+pub(crate) fn tau(b: usize, len: usize) -> f64 {
     if len > 1 {
         2.0 * b as f64 / (len - 1) as f64 - 1.0
     } else {

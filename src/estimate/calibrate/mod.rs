@@ -227,15 +227,17 @@ pub fn calibrate(
     let problem = Problem::set_up(passes, basis, estimator, settings)?;
     let start = problem.start();
     progress(&problem.summary());
+    // The configured model's banks: the fit's start, and the report's "before".
     let start_bank = problem.bank(&problem.params(&start).0)?;
     problem.check_band_limit(estimator, &start_bank)?;
-    let fit = problem.fit_in_two_rounds(start.clone(), start_bank, progress)?;
+    let fit = problem.fit_in_two_rounds(start.clone(), start_bank.clone(), progress)?;
     let cov = problem.posterior_covariance(&fit.jacobian)?;
     let (params, cutoff) = problem.params(&fit.state);
     let fitted = problem.fitted_values(&fit.state, &cov, &params, cutoff);
     problem.refuse_unfit(&fit.state, &fitted, &params, cutoff)?;
     let residual_rms_ue = problem.residual_rms(&fit.state, &fit.model);
-    let reports = problem.before_and_after(estimator, &start, &fit, &fitted.gains, cutoff)?;
+    let reports =
+        problem.before_and_after(estimator, &start, &start_bank, &fit, &fitted.gains, cutoff)?;
     Ok(Calibration {
         basis: params,
         cutoff_hz: cutoff,

@@ -1,8 +1,9 @@
 //! The least-squares problem: its unknowns (the log model parameters and cut-off, the
 //! channels' log sensitivities and offsets, the true loads' η and s, the axle-position
-//! errors) and their index, the forward model (basis banks at the passes' grid speeds, one
-//! per run of consecutive speeds; the strain columns of every pass), and the residual: the channel-weighted strain
-//! residual of Eqs. 19–22 with the loads given, then the priors' rows.
+//! errors) and their index, the forward model (basis banks at the passes' grid speeds,
+//! one per run of consecutive speeds; the strain columns of every pass), and the
+//! residual: the channel-weighted strain residual of Eqs. 19–22 with the loads given,
+//! then the priors' rows.
 
 use super::parameters::ModelParam;
 use super::{CalibrationError, CalibrationSettings, ReferencePass};
@@ -85,6 +86,7 @@ pub(super) struct Problem<'a> {
 }
 
 /// The basis banks of one parameter set: one per run of grid speeds, and each pass's.
+#[derive(Clone)]
 pub(super) struct Banks {
     banks: Vec<BasisBank>,
     of_pass: Vec<usize>,
@@ -192,10 +194,9 @@ impl<'a> Problem<'a> {
         out
     }
 
-    /// τ of each of `rows` rows: −1 at the first, 1 at the last.
+    /// τ of each of `rows` rows: −1 at the first, 1 at the last, as the estimator's.
     pub(super) fn tau(rows: usize) -> impl Iterator<Item = f64> {
-        let span = (rows.max(2) - 1) as f64;
-        (0..rows).map(move |b| 2.0 * b as f64 / span - 1.0)
+        (0..rows).map(move |b| crate::estimate::fit::tau(b, rows))
     }
 
     /// Channel c's zero on the `rows` rows of pass r: offset + slope·τ.

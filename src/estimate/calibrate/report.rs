@@ -10,7 +10,7 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 
 use super::known::KnownTrain;
-use super::problem::{dot, side_index, Model, Problem, State};
+use super::problem::{dot, side_index, Banks, Model, Problem, State};
 use super::solve::Solution;
 use super::CalibrationError;
 use crate::estimate::basis::BasisParams;
@@ -370,19 +370,19 @@ impl<'a> Problem<'a> {
 
     /// Before and after, per pass: weigh with the estimator (the configured model and
     /// gains, then the fitted ones), and the known-load residual (from `start` with the
-    /// fitted offsets, then at the fit).
+    /// fitted offsets, then at the fit). `bank0` is the configured model's, the start's.
     pub(super) fn before_and_after(
         &self,
         estimator: &EstimatorConfig,
         start: &State,
+        bank0: &Banks,
         fit: &Solution,
         gains: &[FittedGain],
         cutoff: Option<f64>,
     ) -> Result<Vec<PassReport>, CalibrationError> {
         let (st, model) = (&fit.state, &fit.model);
         // Before and after, per pass: weigh with the estimator, and the known-load residual.
-        let bank0 = self.bank(&self.basis0)?;
-        let model0 = self.model(&bank0, estimator.cutoff_hz, &start.shift)?;
+        let model0 = self.model(bank0, estimator.cutoff_hz, &start.shift)?;
         let mut reports = Vec::new();
         let mut after_config = estimator.clone();
         after_config.cutoff_hz = cutoff;

@@ -11,10 +11,12 @@
 //! measurement-chain filter (Eq. 11) with the filter's decaying tail kept (to 10⁻⁷ of its start).
 
 use std::borrow::Cow;
+use std::sync::OnceLock;
 
 use super::basis::BasisBank;
-use super::chain::{blend_at, Chain};
+use super::chain::{blend_at, Chain, Point};
 use super::trajectory::AxleTrajectory;
+use super::zero::RowSums;
 use super::EstimateError;
 use crate::pass::{PassRecording, Side};
 
@@ -36,6 +38,8 @@ pub struct PointSignal<'a> {
     pub right: Cow<'a, [f64]>,
     /// (left + right) / 2.
     pub mean: Vec<f64>,
+    /// The rows' own sums, made once when a fit first needs them.
+    sums: OnceLock<RowSums>,
 }
 
 impl PointSignal<'_> {
@@ -45,6 +49,12 @@ impl PointSignal<'_> {
 
     pub fn is_empty(&self) -> bool {
         self.mean.is_empty()
+    }
+
+    /// Each rail's zero-term sums and the rails' products (the same for every fit).
+    pub fn row_sums(&self) -> &RowSums {
+        self.sums
+            .get_or_init(|| RowSums::of(&self.left, &self.right))
     }
 
     pub fn rail(&self, rail: Rail) -> &[f64] {
@@ -155,6 +165,7 @@ fn point_signal<'a>(
         left: Cow::Borrowed(&l.samples),
         right: Cow::Borrowed(&r.samples),
         mean,
+        sums: OnceLock::new(),
     })
 }
 
@@ -172,8 +183,14 @@ impl Segment {
     }
 }
 
-/// Each column's derivative along its axle's travel, as [`Columns::segments`].
-pub type Slopes = Vec<Vec<Option<Segment>>>;
+/// Each column's first and second derivatives along its axle's travel, ∂col/∂x and
+/// ∂²col/∂x², laid out as [`Columns::segments`]: what the position refinement moves the
+/// columns with ([`Columns::shift_along`]) and finds the axles' shifts with.
+#[derive(Debug, Clone)]
+pub struct Slopes {
+    pub first: Vec<Vec<Option<Segment>>>,
+    pub second: Vec<Vec<Option<Segment>>>,
+}
 
 /// The sparse columns of A: `segments[point][axle]`.
 #[derive(Debug, Clone)]
@@ -273,20 +290,57 @@ pub fn columns(
 }
 
 impl Columns {
-    /// Moves every axle `shifts[i]` metres along its travel to first order: column +=
-    /// shift · slope (the slopes of [`block_columns`]).
-    pub fn shift_along(&mut self, slopes: &[Vec<Option<Segment>>], shifts: &[f64]) {
-        for (point, point_slopes) in self.segments.iter_mut().zip(slopes) {
-            for ((col, slope), d) in point.iter_mut().zip(point_slopes).zip(shifts) {
-                if let (Some(c), Some(g)) = (col, slope) {
-                    for (v, s) in c.values.iter_mut().zip(&g.values) {
-                        *v += d * s;
-                    }
+    /// Moves every axle `shifts[i]` metres along its travel to second order, column +=
+    /// δ·∂col/∂x + δ²/2·∂²col/∂x², and its slope with it, ∂col/∂x += δ·∂²col/∂x² (the
+    /// slopes of [`block_columns`]; the curvature stays). How far this follows a rebuilt
+    /// column is [`SECOND_ORDER_REACH_M`]'s measure.
+    pub fn shift_along(&mut self, slopes: &mut Slopes, shifts: &[f64]) {
+        let per_point = self
+            .segments
+            .iter_mut()
+            .zip(&mut slopes.first)
+            .zip(&slopes.second);
+        for ((point, first), second) in per_point {
+            for (((col, g), c), d) in point.iter_mut().zip(first).zip(second).zip(shifts) {
+                let (Some(col), Some(g), Some(c)) = (col, g, c) else {
+                    continue;
+                };
+                let values = col.values.iter_mut().zip(&mut g.values).zip(&c.values);
+                for ((v, s), k) in values {
+                    *v += d * (*s + 0.5 * d * k);
+                    *s += d * k;
                 }
             }
         }
     }
+
+    /// Replaces the columns and slopes of `axles` by those `rebuilt` on their new
+    /// trajectories (see [`block_columns_of`]), and finds the half-bandwidth again.
+    pub fn splice(&mut self, slopes: &mut Slopes, axles: &[usize], rebuilt: RebuiltAxles) {
+        for (p, per_axle) in rebuilt.into_iter().enumerate() {
+            for (&i, (col, g)) in axles.iter().zip(per_axle) {
+                self.segments[p][i] = col;
+                (slopes.first[p][i], slopes.second[p][i]) = g.unzip();
+            }
+        }
+        self.kd = self
+            .segments
+            .iter()
+            .map(|p| half_bandwidth(p))
+            .max()
+            .unwrap_or(0);
+    }
 }
+
+/// How far an axle may move for [`Columns::shift_along`] to stand in for rebuilding its
+/// column, m. On a Table 6 pass at 20 m/s behind a 20 Hz chain, moves of 0.5 to 10 mm
+/// leave the shifted columns within 7·10⁻⁶ of their peak of the rebuilt ones (the
+/// columns' own accuracy), against 7·10⁻⁴ to first order at 10 mm; at 20 mm, 1.1·10⁻⁴
+/// (`the_second_order_shift_follows_rebuilt_columns`).
+pub const SECOND_ORDER_REACH_M: f64 = 10e-3;
+
+/// Some axles' columns and (slope, curvature) pairs, per point, in the order asked for.
+pub type RebuiltAxles = Vec<Vec<(Option<Segment>, Option<(Segment, Segment)>)>>;
 
 /// Largest |i − j| of two axles whose segments on one point overlap. Axles reach the
 /// point in running order: the first later column that starts after this one ends closes
@@ -342,6 +396,7 @@ pub fn block_signals(signals: Vec<PointSignal<'_>>, q: usize) -> Vec<PointSignal
             position: s.position,
             bank_point: s.bank_point,
             sample_rate: s.sample_rate,
+            sums: OnceLock::new(),
         })
         .collect()
 }
@@ -350,8 +405,9 @@ pub fn block_signals(signals: Vec<PointSignal<'_>>, q: usize) -> Vec<PointSignal
 /// samples, [`block_signals`]), from the bank's chain functions ([`Chain`]): row b of axle
 /// i at point k is the mean of the filtered elementary function over the axle's travel
 /// during the block, ∫y/Δs, at the axle's speed at the block's centre. With `gradients`,
-/// also each column's derivative along the axle's travel, (y(s_e) − y(s_s))/Δs (the
-/// position refinement's). The cost grows with the rows, not with the sample rate.
+/// also each column's derivatives along the axle's travel, (y(s_e) − y(s_s))/Δs and
+/// (y′(s_e) − y′(s_s))/Δs (the position refinement's). The cost grows with the rows, not
+/// with the sample rate.
 pub fn block_columns(
     bank: &BasisBank,
     signals: &[PointSignal],
@@ -359,30 +415,43 @@ pub fn block_columns(
     cutoff: Option<f64>,
     gradients: bool,
 ) -> Result<(Columns, Option<Slopes>), EstimateError> {
-    use rayon::prelude::*;
+    let (cols, slopes) = assemble(bank, signals, trajectories, cutoff, gradients)?;
+    Ok((cols, gradients.then_some(slopes)))
+}
+
+/// [`block_columns`] with their slopes and curvatures.
+pub fn sloped_block_columns(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+) -> Result<(Columns, Slopes), EstimateError> {
+    assemble(bank, signals, trajectories, cutoff, true)
+}
+
+/// The columns, and with `gradients` their slopes (else all None).
+fn assemble(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+    gradients: bool,
+) -> Result<(Columns, Slopes), EstimateError> {
     let speeds = axle_speeds(bank, signals, trajectories)?;
-    let before = bank.params.before;
-    // The points are independent: one task each, results in point order.
-    type PointColumns = (Vec<Option<Segment>>, Vec<Option<Segment>>);
-    let per_point: Vec<PointColumns> = signals
-        .par_iter()
-        .map(|s| {
-            let mut chain =
-                Chain::new(bank, s.sample_rate, cutoff).ok_or(EstimateError::Setting {
-                    field: "cutoff_hz",
-                    value: cutoff.unwrap_or(0.0),
-                    why: "must lie between 0 and half the sample rate",
-                })?;
-            Ok(trajectories
-                .iter()
-                .map(|tr| {
-                    let (c, g) = axle_column(tr, s, before, &mut chain, gradients).unzip();
-                    (c, g.flatten())
-                })
-                .unzip())
-        })
-        .collect::<Result<_, EstimateError>>()?;
-    let (segments, slopes): (Vec<_>, Vec<_>) = per_point.into_iter().unzip();
+    let all: Vec<usize> = (0..trajectories.len()).collect();
+    let per_point = columns_of(bank, signals, trajectories, cutoff, &all, gradients)?;
+    let mut segments = Vec::with_capacity(signals.len());
+    let mut slopes = Slopes {
+        first: Vec::with_capacity(signals.len()),
+        second: Vec::with_capacity(signals.len()),
+    };
+    for per_axle in per_point {
+        let (c, g): (Vec<_>, Vec<_>) = per_axle.into_iter().unzip();
+        let (first, second) = g.into_iter().map(Option::unzip).unzip();
+        segments.push(c);
+        slopes.first.push(first);
+        slopes.second.push(second);
+    }
     let kd = segments
         .iter()
         .map(|p| half_bandwidth(p))
@@ -394,18 +463,63 @@ pub fn block_columns(
         kd,
         speeds,
     };
-    Ok((cols, gradients.then_some(slopes)))
+    Ok((cols, slopes))
 }
 
-/// Axle `tr`'s column (and slope) on the block rows of `s`: None when the axle is not
-/// within the chain functions' reach of the point during the recording.
+/// The columns, slopes and curvatures of `axles` alone on their trajectories (the others'
+/// are left as they are): for [`Columns::splice`].
+pub fn block_columns_of(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+    axles: &[usize],
+) -> Result<RebuiltAxles, EstimateError> {
+    columns_of(bank, signals, trajectories, cutoff, axles, true)
+}
+
+/// `axles`' columns (with `gradients`, their slopes and curvatures) on every point. The
+/// points are independent: one task each, results in point order.
+fn columns_of(
+    bank: &BasisBank,
+    signals: &[PointSignal],
+    trajectories: &[AxleTrajectory],
+    cutoff: Option<f64>,
+    axles: &[usize],
+    gradients: bool,
+) -> Result<RebuiltAxles, EstimateError> {
+    use rayon::prelude::*;
+    let before = bank.params.before;
+    signals
+        .par_iter()
+        .map(|s| {
+            let mut chain =
+                Chain::new(bank, s.sample_rate, cutoff).ok_or(EstimateError::Setting {
+                    field: "cutoff_hz",
+                    value: cutoff.unwrap_or(0.0),
+                    why: "must lie between 0 and half the sample rate",
+                })?;
+            Ok(axles
+                .iter()
+                .map(|&i| {
+                    let tr = &trajectories[i];
+                    let (c, g) = axle_column(tr, s, before, &mut chain, gradients).unzip();
+                    (c, g.flatten())
+                })
+                .collect())
+        })
+        .collect()
+}
+
+/// Axle `tr`'s column (and slope and curvature) on the block rows of `s`: None when the
+/// axle is not within the chain functions' reach of the point during the recording.
 fn axle_column(
     tr: &AxleTrajectory,
     s: &PointSignal,
     before: f64,
     chain: &mut Chain,
     gradients: bool,
-) -> Option<(Segment, Option<Segment>)> {
+) -> Option<(Segment, Option<(Segment, Segment)>)> {
     let point = s.bank_point;
     let t_in = tr.time_past(s.position, -before)?;
     let (j, k, _) = chain.bracket(tr.speed(t_in));
@@ -422,55 +536,96 @@ fn axle_column(
         return None;
     }
     let (b0, b1) = (b0 as usize, b1 as usize);
-    let mut values = Vec::with_capacity(b1 - b0 + 1);
-    let mut slopes = Vec::with_capacity(if gradients { b1 - b0 + 1 } else { 0 });
+    let mut rows = ColumnRows::new(b0, b1 - b0 + 1, gradients);
     let inv_r = 1.0 / r;
     let edge = |b: usize| s.start + (b as f64 - 0.5) * inv_r;
     let speed_at = |b: usize| tr.speed(s.start + b as f64 * inv_r);
+    // The block's samples are the midpoints of its q steps of h = v·Δt.
+    let dt = 1.0 / s.sample_rate;
+    let em = |v: f64| (v * dt) * (v * dt) / 24.0;
     let (mut jk, mut w) = {
         let (j, k, w) = chain.bracket(speed_at(b0));
         ((j, k), w)
     };
     let (mut lo, mut hi) = (chain.entry(point, jk.0), chain.entry(point, jk.1));
+    if tr.a == 0.0 {
+        // At a constant speed one pair of functions serves every row: the edges first,
+        // then the rows from their differences.
+        let rel: Vec<f64> = (b0..=b1 + 1)
+            .map(|b| tr.past(s.position, edge(b)))
+            .collect();
+        let at: Vec<Point> = rel.iter().map(|&x| blend_at(&lo, &hi, w, x)).collect();
+        let e = em(speed_at(b0));
+        for k in 0..rel.len() - 1 {
+            rows.push(&at[k], &at[k + 1], rel[k + 1] - rel[k], e);
+        }
+        return Some(rows.finish());
+    }
     let mut rel_s = tr.past(s.position, edge(b0));
     let mut at_s = blend_at(&lo, &hi, w, rel_s);
-    let dt = 1.0 / s.sample_rate;
     for b in b0..=b1 {
         let rel_e = tr.past(s.position, edge(b + 1));
         let speed = speed_at(b);
-        if tr.a != 0.0 {
-            let (j, k, wb) = chain.bracket(speed);
-            w = wb;
-            if (j, k) != jk {
-                (jk, lo, hi) = ((j, k), chain.entry(point, j), chain.entry(point, k));
-                at_s = blend_at(&lo, &hi, w, rel_s);
-            }
+        let (j, k, wb) = chain.bracket(speed);
+        w = wb;
+        if (j, k) != jk {
+            (jk, lo, hi) = ((j, k), chain.entry(point, j), chain.entry(point, k));
+            at_s = blend_at(&lo, &hi, w, rel_s);
         }
         let at_e = blend_at(&lo, &hi, w, rel_e);
-        let d = rel_e - rel_s;
-        if d > 1e-12 {
-            // The block's samples are the midpoints of its q steps of h = v·Δt: their
-            // mean is the integral's, less (h²/24)·Δy′ (Euler–Maclaurin).
-            let inv_d = 1.0 / d;
-            let h = speed * dt;
-            let mean = (at_e.integral - at_s.integral) - h * h / 24.0 * (at_e.slope - at_s.slope);
-            values.push(mean * inv_d);
-            if gradients {
-                slopes.push((at_e.value - at_s.value) * inv_d);
-            }
-        } else {
-            values.push(at_e.value);
-            if gradients {
-                slopes.push(0.0);
-            }
-        }
+        rows.push(&at_s, &at_e, rel_e - rel_s, em(speed));
         (rel_s, at_s) = (rel_e, at_e);
     }
-    let slope = gradients.then_some(Segment {
-        first: b0,
-        values: slopes,
-    });
-    Some((Segment { first: b0, values }, slope))
+    Some(rows.finish())
+}
+
+/// A column's rows as they are made from the first, with their slopes and curvatures
+/// when asked for.
+struct ColumnRows {
+    first: usize,
+    values: Vec<f64>,
+    gradients: Option<(Vec<f64>, Vec<f64>)>,
+}
+
+impl ColumnRows {
+    fn new(first: usize, len: usize, gradients: bool) -> ColumnRows {
+        ColumnRows {
+            first,
+            values: Vec::with_capacity(len),
+            gradients: gradients.then(|| (Vec::with_capacity(len), Vec::with_capacity(len))),
+        }
+    }
+
+    /// The row of the block whose edges, `d` metres of travel apart, have the function
+    /// at `s` and `e`: the mean of its samples is the integral's, less (h²/24)·Δy′
+    /// (Euler–Maclaurin; `em` = h²/24); its derivatives along the travel come from the
+    /// function's values and slopes at the edges.
+    #[inline]
+    fn push(&mut self, s: &Point, e: &Point, d: f64, em: f64) {
+        let (value, slope, curvature) = if d > 1e-12 {
+            let inv_d = 1.0 / d;
+            let mean = (e.integral - s.integral) - em * (e.slope - s.slope);
+            (
+                mean * inv_d,
+                (e.value - s.value) * inv_d,
+                (e.slope - s.slope) * inv_d,
+            )
+        } else {
+            (e.value, 0.0, 0.0)
+        };
+        self.values.push(value);
+        if let Some((g, c)) = &mut self.gradients {
+            g.push(slope);
+            c.push(curvature);
+        }
+    }
+
+    /// The column's segment, with its slope and curvature segments.
+    fn finish(self) -> (Segment, Option<(Segment, Segment)>) {
+        let first = self.first;
+        let at = |values| Segment { first, values };
+        (at(self.values), self.gradients.map(|(g, c)| (at(g), at(c))))
+    }
 }
 
 /// Dot product of two segments over their overlap.

@@ -7,22 +7,20 @@
 //! g_i = N̂_i·∂col_i/∂x, over the rows of every measure point and both rails' mean: a
 //! matched filter, the model-based form of cross-correlating each axle's passage at each
 //! point against its elementary function. Consecutive axles' columns overlap, so the
-//! shifts are found by a few Gauss–Seidel sweeps over the axles.
+//! shifts are found together, by a banded solve of their normal equations.
 //!
 //! The same filter on one measure point's rows alone gives each axle's own shift at that
 //! point, hence its arrival time there as the strain saw it ([`PointArrival`]), and from
 //! the arrivals across the points a speed through the site that owes nothing to the
 //! wheel detector.
 
-use super::assembly::{dot, Columns, PointSignal, Rail, Segment};
+use super::assembly::{Columns, PointSignal, Rail, Segment};
 use super::fit::Loads;
+use super::normal::NormalMatrix;
 use super::trajectory::trajectories;
 use super::{EstimateError, EstimatorConfig};
 use crate::pass::TrainMessage;
 use serde::{Deserialize, Serialize};
-
-/// An axle's model derivative on one point's rows: first row and values.
-type Gradient = (usize, Vec<f64>);
 
 /// Prior on an axle's shift at one point alone, m: weak, only so that the overlapping
 /// passages of close axles (a bogie) stay determined on a single point's rows.
@@ -57,9 +55,12 @@ pub fn axle_shifts(
     use rayon::prelude::*;
     let loads: &[f64] = &fit.alpha;
     let n = loads.len();
-    // Residual of the mean rail per point, with the fitted zero drift (the points are
-    // independent: one task each, results in point order, here and below).
-    let mut residual: Vec<Vec<f64>> = signals
+    // Per point, the residual of the mean rail with the fitted zero drift, and the
+    // products ⟨∂col_i/∂x, ∂col_j/∂x⟩ over the band and ⟨∂col_i/∂x, r⟩: with
+    // g_i = N̂_i·∂col_i/∂x, every system below is made of them. The points are
+    // independent: one task each, results in point order, here and below.
+    let kd = cols.kd;
+    let products: Vec<SlopeProducts> = signals
         .par_iter()
         .enumerate()
         .map(|(p, s)| {
@@ -70,51 +71,30 @@ pub fn axle_shifts(
                 }
             }
             if let Some(zero) = fit.zeros.get(p) {
-                super::fit::subtract_zero(&mut r, zero);
+                super::zero::subtract_zero(&mut r, zero);
             }
-            r
-        })
-        .collect();
-    // g_i per point: N̂_i · ∂col_i/∂x.
-    let grads: Vec<Vec<Option<Gradient>>> = slopes
-        .par_iter()
-        .map(|per_axle| {
-            per_axle
-                .iter()
-                .zip(loads)
-                .map(|(g, l)| {
-                    let g = g.as_ref()?;
-                    Some((g.first, g.values.iter().map(|v| l * v).collect()))
-                })
-                .collect()
+            SlopeProducts::new(&slopes[p], &r, kd)
         })
         .collect();
     // The detector's precision as a prior: a weak signal (few points, noise) moves the
     // axles little, a strong one as far as it shows.
     let sigma = fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
-    let all: Vec<usize> = (0..signals.len()).collect();
-    let joint = gauss_seidel(&mut residual, &grads, &all, ridge, corrected);
-    // Each point alone, from the residual left by the joint shifts.
+    let joint = solve_shifts(&products, loads, kd, ridge, corrected);
+    // Each point alone, on the residual left by the joint shifts: ⟨g_i, r − Σ g_j δ_j⟩.
     let ridge_point = (sigma / POINT_PRIOR_M).powi(2);
     let zero = vec![0.0; n];
-    let per_point: Vec<Vec<f64>> = residual
-        .par_iter_mut()
-        .zip(&grads)
-        .map(|(r, g)| {
-            gauss_seidel(
-                std::slice::from_mut(r),
-                std::slice::from_ref(g),
-                &[0],
-                ridge_point,
-                &zero,
-            )
+    let per_point: Vec<Vec<f64>> = products
+        .par_iter()
+        .map(|q| {
+            let left = q.after(loads, &joint);
+            solve_shifts(std::slice::from_ref(&left), loads, kd, ridge_point, &zero)
         })
         .collect();
     let mut at_points = vec![vec![None; signals.len()]; n];
     for (p, d) in per_point.into_iter().enumerate() {
         for (i, di) in d.into_iter().enumerate() {
-            if grads[p][i].is_some() {
+            if slopes[p][i].is_some() {
                 at_points[i][p] = Some(di);
             }
         }
@@ -129,62 +109,107 @@ pub fn axle_shifts(
     }
 }
 
-/// The shifts of the axles that best explain `residual` on the rows of `points`, by
-/// Gauss–Seidel sweeps with the prior that each axle's total shift, `before` plus this
-/// one, is N(0, σ_x²) (the ridge σ_ε²/σ_x²); the residual is left with them applied.
-fn gauss_seidel(
-    residual: &mut [Vec<f64>],
-    grads: &[Vec<Option<Gradient>>],
-    points: &[usize],
+/// One point's products of the columns' slopes s_i = ∂col_i/∂x: with each other over
+/// the band, `band[i·(kd+1) + (j − i)]` = ⟨s_i, s_j⟩ for i ≤ j ≤ i + kd, and with the
+/// residual, `rhs[i]` = ⟨s_i, r⟩; `seen[i]` when axle i has rows at the point.
+#[derive(Debug, Clone)]
+struct SlopeProducts {
+    /// The band's width, kd + 1.
+    w: usize,
+    band: Vec<f64>,
+    rhs: Vec<f64>,
+    seen: Vec<bool>,
+}
+
+impl SlopeProducts {
+    fn new(slopes: &[Option<Segment>], residual: &[f64], kd: usize) -> SlopeProducts {
+        let n = slopes.len();
+        let mut band = vec![0.0; n * (kd + 1)];
+        let mut rhs = vec![0.0; n];
+        for (i, a) in slopes.iter().enumerate() {
+            let Some(a) = a else { continue };
+            rhs[i] = super::assembly::signal_dot(a, residual);
+            for (k, b) in slopes.iter().skip(i).take(kd + 1).enumerate() {
+                if let Some(b) = b {
+                    band[i * (kd + 1) + k] = super::assembly::overlap_dot(a, b);
+                }
+            }
+        }
+        SlopeProducts {
+            w: kd + 1,
+            band,
+            rhs,
+            seen: slopes.iter().map(Option::is_some).collect(),
+        }
+    }
+
+    /// ⟨s_i, s_j⟩, zero beyond the band.
+    fn at(&self, i: usize, j: usize) -> f64 {
+        let (i, j) = (i.min(j), i.max(j));
+        if j - i < self.w {
+            self.band[i * self.w + (j - i)]
+        } else {
+            0.0
+        }
+    }
+
+    /// The same products on the residual less Σ_j N̂_j·s_j·δ_j.
+    fn after(&self, loads: &[f64], shifts: &[f64]) -> SlopeProducts {
+        let n = self.seen.len();
+        let rhs = (0..n)
+            .map(|i| {
+                let lo = i.saturating_sub(self.w - 1);
+                let hi = (i + self.w).min(n);
+                self.rhs[i]
+                    - (lo..hi)
+                        .map(|j| self.at(i, j) * loads[j] * shifts[j])
+                        .sum::<f64>()
+            })
+            .collect();
+        SlopeProducts {
+            rhs,
+            ..self.clone()
+        }
+    }
+}
+
+/// The shifts δ of the axles that best explain the residuals of `points` (summed over
+/// them), with the prior that each axle's total shift, `before` plus δ, is N(0, σ_x²):
+/// (GᵀG + ρI)·δ = Gᵀr − ρ·before, ρ = σ_ε²/σ_x², g_i = N̂_i·s_i, solved by banded
+/// Cholesky. An axle without rows at any of the points stays where it is; so do all when
+/// the system cannot be factored.
+fn solve_shifts(
+    points: &[SlopeProducts],
+    loads: &[f64],
+    kd: usize,
     ridge: f64,
     before: &[f64],
 ) -> Vec<f64> {
     let n = before.len();
-    let mut shifts = vec![0.0; n];
-    // ⟨g_i, g_i⟩ over the points: fixed through the sweeps.
-    let den: Vec<f64> = (0..n)
-        .map(|i| {
-            points
-                .iter()
-                .filter_map(|&p| grads[p][i].as_ref())
-                .map(|(_, g)| dot(g, g))
-                .sum()
-        })
-        .collect();
-    for _sweep in 0..4 {
-        let mut moved = 0.0f64;
-        for i in 0..n {
-            if den[i] <= 0.0 {
-                continue;
-            }
-            let mut num = 0.0;
-            for &p in points {
-                if let Some((first, g)) = &grads[p][i] {
-                    num += dot(g, &residual[p][*first..]);
-                }
-            }
-            // Gauss–Seidel on the system with the prior (b + δ) ~ N(0, σ_x²): the
-            // residual without axle i's current shift, less the pull back to the
-            // detector's word, over ⟨g, g⟩ + σ_ε²/σ_x².
-            let target = (num + den[i] * shifts[i] - ridge * before[i]) / (den[i] + ridge);
-            let d = target - shifts[i];
-            shifts[i] = target;
-            moved = moved.max(d.abs());
-            // The residual after moving axle i by d: r − g_i·d.
-            for &p in points {
-                if let Some((first, g)) = &grads[p][i] {
-                    for (r, gk) in residual[p][*first..].iter_mut().zip(g) {
-                        *r -= gk * d;
-                    }
-                }
-            }
+    let seen: Vec<bool> = (0..n).map(|i| points.iter().any(|q| q.seen[i])).collect();
+    let mut mat = NormalMatrix::zeros(n, kd, 0);
+    let mut rhs = vec![0.0; n];
+    for i in 0..n {
+        if !seen[i] {
+            mat.add_band(i, i, 1.0);
+            continue;
         }
-        // A sweep that moves no axle by a micrometre has converged.
-        if moved < 1e-6 {
-            break;
+        rhs[i] = loads[i] * points.iter().map(|q| q.rhs[i]).sum::<f64>() - ridge * before[i];
+        mat.add_band(i, i, ridge);
+        for j in i..(i + kd + 1).min(n) {
+            if seen[j] {
+                let h: f64 = points.iter().map(|q| q.at(i, j)).sum();
+                mat.add_band(i, j, loads[i] * loads[j] * h);
+            }
         }
     }
-    shifts
+    match mat.factor() {
+        Ok(f) => {
+            f.solve(&mut rhs);
+            rhs
+        }
+        Err(_) => vec![0.0; n],
+    }
 }
 
 /// One axle's arrival at one measure point as the strain saw it.

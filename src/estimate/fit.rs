@@ -10,13 +10,15 @@
 //! residual sum of squares over the degrees of freedom.
 
 use super::assembly::{
-    axle_speeds, block_columns, block_len, block_signals, columns, dot, overlap_dot, point_signals,
-    signal_dot, Columns, PointSignal, Rail, Segment, Slopes,
+    axle_speeds, block_columns, block_columns_of, block_len, block_signals, columns, overlap_dot,
+    point_signals, signal_dot, sloped_block_columns, Columns, PointSignal, Rail, Segment, Slopes,
+    SECOND_ORDER_REACH_M,
 };
 use super::basis::BasisBank;
 use super::grouping::group;
 use super::normal::NormalMatrix;
 use super::trajectory::{trajectories, Timing};
+use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::{
     AxleEstimate, Drift, EstimateError, EstimatorConfig, FitQuality, Flag, Method, PassEstimate,
 };
@@ -32,7 +34,7 @@ const QUADRATIC_FROM_S: f64 = 20.0;
 
 /// The Gram matrix of the columns, per measure point: what AᵀWA is made of for any
 /// channel weights, with the zero-drift columns Z (Legendre polynomials over the point's
-/// rows, [`legendre`]).
+/// rows, [`super::zero`]).
 struct Gram {
     /// (i, j, dot) for j ≥ i, per point.
     pairs: Vec<Vec<(usize, usize, f64)>>,
@@ -73,9 +75,8 @@ impl Gram {
         let mut s = vec![vec![0.0; terms]; segs.len()];
         for (i, a) in segs.iter().enumerate() {
             let Some(a) = a else { continue };
-            for (k, v) in s[i].iter_mut().enumerate() {
-                *v = zero_dot(&a.values, a.first, len, k);
-            }
+            let z = legendre_sums(&a.values, a.first, len);
+            s[i].copy_from_slice(&z[..terms]);
             for (j, b) in segs.iter().enumerate().skip(i).take(kd + 1) {
                 let Some(b) = b else { continue };
                 let d = overlap_dot(a, b);
@@ -90,103 +91,6 @@ impl Gram {
 
 /// One point's part of [`Gram`]: its pairs, zero couplings and ZᵀZ.
 type PointGram = (Vec<(usize, usize, f64)>, Vec<Vec<f64>>, Vec<f64>);
-
-/// ZᵀZ of a point's `len` rows, terms × terms: the Legendre polynomials' sums in closed
-/// form on the uniform grid τ_b = 2b/(len−1) − 1 (Σ1 = N, Στ = Στ³ = 0 by symmetry,
-/// Στ² = N(N+1)/(3(N−1)), Στ⁴ from the power sums).
-fn zero_gram(len: usize, terms: usize) -> Vec<f64> {
-    let mut g = vec![0.0; terms * terms];
-    if len < 2 {
-        // One row or none: P_0 alone is 1 per row, the others are 0 at τ = 0 (P_2: −½).
-        for b in 0..len {
-            let t = tau(b, len);
-            for k in 0..terms {
-                for l in 0..terms {
-                    g[k * terms + l] += legendre(k, t) * legendre(l, t);
-                }
-            }
-        }
-        return g;
-    }
-    let n = len as f64;
-    let m = n - 1.0;
-    // Σ_b b^k for b = 0..N−1, and the even moments of τ = 2b/M − 1.
-    let s1 = m * n / 2.0;
-    let s2 = m * n * (2.0 * m + 1.0) / 6.0;
-    let s3 = s1 * s1;
-    let s4 = m * n * (2.0 * m + 1.0) * (3.0 * m * m + 3.0 * m - 1.0) / 30.0;
-    let (a, a2, a3, a4) = (
-        2.0 / m,
-        4.0 / (m * m),
-        8.0 / (m * m * m),
-        16.0 / (m * m * m * m),
-    );
-    let t2 = a2 * s2 - 2.0 * a * s1 + n;
-    let t4 = a4 * s4 - 4.0 * a3 * s3 + 6.0 * a2 * s2 - 4.0 * a * s1 + n;
-    // ⟨P_k, P_l⟩: P_0 = 1, P_1 = τ, P_2 = (3τ² − 1)/2; odd products vanish.
-    let p2 = 1.5 * t2 - 0.5 * n;
-    let p22 = 2.25 * t4 - 1.5 * t2 + 0.25 * n;
-    let moment = |k: usize, l: usize| match (k.min(l), k.max(l)) {
-        (0, 0) => n,
-        (1, 1) => t2,
-        (0, 2) => p2,
-        (2, 2) => p22,
-        _ => 0.0,
-    };
-    for k in 0..terms {
-        for l in 0..terms {
-            g[k * terms + l] = moment(k, l);
-        }
-    }
-    g
-}
-
-/// τ of row b of `len`: the row's time mapped onto [−1, 1] (the zero-drift terms' axis,
-/// in the estimator and the calibration alike).
-#[inline]
-pub(crate) fn tau(b: usize, len: usize) -> f64 {
-    if len > 1 {
-        2.0 * b as f64 / (len - 1) as f64 - 1.0
-    } else {
-        0.0
-    }
-}
-
-/// The Legendre polynomial P_k(τ), k ≤ 2: the zero-drift columns of a point's rows (well
-/// conditioned, and P_0 is the offset).
-#[inline]
-fn legendre(k: usize, t: f64) -> f64 {
-    match k {
-        0 => 1.0,
-        1 => t,
-        _ => 1.5 * t * t - 0.5,
-    }
-}
-
-/// Σ_b P_k(τ_{first+b})·x_b over rows `first..` of a point with `len` rows.
-fn zero_dot(x: &[f64], first: usize, len: usize, k: usize) -> f64 {
-    match k {
-        0 => super::assembly::sum(x),
-        _ => x
-            .iter()
-            .enumerate()
-            .map(|(b, v)| legendre(k, tau(first + b, len)) * v)
-            .sum(),
-    }
-}
-
-/// Subtracts a point's fitted zero (Legendre coefficients over its rows) from its rows.
-pub fn subtract_zero(rows: &mut [f64], terms: &[f64]) {
-    let len = rows.len();
-    for (b, r) in rows.iter_mut().enumerate() {
-        let t = tau(b, len);
-        *r -= terms
-            .iter()
-            .enumerate()
-            .map(|(k, c)| c * legendre(k, t))
-            .sum::<f64>();
-    }
-}
 
 /// Products of the columns and signals with the left and right signals, per point:
 /// every right-hand side and residual sum of squares is made of them (the mean rail's
@@ -203,41 +107,37 @@ struct Projections {
 impl Projections {
     fn new(cols: &Columns, signals: &[PointSignal], terms: usize) -> Projections {
         use rayon::prelude::*;
-        let dots = cols
+        // The points are independent: one task each, results in point order. A point's
+        // own sums are made once per pass (the refinement's rounds share them).
+        type PointDots = (Vec<[f64; 2]>, Vec<[f64; 2]>, [f64; 3]);
+        let per_point: Vec<PointDots> = cols
             .segments
             .par_iter()
             .zip(signals)
             .map(|(segs, s)| {
-                segs.iter()
+                let dots = segs
+                    .iter()
                     .map(|seg| match seg {
                         Some(seg) => [signal_dot(seg, &s.left), signal_dot(seg, &s.right)],
                         None => [0.0; 2],
                     })
-                    .collect()
+                    .collect();
+                let sums = s.row_sums();
+                let zdots = (0..terms).map(|k| [sums.left[k], sums.right[k]]).collect();
+                (dots, zdots, sums.squares)
             })
             .collect();
-        Projections {
-            dots,
-            zdots: signals
-                .iter()
-                .map(|s| {
-                    let len = s.len();
-                    (0..terms)
-                        .map(|k| [zero_dot(&s.left, 0, len, k), zero_dot(&s.right, 0, len, k)])
-                        .collect()
-                })
-                .collect(),
-            squares: signals
-                .iter()
-                .map(|s| {
-                    [
-                        dot(&s.left, &s.left),
-                        dot(&s.right, &s.right),
-                        dot(&s.left, &s.right),
-                    ]
-                })
-                .collect(),
+        let mut proj = Projections {
+            dots: Vec::with_capacity(signals.len()),
+            zdots: Vec::with_capacity(signals.len()),
+            squares: Vec::with_capacity(signals.len()),
+        };
+        for (d, z, q) in per_point {
+            proj.dots.push(d);
+            proj.zdots.push(z);
+            proj.squares.push(q);
         }
+        proj
     }
 
     fn pick(pair: [f64; 2], rail: Rail) -> f64 {
@@ -267,7 +167,7 @@ impl Projections {
     }
 }
 
-/// A fit's mean wheel loads and each point's zero ([`legendre`] coefficients).
+/// A fit's mean wheel loads and each point's zero ([`super::zero`] coefficients).
 #[derive(Debug, Clone)]
 pub struct Loads {
     /// Mean wheel loads in units of the fictitious load N_f (the columns' unit).
@@ -601,7 +501,7 @@ pub fn estimate(
         let found = super::crosscheck::axle_shifts(
             &signals,
             &state.cols,
-            &state.slopes,
+            &state.slopes.first,
             config,
             &state.loads,
             &state.total,
@@ -618,29 +518,33 @@ pub fn estimate(
             break;
         };
         if largest < 5e-4 {
-            // The last, small move: the columns follow it to first order, δ·∂col/∂x
-            // (off by (δ/0.15 m)²/2 < 6·10⁻⁶ of the column).
-            state.cols.shift_along(&state.slopes, &found.joint);
+            // The last, small move: the columns follow it (see SECOND_ORDER_REACH_M).
+            state.cols.shift_along(&mut state.slopes, &found.joint);
             (state.traj, state.msg, state.total, state.last) = (traj, msg, next, Some(found));
             break;
         }
-        // A round whose re-weighing fails is dropped whole: positions and loads stay
-        // those of the round before.
-        let round = || -> Result<_, EstimateError> {
-            let (c, g) = block_columns(bank, &signals, &traj, config.cutoff_hz, true)?;
-            let l = mean_loads(&signals, &c, &traj, &msg, config)?;
-            Ok((c, g, l))
+        // The columns follow the move to second order, in place; the axles that moved
+        // beyond its reach are rebuilt on their new trajectories.
+        let far: Vec<usize> = (0..n)
+            .filter(|&i| found.joint[i].abs() > SECOND_ORDER_REACH_M)
+            .collect();
+        state.cols.shift_along(&mut state.slopes, &found.joint);
+        let round = |cols: &mut Columns, slopes: &mut Slopes| -> Result<_, EstimateError> {
+            if !far.is_empty() {
+                let rebuilt = block_columns_of(bank, &signals, &traj, config.cutoff_hz, &far)?;
+                cols.splice(slopes, &far, rebuilt);
+            }
+            mean_loads(&signals, cols, &traj, &msg, config)
         };
-        let Ok((c, Some(g), l)) = round() else { break };
-        state = Refined {
-            loads: l,
-            cols: c,
-            slopes: g,
-            traj,
-            msg,
-            total: next,
-            last: Some(found),
+        let Ok(l) = round(&mut state.cols, &mut state.slopes) else {
+            // A round whose re-weighing fails is dropped whole: positions and loads stay
+            // those of the round before, and so do the columns, made again on them.
+            (state.cols, state.slopes) =
+                sloped_block_columns(bank, &signals, &state.traj, config.cutoff_hz)?;
+            break;
         };
+        (state.loads, state.traj, state.msg) = (l, traj, msg);
+        (state.total, state.last) = (next, Some(found));
     }
     let Refined {
         cols,
@@ -1072,35 +976,4 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
         return bad("min_wheel_load_n", c.min_wheel_load_n, "must be finite");
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The closed-form ZᵀZ is the sum over the rows it replaces.
-    #[test]
-    fn the_zero_terms_gram_in_closed_form_is_the_sum_over_the_rows() {
-        for len in [0, 1, 2, 3, 4, 7, 50, 1001, 25_000] {
-            let direct = {
-                let mut g = [0.0; 9];
-                for b in 0..len {
-                    let t = tau(b, len);
-                    for k in 0..3 {
-                        for l in 0..3 {
-                            g[k * 3 + l] += legendre(k, t) * legendre(l, t);
-                        }
-                    }
-                }
-                g
-            };
-            let closed = zero_gram(len, 3);
-            for (a, b) in direct.iter().zip(&closed) {
-                assert!(
-                    (a - b).abs() <= 1e-9 * (len as f64).max(1.0),
-                    "len {len}: {direct:?} vs {closed:?}"
-                );
-            }
-        }
-    }
 }

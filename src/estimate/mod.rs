@@ -19,6 +19,7 @@ pub mod grouping;
 pub mod normal;
 pub mod paper;
 pub mod trajectory;
+pub mod zero;
 
 use std::path::Path;
 

@@ -362,7 +362,8 @@ impl Factor {
     }
 
     /// 2-norm condition number of the column-scaled design matrix, sqrt(λmax/λmin) of
-    /// the unit-diagonal normal matrix, by power and inverse iteration.
+    /// the unit-diagonal normal matrix: both extremes by Lanczos, λmax on the matrix and
+    /// 1/λmin on its inverse (the factor's solves).
     pub fn condition_number(&self, matrix: &NormalMatrix) -> f64 {
         let size = self.n + self.m;
         let scaled_mul = |x: &[f64], y: &mut [f64]| {
@@ -372,49 +373,115 @@ impl Factor {
                 *v *= s;
             }
         };
-        let scaled_solve = |x: &mut [f64]| {
-            for (v, s) in x.iter_mut().zip(&self.scale) {
-                *v /= s;
+        let scaled_solve = |x: &[f64], y: &mut [f64]| {
+            for ((v, a), s) in y.iter_mut().zip(x).zip(&self.scale) {
+                *v = a / s;
             }
-            self.solve(x);
-            for (v, s) in x.iter_mut().zip(&self.scale) {
+            self.solve(y);
+            for (v, s) in y.iter_mut().zip(&self.scale) {
                 *v /= s;
             }
         };
-        let start = |k: usize| 1.0 + 0.37 * ((k * 7919) % 13) as f64;
-        let normalise = |x: &mut [f64]| {
-            let n = x.iter().map(|v| v * v).sum::<f64>().sqrt();
-            x.iter_mut().for_each(|v| *v /= n);
-            n
-        };
-        let mut x: Vec<f64> = (0..size).map(start).collect();
-        let mut y = vec![0.0; size];
-        normalise(&mut x);
-        let mut lmax = 0.0;
-        for _ in 0..100 {
-            scaled_mul(&x, &mut y);
-            let l = normalise(&mut y);
-            std::mem::swap(&mut x, &mut y);
-            if (l - lmax).abs() <= 1e-6 * l {
-                lmax = l;
-                break;
-            }
-            lmax = l;
-        }
-        let mut x: Vec<f64> = (0..size).map(start).collect();
-        normalise(&mut x);
-        let mut inv_min = 0.0;
-        for _ in 0..100 {
-            scaled_solve(&mut x);
-            let l = normalise(&mut x);
-            if (l - inv_min).abs() <= 1e-6 * l {
-                inv_min = l;
-                break;
-            }
-            inv_min = l;
-        }
+        let lmax = largest_eigenvalue(size, scaled_mul);
+        let inv_min = largest_eigenvalue(size, scaled_solve);
         (lmax * inv_min).sqrt()
     }
+}
+
+/// Most Lanczos steps of [`largest_eigenvalue`]: where a long train's spectrum ends in
+/// a dense cluster (134 axles), the largest Ritz value is then within 4·10⁻⁴ of the
+/// eigenvalue, and the condition number within 3·10⁻⁴; a short train's settles to 10⁻¹⁰
+/// before.
+const LANCZOS_STEPS: usize = 24;
+
+/// Lanczos steps between two looks at the largest Ritz value.
+const LANCZOS_LOOK: usize = 4;
+
+/// The largest eigenvalue of the symmetric positive operator `apply` on `size` unknowns:
+/// Lanczos with full reorthogonalisation from a fixed start (so the same bits every
+/// time), until the largest Ritz value moves by under 10⁻¹⁰ of itself between looks.
+fn largest_eigenvalue(size: usize, mut apply: impl FnMut(&[f64], &mut [f64])) -> f64 {
+    if size == 0 {
+        return 0.0;
+    }
+    let norm = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let mut v: Vec<f64> = (0..size)
+        .map(|k| 1.0 + 0.37 * ((k * 7919) % 13) as f64)
+        .collect();
+    let n0 = norm(&v);
+    v.iter_mut().for_each(|a| *a /= n0);
+    let mut basis: Vec<Vec<f64>> = Vec::new();
+    let (mut alpha, mut beta) = (Vec::new(), Vec::new());
+    let mut w = vec![0.0; size];
+    let mut ritz = 0.0;
+    let steps = size.min(LANCZOS_STEPS);
+    for step in 1..=steps {
+        apply(&v, &mut w);
+        let a: f64 = w.iter().zip(&v).map(|(p, q)| p * q).sum();
+        basis.push(std::mem::take(&mut v));
+        // Against every earlier vector (the three-term recurrence included).
+        for q in &basis {
+            let c: f64 = w.iter().zip(q).map(|(p, r)| p * r).sum();
+            w.iter_mut().zip(q).for_each(|(p, r)| *p -= c * r);
+        }
+        alpha.push(a);
+        let b = norm(&w);
+        // An invariant subspace (b ≈ 0) holds the extreme exactly.
+        let exhausted = step == steps || b <= 1e-13 * a.abs();
+        if step % LANCZOS_LOOK == 0 || exhausted {
+            let next = tridiagonal_largest(&alpha, &beta);
+            let settled = (next - ritz).abs() <= 1e-10 * next.abs();
+            ritz = next;
+            if settled || exhausted {
+                break;
+            }
+        }
+        beta.push(b);
+        v = w.iter().map(|p| p / b).collect();
+    }
+    ritz
+}
+
+/// The largest eigenvalue of the symmetric tridiagonal matrix with diagonal `a` and
+/// off-diagonal `b` (b.len() = a.len() − 1 or fewer), by bisection on Sturm counts.
+fn tridiagonal_largest(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len();
+    let off = |i: usize| b.get(i).map_or(0.0, |v: &f64| v.abs());
+    // Gershgorin bounds.
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for i in 0..n {
+        let r = off(i) + if i > 0 { off(i - 1) } else { 0.0 };
+        lo = lo.min(a[i] - r);
+        hi = hi.max(a[i] + r);
+    }
+    // Eigenvalues below x: the negative pivots of T − xI.
+    let below = |x: f64| {
+        let mut count = 0;
+        let mut d = 1.0;
+        for i in 0..n {
+            let b2 = if i > 0 { off(i - 1).powi(2) } else { 0.0 };
+            d = a[i] - x - if i > 0 { b2 / d } else { 0.0 };
+            if d == 0.0 {
+                d = f64::MIN_POSITIVE;
+            }
+            if d < 0.0 {
+                count += 1;
+            }
+        }
+        count
+    };
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        if below(mid) == n {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    hi
 }
 
 #[cfg(test)]
@@ -466,7 +533,7 @@ mod tests {
 
     #[test]
     fn bordered_band_matches_dense_algebra() {
-        for (n, kd, m) in [(12, 2, 3), (30, 4, 9), (5, 0, 0), (8, 7, 1)] {
+        for (n, kd, m) in [(12, 2, 3), (30, 4, 9), (5, 0, 0), (8, 7, 1), (200, 5, 18)] {
             let (mat, dense) = sample(n, kd, m);
             let f = mat.factor().expect("SPD");
             let rhs: Vec<f64> = (0..n + m).map(|k| (k as f64 * 0.7).sin()).collect();
@@ -495,7 +562,11 @@ mod tests {
             let e = (&s * &dense * &s).symmetric_eigenvalues();
             let exact = (e.max() / e.min()).sqrt();
             let est = f.condition_number(&mat);
-            assert!((est - exact).abs() <= 1e-3 * exact, "cond {est} vs {exact}");
+            // Lanczos reaches 3·10⁻¹² here (the full space on the small cases).
+            assert!(
+                (est - exact).abs() <= 1e-11 * exact,
+                "cond {est} vs {exact}"
+            );
         }
     }
 

@@ -1096,3 +1096,117 @@ fn the_estimate_is_the_same_bits_on_one_two_or_three_threads() {
     let est: PassEstimate = serde_json::from_str(&global).expect("json");
     assert!(est.position_corrections_m.iter().any(|c| c.abs() > 1e-4));
 }
+
+/// Each point's columns on one shared row range: `segments[point][axle]` as dense rows.
+fn dense(cols: &railwim::estimate::assembly::Columns, rows: &[usize]) -> Vec<Vec<Vec<f64>>> {
+    cols.segments
+        .iter()
+        .zip(rows)
+        .map(|(per_axle, &n)| {
+            per_axle
+                .iter()
+                .map(|s| {
+                    let mut d = vec![0.0; n];
+                    if let Some(s) = s {
+                        d[s.first..s.end()].copy_from_slice(&s.values);
+                    }
+                    d
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn the_second_order_shift_follows_rebuilt_columns() {
+    // A Table 6 pass at 20 m/s behind a 20 Hz chain: every axle moved by ±δ along its
+    // travel, the columns shifted to first and to second order against the columns made
+    // anew on the moved trajectories, relative to the largest column value.
+    use railwim::estimate::assembly::{
+        block_len, block_signals, point_signals, sloped_block_columns, SECOND_ORDER_REACH_M,
+    };
+    use railwim::estimate::crosscheck::moved_message;
+    use railwim::estimate::trajectory::{trajectories, AxleTrajectory, Timing};
+    let bank = bank_10_40();
+    let sim = simulate_benchmark(
+        "nine-point",
+        SimulationSpec {
+            speed: 20.0,
+            cutoff: Some(20.0),
+            noise: Some(Disturbances::default()),
+            ..SimulationSpec::default()
+        },
+    );
+    let rec = &sim.recording;
+    let raw = point_signals(bank, rec).unwrap();
+    let q = block_len(0.1, raw[0].rate, rec.train.speed_mps);
+    let signals = block_signals(raw, q);
+    let rows: Vec<usize> = signals.iter().map(|s| s.len()).collect();
+    let traj = trajectories(&rec.train, Timing::PerAxle).unwrap();
+    let (cols, slopes) = sloped_block_columns(bank, &signals, &traj, Some(20.0)).unwrap();
+    let peak = dense(&cols, &rows)
+        .iter()
+        .flatten()
+        .flatten()
+        .fold(0.0f64, |m, v| m.max(v.abs()));
+    let n = traj.len();
+    let speeds = rec.train.axle_speeds_mps.clone().unwrap();
+    let mut errors = Vec::new();
+    for delta in [0.5e-3, 2e-3, 3.5e-3, 5e-3, 7.5e-3, 10e-3, 20e-3] {
+        let shifts: Vec<f64> = (0..n)
+            .map(|i| if i % 2 == 0 { delta } else { -delta })
+            .collect();
+        let moved = moved_message(&rec.train, &shifts, &speeds);
+        // On the signals' time axis (that of the message's first axle).
+        let dt =
+            (moved.first_axle_time_ns as i128 - rec.train.first_axle_time_ns as i128) as f64 * 1e-9;
+        let traj2: Vec<AxleTrajectory> = trajectories(&moved, Timing::PerAxle)
+            .unwrap()
+            .into_iter()
+            .map(|t| AxleTrajectory {
+                t_ref: t.t_ref + dt,
+                ..t
+            })
+            .collect();
+        let (rebuilt, _) = sloped_block_columns(bank, &signals, &traj2, Some(20.0)).unwrap();
+        let mut second = cols.clone();
+        second.shift_along(&mut slopes.clone(), &shifts);
+        let mut first = cols.clone();
+        for (p, per_axle) in first.segments.iter_mut().enumerate() {
+            for (i, c) in per_axle.iter_mut().enumerate() {
+                if let (Some(c), Some(g)) = (c, &slopes.first[p][i]) {
+                    c.values
+                        .iter_mut()
+                        .zip(&g.values)
+                        .for_each(|(v, s)| *v += shifts[i] * s);
+                }
+            }
+        }
+        let truth = dense(&rebuilt, &rows);
+        let off = |c: &railwim::estimate::assembly::Columns| {
+            dense(c, &rows)
+                .iter()
+                .flatten()
+                .flatten()
+                .zip(truth.iter().flatten().flatten())
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+                / peak
+        };
+        let (e1, e2) = (off(&first), off(&second));
+        println!(
+            "δ = {:.1} mm: first order {e1:.2e}, second order {e2:.2e} of the peak",
+            delta * 1e3
+        );
+        errors.push((delta, e1, e2));
+    }
+    // Within the reach the second order stays at the columns' own accuracy (≤ 7·10⁻⁶ of
+    // the peak, against 7·10⁻⁴ to first order at 10 mm); beyond it, it falls away.
+    for &(delta, e1, e2) in &errors {
+        assert!(e2 < e1, "δ = {delta}: the second order is the better");
+        if delta <= SECOND_ORDER_REACH_M {
+            assert!(e2 < 2e-5, "δ = {delta}: {e2:e} of the peak");
+        }
+    }
+    let (_, _, beyond) = errors[errors.len() - 1];
+    assert!(beyond > 5e-5, "at 20 mm: {beyond:e} of the peak");
+}

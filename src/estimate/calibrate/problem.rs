@@ -196,7 +196,7 @@ impl<'a> Problem<'a> {
 
     /// τ of each of `rows` rows: −1 at the first, 1 at the last, as the estimator's.
     pub(super) fn tau(rows: usize) -> impl Iterator<Item = f64> {
-        (0..rows).map(move |b| crate::estimate::fit::tau(b, rows))
+        (0..rows).map(move |b| crate::estimate::zero::tau(b, rows))
     }
 
     /// Channel c's zero on the `rows` rows of pass r: offset + slope·τ.

@@ -125,6 +125,9 @@ pub fn run(a: ServeArgs) -> Result<()> {
             .await
             .with_context(|| format!("cannot listen on http.bind = {}", config.http.bind))?;
         tracing::info!(http = %config.http.bind, "HTTP listening");
+        if let Ok(addr) = http.local_addr() {
+            tracing::info!("the station's pages: http://{addr}/ui");
+        }
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let demo = a.demo.then(|| {
             tokio::spawn(crate::service::demo::run(

@@ -355,6 +355,50 @@ pub enum Flag {
     },
 }
 
+impl std::fmt::Display for Flag {
+    /// The flag in words, for people (the logs and the station's pages).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Flag::PoorFit {
+                relative_residual,
+                limit,
+            } => write!(
+                f,
+                "poor fit: the residual is {:.1} % of the signal (limit {:.1} %)",
+                100.0 * relative_residual,
+                100.0 * limit
+            ),
+            Flag::LocalMisfit {
+                point,
+                time_s,
+                ratio,
+                limit,
+                ..
+            } => write!(
+                f,
+                "the fit misses a stretch at point {point}, {time_s:.2} s after the first \
+                 axle ({ratio:.1}× the residual elsewhere, limit {limit:.1}×)"
+            ),
+            Flag::ImplausibleLoad { axle, wheel_load_n } => write!(
+                f,
+                "axle {axle} carries an implausible {:.1} kN per wheel (a phantom axle?)",
+                wheel_load_n / 1000.0
+            ),
+            Flag::DetectorMismatch {
+                axle,
+                shift_m,
+                limit_m,
+            } => write!(
+                f,
+                "the strain puts axle {axle} {:.0} mm from where the wheel detector does \
+                 (limit {:.0} mm)",
+                1000.0 * shift_m,
+                1000.0 * limit_m
+            ),
+        }
+    }
+}
+
 /// The result of weighing one pass.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct PassEstimate {

@@ -84,6 +84,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/alarms", get(alarms))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
+        .merge(super::ui::routes())
         .fallback(|| async { ApiError::not_found("no such resource") })
         .with_state(shared)
 }

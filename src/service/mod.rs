@@ -39,6 +39,7 @@ pub mod retention;
 pub mod schemas;
 mod shared;
 mod status;
+pub mod ui;
 mod weigh;
 
 pub use error::ServiceError;

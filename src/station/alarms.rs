@@ -147,6 +147,94 @@ pub enum SensorFault {
     Noisy { rms_ue: f64, limit_ue: f64 },
 }
 
+impl std::fmt::Display for SensorFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            SensorFault::Missing { missing } => write!(f, "missing {missing} samples"),
+            SensorFault::Dead {
+                peak_to_peak_ue,
+                median_ue,
+            } => write!(
+                f,
+                "dead: {peak_to_peak_ue:.1} µε peak to peak against {median_ue:.1} µε on the others"
+            ),
+            SensorFault::Saturated { value_ue, samples } => {
+                write!(f, "saturated at {value_ue:.1} µε for {samples} samples")
+            }
+            SensorFault::Noisy { rms_ue, limit_ue } => {
+                write!(f, "noisy: {rms_ue:.1} µε RMS (limit {limit_ue:.1} µε)")
+            }
+        }
+    }
+}
+
+/// Where an alarm's vehicle is, in words (empty when unknown).
+fn in_vehicle(vehicle: &Option<usize>) -> String {
+    vehicle
+        .map(|v| format!(" (vehicle {v})"))
+        .unwrap_or_default()
+}
+
+impl std::fmt::Display for Alarm {
+    /// The alarm in words, for people (the logs and the station's pages).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Alarm::AxleOverload {
+                axle,
+                vehicle,
+                mass_t,
+                u_t,
+                limit_t,
+            } => write!(
+                f,
+                "axle {axle}{} overloaded: {mass_t:.2} ± {u_t:.2} t, limit {limit_t:.1} t",
+                in_vehicle(vehicle)
+            ),
+            Alarm::WheelImbalance {
+                axle,
+                vehicle,
+                ratio,
+                limit,
+            } => write!(
+                f,
+                "axle {axle}{}: wheel loads unbalanced {ratio:.2} : 1 (limit {limit:.2})",
+                in_vehicle(vehicle)
+            ),
+            Alarm::BogieImbalance {
+                vehicle,
+                ratio,
+                limit,
+            } => write!(
+                f,
+                "vehicle {vehicle}: bogie loads unbalanced {ratio:.2} : 1 (limit {limit:.2})"
+            ),
+            Alarm::VehicleOverMass {
+                vehicle,
+                mass_t,
+                limit_t,
+            } => write!(
+                f,
+                "vehicle {vehicle} over its mass: {mass_t:.1} t, limit {limit_t:.1} t"
+            ),
+            Alarm::Unreliable { flag } => write!(f, "unreliable result: {flag}"),
+            Alarm::SensorFault { point, side, fault } => {
+                write!(f, "sensor fault at {point} {side}: {fault}")
+            }
+            Alarm::GainDrift {
+                point,
+                side,
+                sensitivity,
+                limit,
+            } => write!(
+                f,
+                "gain drift at {point} {side}: sensitivity {sensitivity:.4} (limit ±{:.1} %)",
+                100.0 * limit
+            ),
+            Alarm::NotWeighed { reason } => write!(f, "not weighed: {reason}"),
+        }
+    }
+}
+
 impl AlarmConfig {
     /// The axle-load limit in force, t.
     pub fn axle_limit(&self) -> f64 {

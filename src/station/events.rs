@@ -435,6 +435,25 @@ impl Metrics {
             })
     }
 
+    /// Every counter, named with its labels as the exposition writes them
+    /// (`name{key="value"}`), in name order.
+    pub fn counters(&self) -> Vec<(String, u64)> {
+        self.registry()
+            .counters
+            .iter()
+            .map(|((name, labels), v)| {
+                let labels: Vec<String> =
+                    labels.iter().map(|(k, v)| format!("{k}=\"{v}\"")).collect();
+                let name = if labels.is_empty() {
+                    name.to_string()
+                } else {
+                    format!("{name}{{{}}}", labels.join(","))
+                };
+                (name, *v)
+            })
+            .collect()
+    }
+
     /// The Prometheus text exposition (format 0.0.4).
     pub fn render(&self) -> String {
         let r = self.registry();

@@ -86,6 +86,27 @@ pub enum PassFlag {
     Shutdown,
 }
 
+impl std::fmt::Display for PassFlag {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PassFlag::MissingSamples {
+                point,
+                side,
+                missing,
+            } => write!(f, "{point} {side} is missing {missing} samples"),
+            PassFlag::NoAxleMessage => f.write_str("no axle message came"),
+            PassFlag::NoTrainInSignal {
+                peak_ue,
+                trigger_ue,
+            } => write!(
+                f,
+                "no train in the strain: peak {peak_ue:.1} µε, trigger {trigger_ue:.1} µε"
+            ),
+            PassFlag::Shutdown => f.write_str("the station shut down during the pass"),
+        }
+    }
+}
+
 /// A closed pass.
 #[derive(Debug, Clone)]
 pub struct AssembledPass {

@@ -86,6 +86,12 @@ pub fn free_port() -> u16 {
 
 /// A plain HTTP/1.1 GET on loopback.
 pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, Vec<u8>) {
+    let (code, _, body) = http_get_with_head(addr, path).await;
+    (code, body)
+}
+
+/// A plain HTTP/1.1 GET on loopback: status, the header (lower case) and the body.
+pub async fn http_get_with_head(addr: std::net::SocketAddr, path: &str) -> (u16, String, Vec<u8>) {
     let mut s = tokio::net::TcpStream::connect(addr).await.expect("connect");
     let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
     tokio::io::AsyncWriteExt::write_all(&mut s, req.as_bytes())
@@ -117,7 +123,7 @@ pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, Vec<u8>) 
         }
         body = out;
     }
-    (code, body)
+    (code, head, body)
 }
 
 /// A Zenoh peer session connected to `endpoint` only (no scouting, no listening).

@@ -27,7 +27,7 @@ use tokio::sync::oneshot;
 use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
-use crate::common::{client_of, fixture, free_port, http_get};
+use crate::common::{client_of, fixture, free_port, http_get, http_get_with_head};
 use crate::estimate::bank_10_40;
 
 fn bank() -> Arc<BasisBank> {
@@ -503,8 +503,82 @@ async fn problem_wagons_raise_imbalance_and_overload_alarms() {
             .await,
         4.0
     );
+    the_pages_show_the_passes_and_their_alarms(&station, &client, &r, &r2, &mut clock).await;
     let _ = tokio::time::timeout(Duration::from_secs(2), client.close()).await;
     station.stop().await;
+}
+
+/// A page of the UI: 200, HTML under the Content-Security-Policy, and its text.
+async fn page(station: &Station, path: &str) -> String {
+    let (code, head, body) = http_get_with_head(station.http, path).await;
+    let text = String::from_utf8(body).expect("UTF-8");
+    assert_eq!(code, 200, "{path}: {text}");
+    assert!(head.contains("content-type: text/html"), "{path}: {head}");
+    assert!(
+        head.contains("content-security-policy: default-src 'none'; script-src 'self'"),
+        "{path}: {head}"
+    );
+    assert!(!text.contains("<script>"), "{path}: no inline script");
+    text
+}
+
+/// The station, passes, pass and alarms pages of a station that weighed the unbalanced
+/// (`r`) and the overloaded (`r2`) wagon: their numbers and alarms in the pages, unknown
+/// passes 404, and a train id with markup in it shown as text.
+async fn the_pages_show_the_passes_and_their_alarms(
+    station: &Station,
+    client: &Session,
+    r: &PassResult,
+    r2: &PassResult,
+    clock: &mut u64,
+) {
+    let home = page(station, "/ui").await;
+    assert!(
+        home.contains("Station demo") && home.contains("m1 left"),
+        "{home}"
+    );
+    assert!(home.contains("railwim_alarms_total"), "the counters");
+    let list = page(station, "/ui/passes").await;
+    for p in [r, r2] {
+        assert!(list.contains(&format!("href=\"/ui/passes/{}\"", p.pass_id)));
+    }
+    let only = page(station, "/ui/passes?alarms=1&since=").await;
+    assert!(only.contains(&r2.pass_id) && only.contains("checked"));
+    let one = page(station, &format!("/ui/passes/{}", r2.pass_id)).await;
+    let est = r2.estimate.as_ref().unwrap();
+    for a in &est.axles {
+        let left = format!("{:.1} ± {:.1}", a.left_n / 1000.0, a.left_u_n / 1000.0);
+        assert!(one.contains(&left), "axle {} left {left}", a.axle);
+    }
+    assert_eq!(
+        one.matches("data-alarmed=\"true\"").count(),
+        8,
+        "4 axles, 2 wheels"
+    );
+    assert_eq!(one.matches("<li class=\"alarm axle-overload\">").count(), 4);
+    assert!(
+        one.contains("overloaded") && one.contains(&format!("/passes/{}/recording", r2.pass_id))
+    );
+    let alarms = page(station, "/ui/alarms").await;
+    assert_eq!(alarms.matches("wheel loads unbalanced").count(), 4);
+    assert_eq!(alarms.matches(") overloaded: ").count(), 4);
+    let (code, _) = station.get("/ui/passes/demo-999999").await;
+    assert_eq!(code, 404);
+    // Markup in a train id is text on every page that shows it.
+    let mut evil = fixture_pass("unbalanced-wagon");
+    evil.train.train_id = "<script>alert(1)</script>".into();
+    let (r3, _) = replay_and_wait(client, &evil, ReplayOptions::default(), clock).await;
+    for path in [
+        "/ui/passes".to_string(),
+        format!("/ui/passes/{}", r3.pass_id),
+        "/ui/alarms".into(),
+    ] {
+        let text = page(station, &path).await;
+        assert!(
+            text.contains("&lt;script&gt;alert(1)&lt;/script&gt;"),
+            "{path}"
+        );
+    }
 }
 
 /// Publishes raw bytes with an encoding on a key.

@@ -564,6 +564,7 @@ async fn the_pages_show_the_passes_and_their_alarms(
     assert_eq!(alarms.matches(") overloaded: ").count(), 4);
     let (code, _) = station.get("/ui/passes/demo-999999").await;
     assert_eq!(code, 404);
+    in_a_browser(station, r2).await;
     // Markup in a train id is text on every page that shows it.
     let mut evil = fixture_pass("unbalanced-wagon");
     evil.train.train_id = "<script>alert(1)</script>".into();
@@ -1160,4 +1161,101 @@ async fn a_reference_locomotive_in_traffic_follows_a_drifting_gain_and_raises_th
         (row.2 - 1.002 * 1.002).abs() < 1e-9 && row.3 == 2,
         "{row:?}"
     );
+}
+
+/// Headless Chromium (`RAILWIM_BROWSER`, else `chromium` on the PATH) run with `args`:
+/// its standard output and its log; None (the check skipped) when there is no browser and
+/// `RAILWIM_REQUIRE_BROWSER` is not set, as it is in CI.
+fn chromium(args: &[String]) -> Option<(String, String)> {
+    let browser = std::env::var("RAILWIM_BROWSER").unwrap_or_else(|_| "chromium".into());
+    let profile = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(&browser)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-quic",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--virtual-time-budget=4000",
+        ])
+        .arg(format!("--user-data-dir={}", profile.path().display()))
+        .args(args)
+        .output();
+    match out {
+        Ok(o) => {
+            assert!(
+                o.status.success(),
+                "{browser}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+            Some((
+                String::from_utf8_lossy(&o.stdout).into_owned(),
+                String::from_utf8_lossy(&o.stderr).into_owned(),
+            ))
+        }
+        Err(e) if std::env::var_os("RAILWIM_REQUIRE_BROWSER").is_some() => {
+            panic!("{browser}: {e} (CI installs Debian's chromium)")
+        }
+        Err(e) => {
+            eprintln!("SKIPPED the browser check: {browser}: {e} (install Debian's chromium)");
+            None
+        }
+    }
+}
+
+/// The station, passes and pass pages in headless Chromium: rendered with no console
+/// message (no script error, no blocked resource), the script live, the train diagram in
+/// the DOM with the alarmed wheels marked; screenshots under the tests' output folder.
+async fn in_a_browser(station: &Station, overloaded: &PassResult) {
+    let shots = Path::new(env!("CARGO_TARGET_TMPDIR")).join("ui-screenshots");
+    std::fs::create_dir_all(&shots).unwrap();
+    let base = format!("http://{}", station.http);
+    let pages = [
+        ("station", "/ui".to_string()),
+        ("passes", "/ui/passes".to_string()),
+        ("pass", format!("/ui/passes/{}", overloaded.pass_id)),
+    ];
+    for (name, path) in pages {
+        let url = format!("{base}{path}");
+        // Chromium blocks: off the runtime's threads, which serve its requests.
+        let args = vec!["--dump-dom".to_string(), url.clone()];
+        let Some((dom, log)) = tokio::task::spawn_blocking(move || chromium(&args))
+            .await
+            .unwrap()
+        else {
+            return;
+        };
+        let console: Vec<&str> = log.lines().filter(|l| l.contains(":CONSOLE")).collect();
+        assert!(console.is_empty(), "{url}: {console:#?}");
+        assert!(
+            dom.contains("data-script=\"on\""),
+            "{url}: the script did not run: {dom}"
+        );
+        if name != "pass" {
+            assert!(
+                dom.contains("data-live=\"on\""),
+                "{url}: no poll answered: {dom}"
+            );
+        }
+        if name == "pass" {
+            assert!(dom.contains("class=\"train\""), "{dom}");
+            assert_eq!(dom.matches("data-alarmed=\"true\"").count(), 8, "{dom}");
+        }
+        let file = shots.join(format!("{name}.png"));
+        let args = vec![
+            format!("--screenshot={}", file.display()),
+            "--window-size=1280,1100".to_string(),
+            url.clone(),
+        ];
+        tokio::task::spawn_blocking(move || chromium(&args))
+            .await
+            .unwrap();
+        let png = std::fs::read(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        assert_eq!(&png[1..4], b"PNG", "{}", file.display());
+    }
 }

@@ -7,7 +7,6 @@
 //! the assets are embedded in the binary, and every answer carries a
 //! Content-Security-Policy that allows the station's own script and style only.
 
-mod diagram;
 pub mod html;
 mod pages;
 

@@ -1,10 +1,11 @@
 //! The pages, rendered from the station's status, its store and its metrics: every
 //! value from outside goes through [`escape`].
 
+use std::collections::BTreeSet;
 use std::fmt::Write;
 
-use super::diagram::train_diagram;
 use super::html::{escape, num, page, table, time, Nav};
+use crate::io::plot::pass::train_diagram;
 use crate::io::store::{PassSummary, StoredAlarm};
 use crate::station::alarms::Alarm;
 use crate::station::result::{PassResult, StatusMessage};
@@ -209,7 +210,7 @@ pub fn alarms(station: &str, alarms: &[StoredAlarm<Alarm>]) -> String {
         .collect();
     let newest = alarms
         .first()
-        .map(|a| format!("{}-{}", a.time_ns, escape(&a.pass_id)))
+        .map(|a| escape(&a.pass_id))
         .unwrap_or_default();
     let body = format!(
         "<h1>Alarms</h1>\n<div id=\"alarms\" data-newest=\"{newest}\">{}</div>\n{}",
@@ -285,7 +286,7 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
     }
     if let Some(e) = est {
         body.push_str("<h2>Wheel loads</h2>\n");
-        body.push_str(&train_diagram(e, &r.alarms, axle_limit_t));
+        body.push_str(&train_diagram(e, &alarmed_axles(&r.alarms), axle_limit_t).svg());
         body.push_str(&axle_table(e));
         body.push_str(&vehicle_table(e));
         let f = &e.fit;
@@ -381,6 +382,17 @@ fn vehicle_table(e: &crate::estimate::PassEstimate) -> String {
             &rows
         )
     )
+}
+
+/// The axles (1-based) an alarm is about: overloads and wheel imbalances.
+fn alarmed_axles(alarms: &[Alarm]) -> BTreeSet<usize> {
+    alarms
+        .iter()
+        .filter_map(|a| match a {
+            Alarm::AxleOverload { axle, .. } | Alarm::WheelImbalance { axle, .. } => Some(*axle),
+            _ => None,
+        })
+        .collect()
 }
 
 /// The answer for an unknown pass.

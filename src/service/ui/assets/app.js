@@ -3,6 +3,7 @@
 (function () {
   "use strict";
   const mode = document.body.dataset.refresh;
+  document.body.dataset.script = "on";
   const get = (url) =>
     fetch(url, { headers: { Accept: "application/json" } }).then((r) =>
       r.ok ? r.json() : Promise.reject(new Error(url + ": " + r.status))
@@ -19,7 +20,16 @@
   };
   const utc = (ns) => new Date(Math.floor(ns / 1e6)).toISOString().replace(/\.\d+Z$/, "Z");
   const list = (v) => (v.length ? v.join(", ") : "none");
-  const poll = (ms, f) => setInterval(() => f().catch(() => {}), ms);
+  // Each poll that answers marks the page live (data-live on the body).
+  const poll = (ms, f) => {
+    const run = () =>
+      f().then(
+        () => { document.body.dataset.live = "on"; },
+        () => { document.body.dataset.live = "off"; }
+      );
+    run();
+    setInterval(run, ms);
+  };
 
   if (mode === "status") {
     poll(2000, () =>
@@ -55,6 +65,7 @@
   };
   if (mode === "passes") reloadOnNew("passes", "/passes?limit=1", (p) => p.pass_id);
   if (mode === "alarms") {
-    reloadOnNew("alarms", "/alarms?limit=1", (a) => a.time_ns + "-" + a.pass_id);
+    // By pass: a time in ns is beyond a JavaScript number's exact integers.
+    reloadOnNew("alarms", "/alarms?limit=1", (a) => a.pass_id);
   }
 })();

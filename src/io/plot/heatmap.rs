@@ -1,20 +1,9 @@
-//! Error-surface heatmaps (paper Figs. 20–21) as SVG and PNG.
-//!
-//! A figure is laid out once as a list of shapes (rectangles, lines, text) and then
-//! written either as SVG text or rasterised to PNG with a built-in 5×7 pixel font, so
-//! the two files always show the same thing and no font or system library is needed.
-//! Each panel is one method's e_max(V, f_n) on a shared logarithmic colour scale, with
-//! the contour of the accuracy zone (e_max = 10 %).
+//! Error-surface heatmaps (paper Figs. 20–21): each panel is one method's e_max(V, f_n)
+//! on a shared logarithmic colour scale, with the contour of the accuracy zone
+//! (e_max = 10 %).
 
-use thiserror::Error;
-
-#[derive(Debug, Error)]
-pub enum PlotError {
-    #[error("cannot encode the PNG: {0}")]
-    Png(String),
-    #[error("a heatmap needs at least a 2 × 2 grid, got {0} × {1}")]
-    Grid(usize, usize),
-}
+use super::figure::{Figure, Rgb, Shape, BLACK, WHITE};
+use super::PlotError;
 
 /// One panel: values on the grid, `values[i_speed * cutoffs + i_cutoff]`, as fractions.
 #[derive(Debug, Clone)]
@@ -34,37 +23,6 @@ pub struct Heatmaps {
     pub contour: f64,
 }
 
-type Rgb = [u8; 3];
-
-#[derive(Debug, Clone)]
-enum Shape {
-    Rect {
-        x: f64,
-        y: f64,
-        w: f64,
-        h: f64,
-        fill: Rgb,
-    },
-    Line {
-        x1: f64,
-        y1: f64,
-        x2: f64,
-        y2: f64,
-        stroke: Rgb,
-        width: f64,
-    },
-    /// `scale`: pixel size of the 5×7 font; `anchor`: −1 start, 0 middle, 1 end;
-    /// `vertical`: rotated 90° counter-clockwise.
-    Text {
-        x: f64,
-        y: f64,
-        text: String,
-        scale: u32,
-        anchor: i8,
-        vertical: bool,
-    },
-}
-
 const PANEL: f64 = 400.0;
 const LEFT: f64 = 80.0;
 const TOP: f64 = 70.0;
@@ -72,8 +30,6 @@ const GAP: f64 = 90.0;
 const BOTTOM: f64 = 70.0;
 const BAR: f64 = 20.0;
 const BAR_LABELS: f64 = 90.0;
-const BLACK: Rgb = [0, 0, 0];
-const WHITE: Rgb = [255, 255, 255];
 /// Colour scale: log10 of e_max in per cent, from 0.1 % to 100 %.
 const LOG_MIN: f64 = -1.0;
 const LOG_MAX: f64 = 2.0;
@@ -124,6 +80,7 @@ impl Heatmaps {
             w,
             h,
             fill: WHITE,
+            mark: None,
         }];
         out.push(Shape::Text {
             x: w / 2.0,
@@ -132,6 +89,7 @@ impl Heatmaps {
             scale: 2,
             anchor: 0,
             vertical: false,
+            fill: BLACK,
         });
         let (cw, ch) = (PANEL / ns as f64, PANEL / nf as f64);
         let (v0, v1) = (self.speeds[0], self.speeds[ns - 1]);
@@ -145,6 +103,7 @@ impl Heatmaps {
                 scale: 2,
                 anchor: 0,
                 vertical: false,
+                fill: BLACK,
             });
             for i in 0..ns {
                 for j in 0..nf {
@@ -155,6 +114,7 @@ impl Heatmaps {
                         w: cw,
                         h: ch,
                         fill: colour(panel.values[i * nf + j]),
+                        mark: None,
                     });
                 }
             }
@@ -170,6 +130,7 @@ impl Heatmaps {
                     y2,
                     stroke: WHITE,
                     width: 2.0,
+                    dash: None,
                 });
             }
             // Frame and axes.
@@ -186,6 +147,7 @@ impl Heatmaps {
                     y2,
                     stroke: BLACK,
                     width: 1.0,
+                    dash: None,
                 });
             }
             // Ticks at the cell centres of five evenly spaced grid values.
@@ -200,6 +162,7 @@ impl Heatmaps {
                     y2: TOP + PANEL + 5.0,
                     stroke: BLACK,
                     width: 1.0,
+                    dash: None,
                 });
                 out.push(Shape::Text {
                     x,
@@ -208,6 +171,7 @@ impl Heatmaps {
                     scale: 2,
                     anchor: 0,
                     vertical: false,
+                    fill: BLACK,
                 });
                 out.push(Shape::Line {
                     x1: x0 - 5.0,
@@ -216,6 +180,7 @@ impl Heatmaps {
                     y2: y,
                     stroke: BLACK,
                     width: 1.0,
+                    dash: None,
                 });
                 out.push(Shape::Text {
                     x: x0 - 8.0,
@@ -224,6 +189,7 @@ impl Heatmaps {
                     scale: 2,
                     anchor: 1,
                     vertical: false,
+                    fill: BLACK,
                 });
             }
             out.push(Shape::Text {
@@ -233,6 +199,7 @@ impl Heatmaps {
                 scale: 2,
                 anchor: 0,
                 vertical: false,
+                fill: BLACK,
             });
             out.push(Shape::Text {
                 x: x0 - 62.0,
@@ -241,6 +208,7 @@ impl Heatmaps {
                 scale: 2,
                 anchor: 0,
                 vertical: true,
+                fill: BLACK,
             });
         }
         // Colour bar.
@@ -255,6 +223,7 @@ impl Heatmaps {
                 w: BAR,
                 h: PANEL / steps as f64 + 0.5,
                 fill: colour(value),
+                mark: None,
             });
         }
         for (label, l) in [("0.1 %", -1.0), ("1 %", 0.0), ("10 %", 1.0), ("100 %", 2.0)] {
@@ -266,6 +235,7 @@ impl Heatmaps {
                 y2: y,
                 stroke: BLACK,
                 width: 1.0,
+                dash: None,
             });
             out.push(Shape::Text {
                 x: bx + BAR + 8.0,
@@ -274,6 +244,7 @@ impl Heatmaps {
                 scale: 2,
                 anchor: -1,
                 vertical: false,
+                fill: BLACK,
             });
         }
         out.push(Shape::Text {
@@ -283,125 +254,29 @@ impl Heatmaps {
             scale: 2,
             anchor: -1,
             vertical: false,
+            fill: BLACK,
         });
         Ok(out)
+    }
+}
+
+impl Heatmaps {
+    /// The figure, laid out.
+    pub fn figure(&self) -> Result<Figure, PlotError> {
+        let (w, h) = self.size();
+        let mut f = Figure::new(w, h);
+        f.shapes = self.shapes()?;
+        Ok(f)
     }
 
     /// The figure as SVG.
     pub fn svg(&self) -> Result<String, PlotError> {
-        use std::fmt::Write;
-        let (w, h) = self.size();
-        let mut s = String::new();
-        let _ = writeln!(
-            s,
-            r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" shape-rendering="crispEdges">"#
-        );
-        let hex = |c: Rgb| format!("#{:02x}{:02x}{:02x}", c[0], c[1], c[2]);
-        for shape in self.shapes()? {
-            match shape {
-                Shape::Rect { x, y, w, h, fill } => {
-                    let _ = writeln!(
-                        s,
-                        r#"<rect x="{x:.2}" y="{y:.2}" width="{:.2}" height="{:.2}" fill="{}"/>"#,
-                        w + 0.3,
-                        h + 0.3,
-                        hex(fill)
-                    );
-                }
-                Shape::Line {
-                    x1,
-                    y1,
-                    x2,
-                    y2,
-                    stroke,
-                    width,
-                } => {
-                    let _ = writeln!(
-                        s,
-                        r#"<line x1="{x1:.2}" y1="{y1:.2}" x2="{x2:.2}" y2="{y2:.2}" stroke="{}" stroke-width="{width}" shape-rendering="geometricPrecision"/>"#,
-                        hex(stroke)
-                    );
-                }
-                Shape::Text {
-                    x,
-                    y,
-                    text,
-                    scale,
-                    anchor,
-                    vertical,
-                } => {
-                    let anchor = match anchor {
-                        -1 => "start",
-                        0 => "middle",
-                        _ => "end",
-                    };
-                    let size = 8 * scale;
-                    let baseline = y + 7.0 * scale as f64;
-                    let escaped = text.replace('&', "&amp;").replace('<', "&lt;");
-                    let transform = if vertical {
-                        format!(r#" transform="rotate(-90 {x:.2} {y:.2})""#)
-                    } else {
-                        String::new()
-                    };
-                    let ty = if vertical {
-                        y + 3.5 * scale as f64
-                    } else {
-                        baseline
-                    };
-                    let _ = writeln!(
-                        s,
-                        r#"<text x="{x:.2}" y="{ty:.2}" font-family="sans-serif" font-size="{size}" text-anchor="{anchor}"{transform}>{escaped}</text>"#
-                    );
-                }
-            }
-        }
-        s.push_str("</svg>\n");
-        Ok(s)
+        Ok(self.figure()?.svg())
     }
 
     /// The figure as PNG (8-bit RGB).
     pub fn png(&self) -> Result<Vec<u8>, PlotError> {
-        let (w, h) = self.size();
-        let (w, h) = (w.ceil() as usize, h.ceil() as usize);
-        let mut img = Raster {
-            w,
-            h,
-            px: vec![255; w * h * 3],
-        };
-        for shape in self.shapes()? {
-            match shape {
-                Shape::Rect { x, y, w, h, fill } => img.rect(x, y, w, h, fill),
-                Shape::Line {
-                    x1,
-                    y1,
-                    x2,
-                    y2,
-                    stroke,
-                    width,
-                } => img.line(x1, y1, x2, y2, stroke, width),
-                Shape::Text {
-                    x,
-                    y,
-                    text,
-                    scale,
-                    anchor,
-                    vertical,
-                } => img.text(x, y, &text, scale, anchor, vertical),
-            }
-        }
-        let mut out = Vec::new();
-        {
-            let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
-            enc.set_color(png::ColorType::Rgb);
-            enc.set_depth(png::BitDepth::Eight);
-            let mut writer = enc
-                .write_header()
-                .map_err(|e| PlotError::Png(e.to_string()))?;
-            writer
-                .write_image_data(&img.px)
-                .map_err(|e| PlotError::Png(e.to_string()))?;
-        }
-        Ok(out)
+        self.figure()?.png()
     }
 }
 
@@ -456,133 +331,6 @@ fn contour_segments(
         }
     }
     out
-}
-
-struct Raster {
-    w: usize,
-    h: usize,
-    px: Vec<u8>,
-}
-
-impl Raster {
-    fn put(&mut self, x: i64, y: i64, c: Rgb) {
-        if x >= 0 && y >= 0 && (x as usize) < self.w && (y as usize) < self.h {
-            let o = (y as usize * self.w + x as usize) * 3;
-            self.px[o..o + 3].copy_from_slice(&c);
-        }
-    }
-
-    fn rect(&mut self, x: f64, y: f64, w: f64, h: f64, c: Rgb) {
-        let (x0, y0) = (x.round() as i64, y.round() as i64);
-        let (x1, y1) = ((x + w).round() as i64, (y + h).round() as i64);
-        for yy in y0..y1.max(y0 + 1) {
-            for xx in x0..x1.max(x0 + 1) {
-                self.put(xx, yy, c);
-            }
-        }
-    }
-
-    fn line(&mut self, x1: f64, y1: f64, x2: f64, y2: f64, c: Rgb, width: f64) {
-        let len = ((x2 - x1).powi(2) + (y2 - y1).powi(2)).sqrt();
-        let steps = (len * 2.0).ceil().max(1.0) as usize;
-        let r = (width / 2.0).max(0.5);
-        for k in 0..=steps {
-            let t = k as f64 / steps as f64;
-            let (x, y) = (x1 + t * (x2 - x1), y1 + t * (y2 - y1));
-            self.rect(x - r + 0.5, y - r + 0.5, 2.0 * r - 1.0, 2.0 * r - 1.0, c);
-        }
-    }
-
-    fn text(&mut self, x: f64, y: f64, text: &str, scale: u32, anchor: i8, vertical: bool) {
-        let s = scale as i64;
-        let advance = 6 * s;
-        let width = text.chars().count() as i64 * advance - s;
-        let start = match anchor {
-            -1 => 0,
-            0 => -width / 2,
-            _ => -width,
-        };
-        for (n, ch) in text.chars().enumerate() {
-            let rows = glyph(ch);
-            for (r, bits) in rows.iter().enumerate() {
-                for col in 0..5 {
-                    if bits & (0b10000 >> col) == 0 {
-                        continue;
-                    }
-                    for dy in 0..s {
-                        for dx in 0..s {
-                            // Along the text (u) and down the glyph (v).
-                            let u = start + n as i64 * advance + col * s + dx;
-                            let v = r as i64 * s + dy;
-                            let (px, py) = if vertical {
-                                (x as i64 + v - 3 * s, y as i64 - u)
-                            } else {
-                                (x as i64 + u, y as i64 + v)
-                            };
-                            self.put(px, py, BLACK);
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-/// 5×7 glyphs, rows top to bottom, bit 4 the leftmost column. Lower case is drawn as
-/// upper case; characters without a glyph are drawn as a box.
-fn glyph(c: char) -> [u8; 7] {
-    match c.to_ascii_uppercase() {
-        '0' => [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E],
-        '1' => [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        '2' => [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F],
-        '3' => [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E],
-        '4' => [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02],
-        '5' => [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E],
-        '6' => [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E],
-        '7' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08],
-        '8' => [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E],
-        '9' => [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C],
-        'A' => [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'B' => [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E],
-        'C' => [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E],
-        'D' => [0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C],
-        'E' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F],
-        'F' => [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10],
-        'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
-        'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
-        'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
-        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C],
-        'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
-        'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
-        'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
-        'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11],
-        'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
-        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D],
-        'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
-        'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
-        'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
-        'U' => [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
-        'V' => [0x11, 0x11, 0x11, 0x0A, 0x0A, 0x04, 0x04],
-        'W' => [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A],
-        'X' => [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11],
-        'Y' => [0x11, 0x11, 0x11, 0x0A, 0x04, 0x04, 0x04],
-        'Z' => [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F],
-        '.' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C],
-        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
-        '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
-        '-' => [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00],
-        '+' => [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00],
-        '=' => [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00],
-        ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
-        '/' => [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00],
-        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
-        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
-        '_' => [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F],
-        '×' => [0x00, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x00],
-        ' ' => [0; 7],
-        _ => [0x1F, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1F],
-    }
 }
 
 #[cfg(test)]

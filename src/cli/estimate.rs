@@ -36,6 +36,11 @@ pub struct EstimateArgs {
     /// Print the result as JSON.
     #[arg(long)]
     json: bool,
+    /// Also draw the pass (SVG): the train diagram, with the axles over the default line
+    /// category's limit or with unbalanced wheels marked, and every channel's strain
+    /// against the fitted model with the residual.
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -110,6 +115,10 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     let est = estimate(&bank, &pass, &config.estimator)
         .with_context(|| format!("cannot weigh {}", a.pass.display()))?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
+    if let Some(path) = &a.plot {
+        plot(&bank, &pass, &config, path)
+            .with_context(|| format!("cannot draw {} into {}", a.pass.display(), path.display()))?;
+    }
     if let Some(t) = &pass.truth {
         if t.axles.len() != est.axles.len() {
             bail!(
@@ -279,4 +288,23 @@ fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>,
             println!("FLAG: {}", serde_json::to_string(flag).unwrap_or_default());
         }
     }
+}
+
+/// Draws the pass into `path` (SVG), weighing it again with the channels' fits.
+fn plot(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimationConfig,
+    path: &std::path::Path,
+) -> Result<()> {
+    let (est, fits) = crate::estimate::estimate_with_fits(bank, pass, &config.estimator)?;
+    let alarms = crate::station::alarms::AlarmConfig::default();
+    let alarmed = alarms
+        .check(&est, &[])
+        .iter()
+        .filter_map(crate::station::alarms::Alarm::axle)
+        .collect();
+    let figure = crate::io::plot::pass::pass_figure(&est, &fits, &alarmed, alarms.axle_limit());
+    std::fs::write(path, figure.svg())?;
+    Ok(())
 }

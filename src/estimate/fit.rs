@@ -456,13 +456,45 @@ pub fn estimate(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<PassEstimate, EstimateError> {
+    weigh_pass(bank, pass, config, false).map(|(e, _)| e)
+}
+
+/// One channel's rows (block means, or the samples for the paper's method) and the model
+/// fitted to them, µε: row k at `start_s + k / rate_hz`, s after the first axle's passage
+/// of the detector.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelFit {
+    pub point: String,
+    pub side: crate::pass::Side,
+    pub start_s: f64,
+    pub rate_hz: f64,
+    pub measured: Vec<f64>,
+    pub fitted: Vec<f64>,
+}
+
+/// [`estimate`], with each channel's rows and the fitted model (for plots).
+pub fn estimate_with_fits(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
+    weigh_pass(bank, pass, config, true)
+}
+
+/// Weighs one pass; with `series`, also each channel's rows and fit.
+fn weigh_pass(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    series: bool,
+) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
     validate(config)?;
     let raw = point_signals(bank, pass)?;
     if config.method == Method::Paper {
         // The paper's method: one speed, every sample, unfiltered columns.
         let traj = trajectories(&pass.train, Timing::Constant)?;
         let cols = columns(bank, &raw, &traj)?;
-        return weigh(bank, &raw, &cols, &traj, &pass.train, config);
+        return weigh(bank, &raw, &cols, &traj, &pass.train, config, series);
     }
     let traj = trajectories(&pass.train, config.timing)?;
     let v_max = axle_speeds(bank, &raw, &traj)?
@@ -475,7 +507,7 @@ pub fn estimate(
     let refine = config.refine_positions;
     let (cols, slopes) = block_columns(bank, &signals, &traj, config.cutoff_hz, refine)?;
     let (Some(slopes), true) = (slopes, refine) else {
-        return weigh(bank, &signals, &cols, &traj, &pass.train, config);
+        return weigh(bank, &signals, &cols, &traj, &pass.train, config, series);
     };
     let n = pass.train.axle_distances_m.len();
     let speeds: Vec<f64> = pass
@@ -554,7 +586,7 @@ pub fn estimate(
         last,
         ..
     } = state;
-    let mut est = weigh(bank, &signals, &cols, &traj, &moved, config)?;
+    let (mut est, fits) = weigh(bank, &signals, &cols, &traj, &moved, config, series)?;
     if let Some((i, t)) = total
         .iter()
         .enumerate()
@@ -579,7 +611,7 @@ pub fn estimate(
             }
         }
     }
-    Ok(est)
+    Ok((est, fits))
 }
 
 /// Makes the chain functions (see [`super::chain`]) that weighing `pass` will use and
@@ -771,7 +803,8 @@ fn weigh(
     traj: &[super::trajectory::AxleTrajectory],
     msg: &TrainMessage,
     config: &EstimatorConfig,
-) -> Result<PassEstimate, EstimateError> {
+    with_fits: bool,
+) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
     let method = config.method;
     let paper = method == Method::Paper;
     let timing = if paper {
@@ -857,7 +890,12 @@ fn weigh(
             });
         }
     }
-    Ok(PassEstimate {
+    let channel_fits = if with_fits {
+        channel_fits(&setup, &fits[1..])
+    } else {
+        Vec::new()
+    };
+    let est = PassEstimate {
         method,
         timing,
         cutoff_hz: cutoff,
@@ -888,7 +926,33 @@ fn weigh(
         axles,
         flags,
         position_corrections_m: Vec::new(),
-    })
+    };
+    Ok((est, channel_fits))
+}
+
+/// Each channel's rows and the model fitted to them: `rails` are the left and the right
+/// rail's fits, in that order.
+fn channel_fits(setup: &FitSetup, rails: &[RailFit]) -> Vec<ChannelFit> {
+    let mut out = Vec::with_capacity(2 * setup.signals.len());
+    for (rail, side, fit) in [
+        (Rail::Left, crate::pass::Side::Left, &rails[0]),
+        (Rail::Right, crate::pass::Side::Right, &rails[1]),
+    ] {
+        let x: Vec<f64> = fit.alpha.iter().chain(&fit.zeros).copied().collect();
+        for (s, r) in setup.signals.iter().zip(setup.residual_series(rail, &x)) {
+            let measured = s.rail(rail).to_vec();
+            let fitted = measured.iter().zip(&r).map(|(y, e)| y - e).collect();
+            out.push(ChannelFit {
+                point: s.point.clone(),
+                side,
+                start_s: s.start,
+                rate_hz: s.rate,
+                measured,
+                fitted,
+            });
+        }
+    }
+    out
 }
 
 /// The worst stretch of the averaged fit's residual: RMS over windows of 2 m of travel,

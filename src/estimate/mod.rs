@@ -26,7 +26,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use fit::estimate;
+pub use fit::{estimate, estimate_with_fits, ChannelFit};
 
 use crate::config::{ConfigError, Layers};
 use crate::layout::LayoutSection;

@@ -168,6 +168,16 @@ impl std::fmt::Display for SensorFault {
     }
 }
 
+impl Alarm {
+    /// The axle (1-based) an overload or a wheel imbalance is about.
+    pub fn axle(&self) -> Option<usize> {
+        match self {
+            Alarm::AxleOverload { axle, .. } | Alarm::WheelImbalance { axle, .. } => Some(*axle),
+            _ => None,
+        }
+    }
+}
+
 /// Where an alarm's vehicle is, in words (empty when unknown).
 fn in_vehicle(vehicle: &Option<usize>) -> String {
     vehicle

@@ -289,6 +289,24 @@ fn estimate_prints_the_table_and_json_with_errors_against_the_truth() {
     ]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert!(v["e_max"].as_f64().unwrap() > 3.0 * e_max);
+    // The pass drawn: 12 axles × 2 wheels, none alarmed; 18 channels × (measured, fit,
+    // residual).
+    let svg = dir.path().join("p.svg");
+    let out = railwim(&[
+        "estimate",
+        &pass,
+        "--bank",
+        &bank,
+        "--cutoff",
+        "20",
+        "--plot",
+        svg.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg"));
+    assert_eq!(text.matches("data-alarmed=\"false\"").count(), 24);
+    assert_eq!(text.matches("<polyline").count(), 54);
 }
 
 #[test]

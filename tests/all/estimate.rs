@@ -1118,6 +1118,59 @@ fn dense(cols: &railwim::estimate::assembly::Columns, rows: &[usize]) -> Vec<Vec
 }
 
 #[test]
+fn each_channels_fit_follows_its_rows() {
+    // A Table 6 pass: every channel's fitted model against its rows, the residual at the
+    // noise's level.
+    let bank = bank_10_40();
+    let sim = simulate_benchmark(
+        "nine-point",
+        SimulationSpec {
+            speed: 20.0,
+            cutoff: Some(20.0),
+            noise: Some(Disturbances::default()),
+            seed: 3,
+            ..SimulationSpec::default()
+        },
+    );
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let (est, fits) = railwim::estimate::estimate_with_fits(bank, &sim.recording, &config).unwrap();
+    assert_eq!(est, estimate(bank, &sim.recording, &config).unwrap());
+    assert_eq!(fits.len(), 18);
+    for f in &fits {
+        let n = f.measured.len() as f64;
+        assert_eq!(f.fitted.len(), f.measured.len());
+        let mean = f.measured.iter().sum::<f64>() / n;
+        let ss: f64 = f.measured.iter().map(|v| (v - mean).powi(2)).sum();
+        let rss: f64 = f
+            .measured
+            .iter()
+            .zip(&f.fitted)
+            .map(|(m, p)| (m - p).powi(2))
+            .sum();
+        let rms = (rss / n).sqrt();
+        println!(
+            "{} {}: residual {rms:.3} µε RMS, R² {:.5}",
+            f.point,
+            f.side,
+            1.0 - rss / ss
+        );
+        assert!(1.0 - rss / ss > 0.985, "{} {}", f.point, f.side);
+        // Each rail's noise is independent: a channel's residual is √2 times that of the
+        // rails' mean, which the estimate reports.
+        let mean_rail = est.fit.residual_rms_ue * 2f64.sqrt();
+        assert!(
+            (rms / mean_rail - 1.0).abs() < 0.15,
+            "{} {}: {rms} against {mean_rail}",
+            f.point,
+            f.side
+        );
+    }
+}
+
+#[test]
 fn the_second_order_shift_follows_rebuilt_columns() {
     // A Table 6 pass at 20 m/s behind a 20 Hz chain: every axle moved by ±δ along its
     // travel, the columns shifted to first and to second order against the columns made

@@ -59,6 +59,16 @@ pub enum Shape {
 }
 
 impl Shape {
+    /// The shape `dy` lower.
+    fn moved_down(mut self, dy: f64) -> Shape {
+        match &mut self {
+            Shape::Rect { y, .. } | Shape::Text { y, .. } => *y += dy,
+            Shape::Line { y1, y2, .. } => (*y1, *y2) = (*y1 + dy, *y2 + dy),
+            Shape::Polyline { points, .. } => points.iter_mut().for_each(|p| p.1 += dy),
+        }
+        self
+    }
+
     /// A plain rectangle.
     pub fn rect(x: f64, y: f64, w: f64, h: f64, fill: Rgb) -> Shape {
         Shape::Rect {
@@ -130,6 +140,22 @@ impl Figure {
             class: String::new(),
             label: String::new(),
         }
+    }
+
+    /// The figures one below the other, as wide as the widest.
+    pub fn stack(figures: Vec<Figure>) -> Figure {
+        let w = figures.iter().map(|f| f.w).fold(0.0, f64::max);
+        let mut out = Figure::new(w, 0.0);
+        for f in figures {
+            let dy = out.h;
+            out.shapes
+                .extend(f.shapes.into_iter().map(|s| s.moved_down(dy)));
+            out.h += f.h;
+            if out.class.is_empty() {
+                (out.class, out.label) = (f.class, f.label);
+            }
+        }
+        out
     }
 
     /// The figure as SVG.

@@ -1,12 +1,13 @@
 //! The pass figures. The train diagram: every axle at its distance from the first, its
 //! left wheel's load as a bar above the rail line and its right wheel's below, each with
 //! its standard uncertainty, the wheel-load limit (half the axle limit) drawn across, and
-//! the wheels of alarmed axles marked.
+//! the wheels of alarmed axles marked. The channels: each channel's measured strain with
+//! the fitted model over it, and the residual below on the same scale.
 
 use std::collections::BTreeSet;
 
 use super::figure::{Figure, Mark, Rgb, Shape, BLACK, WHITE};
-use crate::estimate::PassEstimate;
+use crate::estimate::{ChannelFit, PassEstimate};
 use crate::model::vehicle::GRAVITY;
 
 const WIDTH: f64 = 960.0;
@@ -113,4 +114,132 @@ fn label(x: f64, y: f64, text: &str, anchor: i8, fill: Rgb) -> Shape {
         vertical: false,
         fill,
     }
+}
+
+const CHANNEL_W: f64 = 470.0;
+const CHANNEL_H: f64 = 130.0;
+const MEASURED: Rgb = [150, 150, 150];
+const FITTED: Rgb = [29, 79, 145];
+
+/// The pass in one figure: the train diagram above the channels.
+pub fn pass_figure(
+    e: &PassEstimate,
+    fits: &[ChannelFit],
+    alarmed: &BTreeSet<usize>,
+    axle_limit_t: f64,
+) -> Figure {
+    Figure::stack(vec![
+        train_diagram(e, alarmed, axle_limit_t),
+        channels(fits),
+    ])
+}
+
+/// Every channel's rows against the fitted model, two channels (a point's left and right)
+/// to a row; each panel's residual in a strip below it, on the panel's scale. The
+/// measured rows are grey, the fit blue, the residual red; the figure is `WIDTH` wide.
+pub fn channels(fits: &[ChannelFit]) -> Figure {
+    let mut points: Vec<&str> = Vec::new();
+    for f in fits {
+        if !points.contains(&f.point.as_str()) {
+            points.push(&f.point);
+        }
+    }
+    let rows = points.len();
+    let mut fig = Figure::new(WIDTH, rows as f64 * (CHANNEL_H + 24.0) + 28.0);
+    fig.shapes.push(Shape::rect(0.0, 0.0, fig.w, fig.h, WHITE));
+    fig.shapes.push(Shape::text(
+        8.0,
+        6.0,
+        "STRAIN (UE): MEASURED (GREY), FITTED (BLUE), RESIDUAL (RED) AGAINST TIME",
+        1,
+        -1,
+    ));
+    for f in fits {
+        let row = points.iter().position(|p| *p == f.point).unwrap_or(0);
+        let col = usize::from(f.side == crate::pass::Side::Right);
+        let x0 = 8.0 + col as f64 * (CHANNEL_W + 4.0);
+        let y0 = 28.0 + row as f64 * (CHANNEL_H + 24.0);
+        panel(&mut fig, f, x0, y0);
+    }
+    fig
+}
+
+/// One channel's panel at (x0, y0): 70 % of its height for the signal, the rest for the
+/// residual.
+fn panel(fig: &mut Figure, f: &ChannelFit, x0: f64, y0: f64) {
+    let n = f.measured.len().min(f.fitted.len());
+    let (lo, hi) = f.measured[..n]
+        .iter()
+        .chain(&f.fitted[..n])
+        .fold((0.0f64, 0.0f64), |(a, b), v| (a.min(*v), b.max(*v)));
+    let span = (hi - lo).max(1e-9);
+    let (sh, rh) = (0.7 * CHANNEL_H, 0.3 * CHANNEL_H);
+    let x = |k: usize| x0 + k as f64 / (n.max(2) - 1) as f64 * CHANNEL_W;
+    let y = |v: f64| y0 + (hi - v) / span * sh;
+    let ry = |v: f64| y0 + sh + rh / 2.0 - v / span * sh;
+    fig.shapes.push(Shape::text(
+        x0,
+        y0 - 12.0,
+        format!(
+            "{} {}: {:.1} TO {:.1} UE, {:.1} S",
+            f.point.to_uppercase(),
+            f.side.as_str().to_uppercase(),
+            lo,
+            hi,
+            n as f64 / f.rate_hz.max(1e-9)
+        ),
+        1,
+        -1,
+    ));
+    fig.shapes.push(Shape::line(
+        x0,
+        ry(0.0),
+        x0 + CHANNEL_W,
+        ry(0.0),
+        MUTED,
+        0.5,
+    ));
+    let line = |values: &[f64], at: &dyn Fn(f64) -> f64, stroke: Rgb| Shape::Polyline {
+        points: thin(values)
+            .into_iter()
+            .map(|(k, v)| (x(k), at(v)))
+            .collect(),
+        stroke,
+        width: 1.0,
+    };
+    let residual: Vec<f64> = f.measured[..n]
+        .iter()
+        .zip(&f.fitted[..n])
+        .map(|(m, p)| m - p)
+        .collect();
+    fig.shapes.push(line(&f.measured[..n], &y, MEASURED));
+    fig.shapes.push(line(&f.fitted[..n], &y, FITTED));
+    fig.shapes.push(line(&residual, &ry, ALARMED));
+}
+
+/// At most about 1000 points of a series: each stretch's first, lowest and highest, so
+/// the peaks stay.
+fn thin(values: &[f64]) -> Vec<(usize, f64)> {
+    let step = values.len().div_ceil(333).max(1);
+    if step <= 1 {
+        return values.iter().copied().enumerate().collect();
+    }
+    let mut out = Vec::with_capacity(3 * values.len() / step + 3);
+    for (c, chunk) in values.chunks(step).enumerate() {
+        let base = c * step;
+        let (imin, imax) = chunk.iter().enumerate().fold((0, 0), |(a, b), (k, v)| {
+            (
+                if *v < chunk[a] { k } else { a },
+                if *v > chunk[b] { k } else { b },
+            )
+        });
+        let mut picks = [0, imin, imax];
+        picks.sort_unstable();
+        for k in picks {
+            if out.last().map(|(i, _)| *i) != Some(base + k) {
+                out.push((base + k, chunk[k]));
+            }
+        }
+    }
+    out
 }

@@ -286,7 +286,8 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
     }
     if let Some(e) = est {
         body.push_str("<h2>Wheel loads</h2>\n");
-        body.push_str(&train_diagram(e, &alarmed_axles(&r.alarms), axle_limit_t).svg());
+        let alarmed: BTreeSet<usize> = r.alarms.iter().filter_map(Alarm::axle).collect();
+        body.push_str(&train_diagram(e, &alarmed, axle_limit_t).svg());
         body.push_str(&axle_table(e));
         body.push_str(&vehicle_table(e));
         let f = &e.fit;
@@ -382,17 +383,6 @@ fn vehicle_table(e: &crate::estimate::PassEstimate) -> String {
             &rows
         )
     )
-}
-
-/// The axles (1-based) an alarm is about: overloads and wheel imbalances.
-fn alarmed_axles(alarms: &[Alarm]) -> BTreeSet<usize> {
-    alarms
-        .iter()
-        .filter_map(|a| match a {
-            Alarm::AxleOverload { axle, .. } | Alarm::WheelImbalance { axle, .. } => Some(*axle),
-            _ => None,
-        })
-        .collect()
 }
 
 /// The answer for an unknown pass.

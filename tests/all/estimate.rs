@@ -1117,21 +1117,27 @@ fn dense(cols: &railwim::estimate::assembly::Columns, rows: &[usize]) -> Vec<Vec
         .collect()
 }
 
-#[test]
-fn each_channels_fit_follows_its_rows() {
-    // A Table 6 pass: every channel's fitted model against its rows, the residual at the
-    // noise's level.
-    let bank = bank_10_40();
-    let sim = simulate_benchmark(
+/// The benchmark train over nine points at 20 m/s behind a 20 Hz chain, with the Table 6
+/// disturbances of `seed`.
+fn table6_at_20_mps(seed: u64) -> SimulatedPass {
+    simulate_benchmark(
         "nine-point",
         SimulationSpec {
             speed: 20.0,
             cutoff: Some(20.0),
             noise: Some(Disturbances::default()),
-            seed: 3,
+            seed,
             ..SimulationSpec::default()
         },
-    );
+    )
+}
+
+#[test]
+fn each_channels_fit_follows_its_rows() {
+    // A Table 6 pass: every channel's fitted model against its rows, the residual at the
+    // noise's level.
+    let bank = bank_10_40();
+    let sim = table6_at_20_mps(3);
     let config = EstimatorConfig {
         cutoff_hz: Some(20.0),
         ..EstimatorConfig::default()
@@ -1181,15 +1187,7 @@ fn the_second_order_shift_follows_rebuilt_columns() {
     use railwim::estimate::crosscheck::moved_message;
     use railwim::estimate::trajectory::{trajectories, AxleTrajectory, Timing};
     let bank = bank_10_40();
-    let sim = simulate_benchmark(
-        "nine-point",
-        SimulationSpec {
-            speed: 20.0,
-            cutoff: Some(20.0),
-            noise: Some(Disturbances::default()),
-            ..SimulationSpec::default()
-        },
-    );
+    let sim = table6_at_20_mps(1);
     let rec = &sim.recording;
     let raw = point_signals(bank, rec).unwrap();
     let q = block_len(0.1, raw[0].rate, rec.train.speed_mps);

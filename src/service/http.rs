@@ -81,6 +81,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/passes", get(passes))
         .route("/passes/{id}", get(pass))
         .route("/passes/{id}/recording", get(recording))
+        .route("/passes/{id}/plot.svg", get(plot))
         .route("/alarms", get(alarms))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
@@ -174,6 +175,32 @@ async fn recording(State(s): Station, Path(id): Path<String>) -> Result<Response
             .into_response()),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(format!(
             "pass {id}: recording {file} is not written yet or was deleted"
+        ))),
+        Err(e) => Err(ApiError::internal(e)),
+    }
+}
+
+/// `GET /passes/{id}/plot.svg`: the pass drawn when it was weighed (the train diagram and
+/// every channel against its fit), kept beside its recording and expired with it.
+async fn plot(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let file = crate::station::result::plot_file(&id);
+    match tokio::fs::read(s.recordings.join(&file)).await {
+        Ok(bytes) => {
+            let mut r = bytes.into_response();
+            let h = r.headers_mut();
+            h.insert(
+                header::CONTENT_TYPE,
+                header::HeaderValue::from_static("image/svg+xml"),
+            );
+            h.insert(
+                header::CONTENT_SECURITY_POLICY,
+                header::HeaderValue::from_static(super::ui::CONTENT_SECURITY_POLICY),
+            );
+            Ok(r)
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(format!(
+            "pass {id} has no plot (not weighed, not drawn yet, or expired)"
         ))),
         Err(e) => Err(ApiError::internal(e)),
     }
@@ -277,6 +304,12 @@ pub fn openapi_document() -> serde_json::Value {
                 "responses": {
                     "200": { "description": "The MCAP file.", "content": { "application/x-mcap": { "schema": { "type": "string", "contentMediaType": "application/x-mcap" } } } },
                     "400": bad, "404": json_body(&error, "No such pass, or its recording expired.") } } },
+            "/passes/{id}/plot.svg": { "get": {
+                "summary": "The pass drawn when it was weighed: the train diagram and every channel's strain against the fitted model (SVG).",
+                "parameters": [id],
+                "responses": {
+                    "200": { "description": "The SVG.", "content": { "image/svg+xml": { "schema": { "type": "string" } } } },
+                    "400": bad, "404": json_body(&error, "No such pass, or it has no plot (not weighed, or expired).") } } },
             "/alarms": { "get": {
                 "summary": "Alarms, newest first.",
                 "parameters": [time_param("since", "From this time on"), limit],
@@ -303,6 +336,7 @@ mod tests {
             "/passes",
             "/passes/{id}",
             "/passes/{id}/recording",
+            "/passes/{id}/plot.svg",
             "/alarms",
             "/metrics",
             "/openapi.json",

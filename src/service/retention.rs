@@ -63,7 +63,9 @@ pub fn expired_recordings(dir: &Path, days: f64, max_bytes: u64) -> Vec<(String,
         .filter(|e| e.path().extension().is_some_and(|x| x == "mcap"))
         .filter_map(|e| {
             let md = e.metadata().ok()?;
-            Some((md.modified().ok()?, md.len(), e.path()))
+            // A recording's plot counts with it.
+            let plot = std::fs::metadata(e.path().with_extension("svg")).map_or(0, |m| m.len());
+            Some((md.modified().ok()?, md.len() + plot, e.path()))
         })
         .collect();
     files.sort();
@@ -80,6 +82,8 @@ pub fn expired_recordings(dir: &Path, days: f64, max_bytes: u64) -> Vec<(String,
             continue;
         }
         if std::fs::remove_file(&path).is_ok() {
+            // Its plot goes with it (it may never have been drawn).
+            let _ = std::fs::remove_file(path.with_extension("svg"));
             total -= len;
             let id = path
                 .file_stem()

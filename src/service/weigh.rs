@@ -19,11 +19,13 @@ use super::ingest::Closed;
 use super::retention;
 use super::shared::{now_ns, Shared};
 use crate::estimate::basis::BasisBank;
+use crate::io::plot::pass::pass_figure;
 use crate::io::recording::{write_pass_with_result, ResultMessage, WriteOptions};
 use crate::io::store::{PassRow, PassSummary};
+use crate::station::alarms::Alarm;
 use crate::station::events::Event;
 use crate::station::passes::AssembledPass;
-use crate::station::result::{recording_file, AlarmMessage, PassResult};
+use crate::station::result::{plot_file, recording_file, AlarmMessage, PassResult};
 use crate::station::weigh::{unweighed, weigh_pass};
 
 /// How often results waiting for the store are committed again.
@@ -37,6 +39,8 @@ const MAX_WAITING_RAW: usize = 8;
 /// A weighed pass on its way out.
 struct Weighed {
     result: PassResult,
+    /// The pass drawn (SVG), written beside its recording.
+    plot: Option<String>,
     /// The raw pass, for its recording (`None` once dropped while waiting).
     pass: Option<Arc<AssembledPass>>,
     closed_at: Instant,
@@ -103,7 +107,7 @@ async fn deliver(shared: &Arc<Shared>, waiting: &mut VecDeque<Weighed>) {
         }
         .emit(&shared.metrics);
         match w.pass {
-            Some(p) if w.result.recording.is_some() => record(shared, p, w.result).await,
+            Some(p) if w.result.recording.is_some() => record(shared, p, w.result, w.plot).await,
             _ => {}
         }
         retention::expire(shared).await;
@@ -138,15 +142,22 @@ async fn weigh(
     let (sh, bk, held) = (shared.clone(), bank.clone(), p.clone());
     let tracked = shared.drift.lock().map(|d| d.clone()).unwrap_or_default();
     let weighed = tokio::task::spawn_blocking(move || {
-        weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked)
+        let (result, estimate_s, fits) =
+            weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked);
+        let plot = result.estimate.as_ref().map(|e| {
+            let alarmed = result.alarms.iter().filter_map(Alarm::axle).collect();
+            pass_figure(e, &fits, &alarmed, sh.config.alarms.axle_limit()).svg()
+        });
+        (result, estimate_s, plot)
     })
     .await;
-    let (result, estimate_s) = weighed.unwrap_or_else(|e| {
+    let (result, estimate_s, plot) = weighed.unwrap_or_else(|e| {
         let why = format!("the estimator failed: {e}");
         tracing::error!(pass_id = %p.recording.pass_id, "{why}");
         (
             unweighed(&shared.config.weighing(), &p, closed_ns, why),
             0.0,
+            None,
         )
     });
     if let Some(why) = &result.not_weighed {
@@ -159,6 +170,7 @@ async fn weigh(
     keep_drift(shared, &result).await;
     Weighed {
         result,
+        plot,
         pass: Some(p),
         closed_at,
         estimate_s,
@@ -280,7 +292,12 @@ pub(super) async fn publish(shared: &Arc<Shared>, result: &PassResult) {
 
 /// Writes the raw pass with its result (to `.partial`, synced, renamed), then names the
 /// file in the store; a recording that fails is cleared there.
-async fn record(shared: &Arc<Shared>, p: Arc<AssembledPass>, result: PassResult) {
+async fn record(
+    shared: &Arc<Shared>,
+    p: Arc<AssembledPass>,
+    result: PassResult,
+    plot: Option<String>,
+) {
     let id = result.pass_id.clone();
     let file = recording_file(&id);
     let path = shared.recordings.join(&file);
@@ -292,6 +309,19 @@ async fn record(shared: &Arc<Shared>, p: Arc<AssembledPass>, result: PassResult)
     .await
     .map_err(|e| e.to_string())
     .and_then(|w| w.map_err(|e| e.to_string()));
+    // The plot beside it, before the store names the recording: once the recording is
+    // served, so is its plot.
+    if let (Ok(_), Some(svg)) = (&written, plot) {
+        let path = shared.recordings.join(plot_file(&id));
+        let drawn = tokio::task::spawn_blocking(move || write_whole(&path, svg.as_bytes())).await;
+        match drawn
+            .map_err(|e| e.to_string())
+            .and_then(|w| w.map_err(|e| e.to_string()))
+        {
+            Ok(()) => shared.output("plot", Ok(())),
+            Err(e) => output_failed(shared, "plot", &id, &e),
+        }
+    }
     let pid = id.clone();
     let named = match written {
         Ok(bytes) => {
@@ -315,6 +345,16 @@ async fn record(shared: &Arc<Shared>, p: Arc<AssembledPass>, result: PassResult)
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());
     }
+}
+
+/// Writes `bytes` to `path` whole: to `.partial`, synced, renamed.
+fn write_whole(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let partial = path.with_extension("partial");
+    let mut f = std::fs::File::create(&partial)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    std::fs::rename(&partial, path)
 }
 
 /// An output that failed: logged, counted, and kept for `/health`.

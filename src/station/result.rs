@@ -175,3 +175,8 @@ pub struct BasisStatus {
 pub fn recording_file(pass_id: &str) -> String {
     format!("{pass_id}.mcap")
 }
+
+/// File name of a pass's plot (SVG), beside its recording.
+pub fn plot_file(pass_id: &str) -> String {
+    format!("{pass_id}.svg")
+}

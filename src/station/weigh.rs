@@ -10,7 +10,7 @@ use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
 use crate::estimate::basis::BasisBank;
-use crate::estimate::{estimate, EstimatorConfig};
+use crate::estimate::{estimate_with_fits, ChannelFit, EstimatorConfig};
 use crate::layout::LayoutSection;
 use crate::pass::PassRecording;
 
@@ -26,13 +26,15 @@ pub struct Weighing<'a> {
 }
 
 /// Weighs one closed pass: channel health, the estimate on the healthy points, alarms.
+/// Also gives each healthy channel's rows and fit (for the pass's plot) and the estimate's
+/// time, s.
 pub fn weigh_pass(
     config: &Weighing,
     bank: &BasisBank,
     p: &AssembledPass,
     closed_ns: u64,
     tracked: &Sensitivities,
-) -> (PassResult, f64) {
+) -> (PassResult, f64, Vec<ChannelFit>) {
     let faults = channel_faults(p, config.alarms);
     let mut excluded: Vec<String> = faults.iter().map(|f| f.point.clone()).collect();
     excluded.sort();
@@ -54,6 +56,7 @@ pub fn weigh_pass(
         .collect();
     let started = Instant::now();
     let mut estimated: Option<PassRecording> = None;
+    let mut fits = Vec::new();
     let no_signal = p
         .flags
         .iter()
@@ -79,8 +82,9 @@ pub fn weigh_pass(
         if config.drift.enabled && config.drift.apply {
             drift::correct(rec.to_mut(), tracked);
         }
-        match estimate(bank, &rec, config.estimator) {
-            Ok(e) => {
+        match estimate_with_fits(bank, &rec, config.estimator) {
+            Ok((e, f)) => {
+                fits = f;
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
                     estimated = Some(rec.into_owned());
@@ -144,7 +148,7 @@ pub fn weigh_pass(
         drift: updates,
         ..unweighed(config, p, closed_ns, String::new())
     };
-    (result, estimate_s)
+    (result, estimate_s, fits)
 }
 
 /// The result of a pass that could not be weighed at all.

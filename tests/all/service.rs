@@ -559,6 +559,19 @@ async fn the_pages_show_the_passes_and_their_alarms(
     assert!(
         one.contains("overloaded") && one.contains(&format!("/passes/{}/recording", r2.pass_id))
     );
+    // The pass drawn, beside its recording.
+    station.recording(&r2.pass_id).await;
+    let (code, head, svg) =
+        http_get_with_head(station.http, &format!("/passes/{}/plot.svg", r2.pass_id)).await;
+    let svg = String::from_utf8(svg).unwrap();
+    assert_eq!(code, 200, "{svg}");
+    assert!(head.contains("content-type: image/svg+xml"), "{head}");
+    assert_eq!(svg.matches("data-alarmed=\"true\"").count(), 8);
+    let channels = r2.estimate.as_ref().unwrap().fit.offsets_ue.len() * 2;
+    assert_eq!(svg.matches("<polyline").count(), 3 * channels);
+    assert!(one.contains(&format!("src=\"/passes/{}/plot.svg\"", r2.pass_id)));
+    let (code, _) = station.get("/passes/demo-999999/plot.svg").await;
+    assert_eq!(code, 404);
     let alarms = page(station, "/ui/alarms").await;
     assert_eq!(alarms.matches("wheel loads unbalanced").count(), 4);
     assert_eq!(alarms.matches(") overloaded: ").count(), 4);
@@ -1062,10 +1075,18 @@ fn retention_deletes_the_oldest_recordings_beyond_the_size_limit() {
             .unwrap();
     }
     std::fs::write(dir.path().join("notes.txt"), "kept").unwrap();
+    // Plots count with their recordings and go with them: 5000 bytes against 2500.
+    for k in [1, 3] {
+        std::fs::write(dir.path().join(format!("demo-{k}.svg")), vec![b' '; 500]).unwrap();
+    }
     let gone = service::expired_recordings(dir.path(), 0.0, 2500);
-    let ids: Vec<&str> = gone.iter().map(|(id, _)| id.as_str()).collect();
-    assert_eq!(ids, ["demo-1", "demo-2"]);
-    assert!(dir.path().join("demo-3.mcap").exists() && dir.path().join("notes.txt").exists());
+    assert_eq!(
+        gone,
+        [("demo-1".to_string(), 1500), ("demo-2".to_string(), 1000)]
+    );
+    assert!(!dir.path().join("demo-1.svg").exists());
+    assert!(dir.path().join("demo-3.mcap").exists() && dir.path().join("demo-3.svg").exists());
+    assert!(dir.path().join("notes.txt").exists());
     // By age: files from 2027 are more than a day old only in the future, so nothing goes;
     // a retention of a day removes a file dated in 1970.
     assert!(service::expired_recordings(dir.path(), 1.0, 0).is_empty());

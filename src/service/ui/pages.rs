@@ -288,6 +288,13 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
         body.push_str("<h2>Wheel loads</h2>\n");
         let alarmed: BTreeSet<usize> = r.alarms.iter().filter_map(Alarm::axle).collect();
         body.push_str(&train_diagram(e, &alarmed, axle_limit_t).svg());
+        let _ = writeln!(
+            body,
+            "<p><a href=\"/passes/{id}/plot.svg\">The pass drawn</a> (SVG, for reports): the \
+             diagram and every channel's strain against the fitted model.</p>\n\
+             <h2>Signals</h2>\n<img class=\"plot\" src=\"/passes/{id}/plot.svg\" \
+             alt=\"Every channel's measured strain, the fitted model and the residual\">"
+        );
         body.push_str(&axle_table(e));
         body.push_str(&vehicle_table(e));
         let f = &e.fit;

@@ -19,6 +19,7 @@ use super::ingest::Closed;
 use super::retention;
 use super::shared::{now_ns, Shared};
 use crate::estimate::basis::BasisBank;
+use crate::estimate::ChannelFit;
 use crate::io::plot::pass::pass_figure;
 use crate::io::recording::{write_pass_with_result, ResultMessage, WriteOptions};
 use crate::io::store::{PassRow, PassSummary};
@@ -39,8 +40,9 @@ const MAX_WAITING_RAW: usize = 8;
 /// A weighed pass on its way out.
 struct Weighed {
     result: PassResult,
-    /// The pass drawn (SVG), written beside its recording.
-    plot: Option<String>,
+    /// Each channel's rows and fit, for the pass's plot (drawn with the recording, after
+    /// the result is out).
+    fits: Vec<ChannelFit>,
     /// The raw pass, for its recording (`None` once dropped while waiting).
     pass: Option<Arc<AssembledPass>>,
     closed_at: Instant,
@@ -107,7 +109,7 @@ async fn deliver(shared: &Arc<Shared>, waiting: &mut VecDeque<Weighed>) {
         }
         .emit(&shared.metrics);
         match w.pass {
-            Some(p) if w.result.recording.is_some() => record(shared, p, w.result, w.plot).await,
+            Some(p) if w.result.recording.is_some() => record(shared, p, w.result, w.fits).await,
             _ => {}
         }
         retention::expire(shared).await;
@@ -142,22 +144,16 @@ async fn weigh(
     let (sh, bk, held) = (shared.clone(), bank.clone(), p.clone());
     let tracked = shared.drift.lock().map(|d| d.clone()).unwrap_or_default();
     let weighed = tokio::task::spawn_blocking(move || {
-        let (result, estimate_s, fits) =
-            weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked);
-        let plot = result.estimate.as_ref().map(|e| {
-            let alarmed = result.alarms.iter().filter_map(Alarm::axle).collect();
-            pass_figure(e, &fits, &alarmed, sh.config.alarms.axle_limit()).svg()
-        });
-        (result, estimate_s, plot)
+        weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked)
     })
     .await;
-    let (result, estimate_s, plot) = weighed.unwrap_or_else(|e| {
+    let (result, estimate_s, fits) = weighed.unwrap_or_else(|e| {
         let why = format!("the estimator failed: {e}");
         tracing::error!(pass_id = %p.recording.pass_id, "{why}");
         (
             unweighed(&shared.config.weighing(), &p, closed_ns, why),
             0.0,
-            None,
+            Vec::new(),
         )
     });
     if let Some(why) = &result.not_weighed {
@@ -170,7 +166,7 @@ async fn weigh(
     keep_drift(shared, &result).await;
     Weighed {
         result,
-        plot,
+        fits,
         pass: Some(p),
         closed_at,
         estimate_s,
@@ -296,32 +292,31 @@ async fn record(
     shared: &Arc<Shared>,
     p: Arc<AssembledPass>,
     result: PassResult,
-    plot: Option<String>,
+    fits: Vec<ChannelFit>,
 ) {
     let id = result.pass_id.clone();
     let file = recording_file(&id);
     let path = shared.recordings.join(&file);
-    let written = tokio::task::spawn_blocking(move || {
-        let message = ResultMessage::new(&result, result.closed_ns)?;
-        write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))
-            .map(|()| std::fs::metadata(&path).map_or(0, |md| md.len()))
-    })
-    .await
-    .map_err(|e| e.to_string())
-    .and_then(|w| w.map_err(|e| e.to_string()));
-    // The plot beside it, before the store names the recording: once the recording is
-    // served, so is its plot.
-    if let (Ok(_), Some(svg)) = (&written, plot) {
-        let path = shared.recordings.join(plot_file(&id));
-        let drawn = tokio::task::spawn_blocking(move || write_whole(&path, svg.as_bytes())).await;
-        match drawn
+    let plot = shared.recordings.join(plot_file(&id));
+    let limit = shared.config.alarms.axle_limit();
+    // The plot first, then the recording: once the recording is served, so is its plot.
+    let outputs = tokio::task::spawn_blocking(move || {
+        let drawn = result.estimate.as_ref().map(|e| {
+            let alarmed = result.alarms.iter().filter_map(Alarm::axle).collect();
+            let svg = pass_figure(e, &fits, &alarmed, limit).svg();
+            write_whole(&plot, svg.as_bytes()).map_err(|e| e.to_string())
+        });
+        let written = ResultMessage::new(&result, result.closed_ns)
             .map_err(|e| e.to_string())
-            .and_then(|w| w.map_err(|e| e.to_string()))
-        {
-            Ok(()) => shared.output("plot", Ok(())),
-            Err(e) => output_failed(shared, "plot", &id, &e),
-        }
-    }
+            .and_then(|message| {
+                write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))
+                    .map_err(|e| e.to_string())
+            })
+            .map(|()| std::fs::metadata(&path).map_or(0, |md| md.len()));
+        (written, drawn)
+    })
+    .await;
+    let (written, drawn) = outputs.unwrap_or_else(|e| (Err(e.to_string()), None));
     let pid = id.clone();
     let named = match written {
         Ok(bytes) => {
@@ -345,12 +340,19 @@ async fn record(
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());
     }
+    match drawn {
+        Some(Ok(())) => shared.output("plot", Ok(())),
+        Some(Err(e)) => output_failed(shared, "plot", &id, &e),
+        None => {}
+    }
 }
 
 /// Writes `bytes` to `path` whole: to `.partial`, synced, renamed.
 fn write_whole(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
-    let partial = path.with_extension("partial");
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = std::path::PathBuf::from(partial);
     let mut f = std::fs::File::create(&partial)?;
     f.write_all(bytes)?;
     f.sync_all()?;

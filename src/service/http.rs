@@ -193,10 +193,7 @@ async fn plot(State(s): Station, Path(id): Path<String>) -> Result<Response, Api
                 header::CONTENT_TYPE,
                 header::HeaderValue::from_static("image/svg+xml"),
             );
-            h.insert(
-                header::CONTENT_SECURITY_POLICY,
-                header::HeaderValue::from_static(super::ui::CONTENT_SECURITY_POLICY),
-            );
+            super::ui::secure(h);
             Ok(r)
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(ApiError::not_found(format!(

@@ -3,22 +3,8 @@
 
 use std::fmt::Write;
 
-/// `s` with the five characters that carry meaning in HTML text and attribute values
-/// replaced by their entities.
-pub fn escape(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&#39;"),
-            _ => out.push(c),
-        }
-    }
-    out
-}
+/// The figures' escaping serves the pages too (the same five entities).
+pub use crate::io::plot::figure::escape;
 
 /// A time in ns since the Unix epoch as UTC, to the second (RFC 3339).
 pub fn time(ns: u64) -> String {

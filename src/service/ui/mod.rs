@@ -64,7 +64,8 @@ fn html(status: StatusCode, body: String) -> Response {
     r
 }
 
-fn secure(h: &mut axum::http::HeaderMap) {
+/// The security headers of every UI answer and of the pass plots.
+pub(super) fn secure(h: &mut axum::http::HeaderMap) {
     h.insert(
         header::CONTENT_SECURITY_POLICY,
         HeaderValue::from_static(CONTENT_SECURITY_POLICY),

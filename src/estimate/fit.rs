@@ -900,6 +900,7 @@ fn weigh(
         timing,
         cutoff_hz: cutoff,
         speed_mps: msg.speed_mps,
+        acceleration_mps2: traj.first().map_or(0.0, |t| t.a),
         axle_count: n,
         vehicles,
         train_load_kn,

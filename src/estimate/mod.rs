@@ -407,6 +407,11 @@ pub struct PassEstimate {
     pub cutoff_hz: Option<f64>,
     /// Speed in the axle message, m/s.
     pub speed_mps: f64,
+    /// The train's acceleration through the site along its direction of travel, m/s²
+    /// (negative: braking), as the timing fitted it over the axle passages (0 with
+    /// `constant` timing, or with one axle on one detector).
+    #[serde(default)]
+    pub acceleration_mps2: f64,
     pub axle_count: usize,
     pub axles: Vec<AxleEstimate>,
     pub vehicles: Vec<VehicleEstimate>,

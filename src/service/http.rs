@@ -15,7 +15,7 @@ use axum::routing::get;
 use axum::{Json, Router};
 use schemars::JsonSchema;
 use serde::Serialize;
-use serde_json::json;
+use serde_json::{json, Value};
 
 use super::params::{listing, Listing};
 use super::shared::Shared;
@@ -85,9 +85,15 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/alarms", get(alarms))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
+        .route("/foxglove-layout.json", get(foxglove_layout))
         .merge(super::ui::routes())
         .fallback(|| async { ApiError::not_found("no such resource") })
         .with_state(shared)
+}
+
+/// `GET /foxglove-layout.json`: the layout that opens this station's recordings in Foxglove.
+async fn foxglove_layout(State(s): Station) -> Json<Value> {
+    Json(super::schemas::foxglove_layout(&s.config.layout))
 }
 
 async fn health(State(s): Station) -> (StatusCode, Json<Health>) {
@@ -313,6 +319,8 @@ pub fn openapi_document() -> serde_json::Value {
                 "responses": { "200": json_body(&alarms, "Alarms."), "400": bad } } },
             "/metrics": { "get": { "summary": "Prometheus metrics (text format 0.0.4).", "responses": {
                 "200": { "description": "Counters, gauges and histograms.", "content": { "text/plain": { "schema": { "type": "string" } } } } } } },
+            "/foxglove-layout.json": { "get": { "summary": "The Foxglove layout for this station's pass recordings: every channel's strain against the fit, the residuals, the axles and the result.", "responses": {
+                "200": { "description": "A Foxglove layout (import it from Foxglove's layout menu).", "content": { "application/json": { "schema": { "type": "object" } } } } } } },
             "/openapi.json": { "get": { "summary": "This document.", "responses": {
                 "200": { "description": "OpenAPI 3.1.", "content": { "application/json": { "schema": { "type": "object" } } } } } } }
         },
@@ -337,6 +345,7 @@ mod tests {
             "/alarms",
             "/metrics",
             "/openapi.json",
+            "/foxglove-layout.json",
         ] {
             assert!(doc["paths"][path]["get"].is_object(), "{path}");
         }

@@ -10,6 +10,7 @@ use super::bus::{StrainBatchIn, TrainIn};
 pub use crate::io::recording::schema_file_text as file_text;
 use crate::io::recording::MessageSchema;
 use crate::io::store::PassSummary;
+use crate::layout::LayoutSection;
 use crate::station::result::{AlarmMessage, PassResult, StatusMessage};
 
 fn schema<T: JsonSchema>() -> Value {
@@ -31,4 +32,18 @@ pub fn all() -> Vec<(&'static str, Value)> {
     ];
     all.extend(MessageSchema::ALL.map(|s| (s.file_name(), s.schema())));
     all
+}
+
+/// The Foxglove layout for the recordings of a station laid out as `layout`.
+pub fn foxglove_layout(layout: &LayoutSection) -> Value {
+    let points: Vec<&str> = layout.points.iter().map(|p| p.id.as_str()).collect();
+    crate::io::recording::foxglove::layout(&points)
+}
+
+/// The Foxglove layout for the embedded default station: the copy committed as
+/// `docs/foxglove/pass-layout.json`.
+pub fn default_foxglove_layout() -> Value {
+    let config = super::config::StationConfig::from_layers(&[], std::iter::empty())
+        .expect("the embedded configuration is valid");
+    foxglove_layout(&config.layout)
 }

@@ -21,7 +21,9 @@ use super::shared::{now_ns, Shared};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::ChannelFit;
 use crate::io::plot::pass::pass_figure;
-use crate::io::recording::{write_pass_with_result, ResultMessage, WriteOptions};
+use crate::io::recording::{
+    write_pass_with_result, ChannelFitPayload, ResultMessage, WriteOptions,
+};
 use crate::io::store::{PassRow, PassSummary};
 use crate::station::alarms::Alarm;
 use crate::station::events::Event;
@@ -306,7 +308,10 @@ async fn record(
             let svg = pass_figure(e, &fits, &alarmed, limit).svg();
             write_whole(&plot, svg.as_bytes()).map_err(|e| e.to_string())
         });
+        let origin = p.raw.train.first_axle_time_ns;
+        let fit = |f| ChannelFitPayload::new(&result.station, &result.pass_id, origin, f);
         let written = ResultMessage::new(&result, result.closed_ns)
+            .map(|m| m.with_fits(fits.iter().map(fit).collect()))
             .map_err(|e| e.to_string())
             .and_then(|message| {
                 write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))

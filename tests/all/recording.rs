@@ -216,10 +216,14 @@ fn file_embeds_schemas_channel_metadata_and_header() {
         assert_eq!(s.encoding, "jsonschema");
         schemas.insert(s.name.clone(), String::from_utf8(s.data.to_vec()).unwrap());
     }
+    // A raw pass has no fits: the `/fit` schema is only in a station recording.
     assert_eq!(schemas.len(), 4);
     for s in MessageSchema::ALL {
-        assert_eq!(schemas[s.name()], s.text(), "{}", s.name());
+        if s != MessageSchema::ChannelFit {
+            assert_eq!(schemas[s.name()], s.text(), "{}", s.name());
+        }
     }
+    assert!(!schemas.contains_key(MessageSchema::ChannelFit.name()));
     assert_eq!(MessageSchema::PassHeader.name(), "railwim.PassHeader");
     assert_eq!(MessageSchema::Train.name(), "railwim.Train");
     assert_eq!(MessageSchema::Truth.name(), "railwim.Truth");

@@ -2,6 +2,7 @@
 //! mode, explicit endpoints, no scouting), a real SQLite store and recordings in a
 //! temporary directory, real HTTP on loopback.
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
@@ -572,6 +573,12 @@ async fn the_pages_show_the_passes_and_their_alarms(
     assert!(one.contains(&format!("src=\"/passes/{}/plot.svg\"", r2.pass_id)));
     let (code, _) = station.get("/passes/demo-999999/plot.svg").await;
     assert_eq!(code, 404);
+    assert!(one.contains(&format!(
+        "data-fact=\"acceleration\">{:+.3} m/s²",
+        est.acceleration_mps2
+    )));
+    assert!(one.contains("href=\"/foxglove-layout.json\""));
+    the_recording_opens_in_foxglove(station, r2).await;
     let alarms = page(station, "/ui/alarms").await;
     assert_eq!(alarms.matches("wheel loads unbalanced").count(), 4);
     assert_eq!(alarms.matches(") overloaded: ").count(), 4);
@@ -593,6 +600,134 @@ async fn the_pages_show_the_passes_and_their_alarms(
             "{path}"
         );
     }
+}
+
+/// A station recording of a weighed pass opens in Foxglove with the station's layout: one
+/// `/fit` message per channel, valid under its embedded schema, at the time of its first
+/// row and within the channel's samples, `residual = measured − fitted`; and every path of
+/// the served layout names a topic of the recording and an array in its message.
+async fn the_recording_opens_in_foxglove(station: &Station, r: &PassResult) {
+    let bytes = station.recording(&r.pass_id).await;
+    let raw = read_pass_from_bytes(&bytes).expect("read_pass ignores the fits");
+    let mut first: BTreeMap<String, Value> = BTreeMap::new();
+    let mut fits = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = m.channel.topic.clone();
+        let v: Value = serde_json::from_slice(&m.data).unwrap();
+        if topic.starts_with("/fit/") {
+            let embedded = m.channel.schema.as_ref().unwrap();
+            assert_eq!(embedded.name, "railwim.ChannelFit");
+            let schema: Value = serde_json::from_slice(&embedded.data).unwrap();
+            crate::recording::validate(&schema, &schema, &v, &topic)
+                .unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(m.log_time, v["start_ns"].as_u64().unwrap(), "{topic}");
+            assert_fit_within_its_channel(&raw, &v);
+            fits += 1;
+        }
+        assert!(
+            first.insert(topic.clone(), v).is_none() || !topic.starts_with("/fit/"),
+            "{topic}: one message per channel"
+        );
+    }
+    assert_eq!(fits, raw.channels.len(), "a fit for every channel");
+    let mut without = std::io::Cursor::new(Vec::new());
+    railwim::io::recording::write_pass_to(&mut without, &raw, &Default::default()).unwrap();
+    println!(
+        "recording {} bytes; the raw pass alone {} bytes",
+        bytes.len(),
+        without.get_ref().len()
+    );
+    for c in &raw.channels {
+        assert!(first.contains_key(&format!("/fit/{}/{}", c.point, c.side)));
+    }
+
+    let (code, layout) = station.get_json("/foxglove-layout.json").await;
+    assert_eq!(code, 200);
+    let panels = layout["configById"].as_object().unwrap();
+    let points: std::collections::BTreeSet<&str> =
+        raw.channels.iter().map(|c| c.point.as_str()).collect();
+    for p in &points {
+        assert!(panels.contains_key(&format!("Plot!fit-{p}")), "{p}");
+    }
+    let mut paths = 0;
+    for (id, panel) in panels {
+        let plotted = panel["paths"].as_array().into_iter().flatten();
+        for path in plotted.map(|s| &s["value"]).chain(panel.get("topicPath")) {
+            let path = path.as_str().unwrap();
+            // `topic`, `topic.a.b` or `"topic".a.b`, with `[:]` for an array's elements.
+            let (topic, field) = match path.strip_prefix('"') {
+                Some(rest) => rest.split_once("\".").map(|(t, f)| (t, Some(f))).unwrap(),
+                None => path
+                    .split_once('.')
+                    .map_or((path, None), |(t, f)| (t, Some(f))),
+            };
+            let message = first
+                .get(topic)
+                .unwrap_or_else(|| panic!("{id}: {path}: no topic {topic}"));
+            if let Some(field) = field {
+                let field = field.strip_suffix("[:]").unwrap_or(field);
+                let value = field.split('.').fold(message, |v, f| &v[f]);
+                let n = value.as_array().map_or(0, |a| a.len());
+                assert!(n > 0, "{id}: {path}: not a non-empty array");
+            }
+            paths += 1;
+        }
+    }
+    assert_eq!(
+        paths,
+        6 * points.len() + 2,
+        "4 plotted and 2 residuals per point, the table and the raw result"
+    );
+}
+
+/// The fit's rows lie within its channel's samples, and its residual is measured − fitted.
+fn assert_fit_within_its_channel(raw: &PassRecording, fit: &Value) {
+    let c = raw
+        .channels
+        .iter()
+        .find(|c| c.point == fit["point"] && c.side.to_string() == fit["side"])
+        .expect("the fit's channel");
+    let rows = |k: &str| -> Vec<f64> {
+        let a = fit[k].as_array().unwrap();
+        a.iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let (measured, fitted, residual) = (rows("measured"), rows("fitted"), rows("residual"));
+    assert!(measured.len() > 10 && fitted.len() == measured.len());
+    assert_eq!(residual.len(), measured.len());
+    for k in 0..measured.len() {
+        let scale = measured[k].abs().max(fitted[k].abs()).max(1.0);
+        // Each rounded to 0.001 µε, then to an f32.
+        let err = (residual[k] - (measured[k] - fitted[k])).abs();
+        assert!(err <= 1.5e-3 + 1e-6 * scale, "row {k}: {err}");
+    }
+    let start = fit["start_ns"].as_u64().unwrap() as f64;
+    let span = measured.len() as f64 * 1e9 / fit["rate_hz"].as_f64().unwrap();
+    let end_ns = c.start_ns as f64 + c.samples.len() as f64 * 1e9 / c.sample_rate_hz;
+    assert!(
+        start >= c.start_ns as f64 && start + span <= end_ns + 1e6,
+        "{} {}: rows {start}..{} outside the samples {}..{end_ns}",
+        c.point,
+        c.side,
+        start + span,
+        c.start_ns
+    );
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    let share = rms(&residual) / rms(&measured);
+    println!(
+        "{} {}: {} rows, residual {:.2} % of the strain (rms)",
+        c.point,
+        c.side,
+        measured.len(),
+        100.0 * share
+    );
+    // The noise of the fixture and the model's error: 4.3–4.6 % on these passes.
+    assert!(
+        share < 0.1,
+        "{} {}: the fit does not follow",
+        c.point,
+        c.side
+    );
 }
 
 /// Publishes raw bytes with an encoding on a key.
@@ -1003,6 +1138,22 @@ fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
     store.reserve_pass_numbers("demo", 50).unwrap();
     assert_eq!(store.next_pass_number("demo").unwrap(), 120);
     assert_eq!(store.next_pass_number("other").unwrap(), 1);
+}
+
+#[test]
+fn the_committed_foxglove_layout_is_the_generated_one() {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("docs/foxglove")
+        .join(railwim::io::recording::foxglove::LAYOUT_FILE);
+    let committed = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{}: {e} (run `cargo run -- schemas`)", path.display()));
+    let layout = railwim::service::schemas::default_foxglove_layout();
+    assert_eq!(
+        committed,
+        railwim::service::schemas::file_text(&layout),
+        "{} is out of date: run `cargo run -- schemas`",
+        path.display()
+    );
 }
 
 #[test]

@@ -16,7 +16,11 @@
 //! - `/pass`: one header message (format version, station, pass id, channel list);
 //! - `/train`: one speed/axle message;
 //! - `/truth`: one ground-truth message, simulated passes only;
-//! - `/strain/<point>/<side>`: the channel's samples in batches, `seq` 0, 1, 2, ...
+//! - `/strain/<point>/<side>`: the channel's samples in batches, `seq` 0, 1, 2, ...;
+//! - `/result` and `/fit/<point>/<side>`: the station's result and each channel's fit,
+//!   station recordings only.
+//!
+//! `foxglove` makes the Foxglove layout that opens a recording ready to read.
 //!
 //! The full specification is `docs/formats.md`; the schemas it refers to are the generated
 //! copies in `docs/schemas/recording-*.schema.json` (`railwim schemas`).
@@ -25,14 +29,15 @@ use std::path::PathBuf;
 
 use crate::pass::Side;
 
+pub mod foxglove;
 mod payload;
 mod read;
 mod schema;
 mod write;
 
 pub use payload::{
-    pass_header, strain_batches, train_payload, truth_payload, HeaderChannel, PassHeader,
-    StrainBatch, TrainPayload, TruthPayload,
+    pass_header, strain_batches, train_payload, truth_payload, ChannelFitPayload, HeaderChannel,
+    PassHeader, StrainBatch, TrainPayload, TruthPayload,
 };
 pub use read::{read_pass, read_pass_from_bytes, read_result};
 pub use schema::{file_text as schema_file_text, MessageSchema};
@@ -63,10 +68,16 @@ pub const PASS_HEADER_SCHEMA_NAME: &str = "railwim.PassHeader";
 pub const TRAIN_SCHEMA_NAME: &str = "railwim.Train";
 pub const TRUTH_SCHEMA_NAME: &str = "railwim.Truth";
 pub const STRAIN_BATCH_SCHEMA_NAME: &str = "railwim.StrainBatch";
+pub const CHANNEL_FIT_SCHEMA_NAME: &str = "railwim.ChannelFit";
 
 /// The topic of a strain channel: `/strain/<point>/<side>`.
 pub fn strain_topic(point: &str, side: Side) -> String {
     format!("/strain/{point}/{side}")
+}
+
+/// The topic of a channel's fit in a station recording: `/fit/<point>/<side>`.
+pub fn fit_topic(point: &str, side: Side) -> String {
+    format!("/fit/{point}/{side}")
 }
 
 /// Everything that can go wrong writing or reading a pass recording.

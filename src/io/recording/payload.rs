@@ -1,6 +1,7 @@
 //! The JSON payloads of a pass recording's topics: the serde types of `/pass`
 //! ([`PassHeader`]), `/train` ([`TrainPayload`]), `/truth` ([`TruthPayload`]) and
-//! `/strain/<point>/<side>` ([`StrainBatch`]), and how a [`PassRecording`] maps to them.
+//! `/strain/<point>/<side>` ([`StrainBatch`]), a station recording's `/fit/<point>/<side>`
+//! ([`ChannelFitPayload`]), and how a [`PassRecording`] maps to them.
 //!
 //! The doc comments of these types are the descriptions in the JSON Schemas embedded in
 //! every file (`schemars` derives the schemas from them, see `schema.rs`): they say what
@@ -10,9 +11,10 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    strain_topic, FORMAT_VERSION, PASS_HEADER_SCHEMA_NAME, STRAIN_BATCH_SCHEMA_NAME,
-    TRAIN_SCHEMA_NAME, TRUTH_SCHEMA_NAME,
+    fit_topic, strain_topic, CHANNEL_FIT_SCHEMA_NAME, FORMAT_VERSION, PASS_HEADER_SCHEMA_NAME,
+    STRAIN_BATCH_SCHEMA_NAME, TRAIN_SCHEMA_NAME, TRUTH_SCHEMA_NAME,
 };
+use crate::estimate::ChannelFit;
 use crate::pass::{GroundTruth, PassRecording, Side, TrainMessage};
 
 /// Header of a railwim pass recording (the `/pass` message): format version and the strain
@@ -96,6 +98,74 @@ impl StrainBatch {
     pub fn topic(&self) -> String {
         strain_topic(&self.point, self.side)
     }
+}
+
+/// One channel's fit in a station recording (a `/fit/<point>/<side>` message): the rows the
+/// estimator fitted (the channel's strain after its gain and zero, averaged over blocks of
+/// travel), the fitted model and the residual, for plotting: Foxglove's Plot panel draws
+/// them against the row index (the shipped layout does).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[schemars(title = CHANNEL_FIT_SCHEMA_NAME)]
+pub struct ChannelFitPayload {
+    /// Station identifier.
+    pub station: String,
+    /// Pass identifier, unique at the station.
+    pub pass_id: String,
+    /// Measure point identifier, e.g. `m1`.
+    pub point: String,
+    /// Rail side.
+    pub side: Side,
+    /// Time of row 0, ns since the Unix epoch; row k is at `start_ns + k · 10⁹ / rate_hz`.
+    pub start_ns: u64,
+    /// Rows per second, Hz.
+    #[schemars(extend("exclusiveMinimum" = 0))]
+    pub rate_hz: f64,
+    /// The strain the estimator fitted, µε to 0.001 µε, one value per row (`null`: not
+    /// finite).
+    #[schemars(with = "Vec<Option<f32>>")]
+    pub measured: Vec<f32>,
+    /// The fitted model (the wheel loads' elementary functions and the channel's zero), µε.
+    #[schemars(with = "Vec<Option<f32>>")]
+    pub fitted: Vec<f32>,
+    /// `measured − fitted` (before rounding), µε.
+    #[schemars(with = "Vec<Option<f32>>")]
+    pub residual: Vec<f32>,
+}
+
+impl ChannelFitPayload {
+    /// The `/fit` message of `fit`, a channel of the pass `pass_id` whose first axle passed
+    /// the detector at `first_axle_time_ns` (the fit's time origin).
+    pub fn new(station: &str, pass_id: &str, first_axle_time_ns: u64, fit: &ChannelFit) -> Self {
+        let start = first_axle_time_ns as i128 + (fit.start_s * 1e9).round() as i128;
+        let single = |v: &[f64]| v.iter().map(|&x| to_nano_strain(x)).collect();
+        ChannelFitPayload {
+            station: station.to_string(),
+            pass_id: pass_id.to_string(),
+            point: fit.point.clone(),
+            side: fit.side,
+            start_ns: start.clamp(0, u64::MAX as i128) as u64,
+            rate_hz: fit.rate_hz,
+            measured: single(&fit.measured),
+            fitted: single(&fit.fitted),
+            residual: fit
+                .measured
+                .iter()
+                .zip(&fit.fitted)
+                .map(|(y, f)| to_nano_strain(y - f))
+                .collect(),
+        }
+    }
+
+    /// The MCAP topic of this fit: `/fit/<point>/<side>`.
+    pub fn topic(&self) -> String {
+        fit_topic(&self.point, self.side)
+    }
+}
+
+/// A strain in µε rounded to 0.001 µε, far below a gauge's resolution and the noise, so
+/// that the JSON holds a few digits, not the nine of an `f32`'s shortest form.
+fn to_nano_strain(x: f64) -> f32 {
+    ((x * 1e3).round() / 1e3) as f32
 }
 
 /// Speed/axle message from the wheel detectors (the `/train` message): speed, axle count

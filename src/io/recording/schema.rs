@@ -12,12 +12,13 @@ use std::sync::LazyLock;
 use schemars::JsonSchema;
 use serde_json::Value;
 
-use super::payload::{PassHeader, StrainBatch, TrainPayload, TruthPayload};
+use super::payload::{ChannelFitPayload, PassHeader, StrainBatch, TrainPayload, TruthPayload};
 use super::{
-    PASS_HEADER_SCHEMA_NAME, STRAIN_BATCH_SCHEMA_NAME, TRAIN_SCHEMA_NAME, TRUTH_SCHEMA_NAME,
+    CHANNEL_FIT_SCHEMA_NAME, PASS_HEADER_SCHEMA_NAME, STRAIN_BATCH_SCHEMA_NAME, TRAIN_SCHEMA_NAME,
+    TRUTH_SCHEMA_NAME,
 };
 
-/// One of the four railwim message schemas of a recording.
+/// One of the railwim message schemas of a recording.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MessageSchema {
     /// `/pass`: [`PassHeader`].
@@ -28,15 +29,18 @@ pub enum MessageSchema {
     Truth,
     /// `/strain/<point>/<side>`: [`StrainBatch`].
     StrainBatch,
+    /// `/fit/<point>/<side>` (station recordings): [`ChannelFitPayload`].
+    ChannelFit,
 }
 
 impl MessageSchema {
     /// Every message schema, in the order of `docs/formats.md`.
-    pub const ALL: [MessageSchema; 4] = [
+    pub const ALL: [MessageSchema; 5] = [
         MessageSchema::PassHeader,
         MessageSchema::Train,
         MessageSchema::Truth,
         MessageSchema::StrainBatch,
+        MessageSchema::ChannelFit,
     ];
 
     /// The name stored in the MCAP schema record, e.g. `railwim.PassHeader` (also the
@@ -47,6 +51,7 @@ impl MessageSchema {
             MessageSchema::Train => TRAIN_SCHEMA_NAME,
             MessageSchema::Truth => TRUTH_SCHEMA_NAME,
             MessageSchema::StrainBatch => STRAIN_BATCH_SCHEMA_NAME,
+            MessageSchema::ChannelFit => CHANNEL_FIT_SCHEMA_NAME,
         }
     }
 
@@ -57,6 +62,7 @@ impl MessageSchema {
             MessageSchema::Train => "recording-train.schema.json",
             MessageSchema::Truth => "recording-truth.schema.json",
             MessageSchema::StrainBatch => "recording-strain-batch.schema.json",
+            MessageSchema::ChannelFit => "recording-channel-fit.schema.json",
         }
     }
 
@@ -67,13 +73,14 @@ impl MessageSchema {
             MessageSchema::Train => generate::<TrainPayload>(),
             MessageSchema::Truth => generate::<TruthPayload>(),
             MessageSchema::StrainBatch => generate::<StrainBatch>(),
+            MessageSchema::ChannelFit => generate::<ChannelFitPayload>(),
         }
     }
 
     /// The schema text embedded in every file, byte for byte the committed copy
     /// ([`file_text`] of [`Self::schema`]); generated once.
     pub fn text(self) -> &'static str {
-        static TEXTS: LazyLock<[String; 4]> =
+        static TEXTS: LazyLock<[String; 5]> =
             LazyLock::new(|| MessageSchema::ALL.map(|s| file_text(&s.schema())));
         &TEXTS[self as usize]
     }

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 use schemars::JsonSchema;
 use serde::Serialize;
 
-use super::payload::{pass_header, strain_batches, train_payload, truth_payload};
+use super::payload::{
+    pass_header, strain_batches, train_payload, truth_payload, ChannelFitPayload,
+};
 use super::schema::MessageSchema;
 use super::{
     strain_topic, RecordingError, DEFAULT_BATCH_SAMPLES, MESSAGE_ENCODING, PASS_TOPIC,
@@ -19,12 +21,14 @@ use super::{
 use crate::pass::{PassRecording, StrainChannel};
 
 /// The station's result of a pass as the `/result` topic holds it: its JSON, the JSON
-/// Schema of its type, and when it was made (the message's log time).
+/// Schema of its type, and when it was made (the message's log time); with the fit of
+/// each channel for the `/fit/<point>/<side>` topics.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ResultMessage {
     json: Vec<u8>,
     schema: Vec<u8>,
     time_ns: u64,
+    fits: Vec<ChannelFitPayload>,
 }
 
 impl ResultMessage {
@@ -39,7 +43,15 @@ impl ResultMessage {
                 }
             })?,
             time_ns,
+            fits: Vec::new(),
         })
+    }
+
+    /// With each channel's fit, one `/fit/<point>/<side>` message each, logged at its
+    /// first row's time.
+    pub fn with_fits(mut self, fits: Vec<ChannelFitPayload>) -> Self {
+        self.fits = fits;
+        self
     }
 }
 
@@ -132,12 +144,14 @@ pub fn write_pass_to<W: Write + Seek>(
     write_mcap(sink, pass, opts, None, "<sink>")
 }
 
-/// Which message goes next: header, train, truth or a strain batch (index into the batches).
+/// Which message goes next: header, train, truth, a strain batch (index into the batches)
+/// or a channel's fit (index into the result's fits).
 enum Slot {
     Header,
     Train,
     Truth,
     Strain(usize),
+    Fit(usize),
 }
 
 fn write_mcap<W: Write + Seek>(
@@ -204,6 +218,17 @@ fn write_mcap<W: Write + Seek>(
             .map_err(mcap_err)?;
         strain_chans.insert(hc.topic.clone(), id);
     }
+    let fits = result.map_or(&[][..], |r| &r.fits[..]);
+    let mut fit_chans: Vec<u16> = Vec::with_capacity(fits.len());
+    if !fits.is_empty() {
+        let schema = add_schema(&mut w, MessageSchema::ChannelFit).map_err(mcap_err)?;
+        for f in fits {
+            let id = w
+                .add_channel(schema, &f.topic(), MESSAGE_ENCODING, &no_meta)
+                .map_err(mcap_err)?;
+            fit_chans.push(id);
+        }
+    }
 
     // Messages in log-time order; the header first, at the earliest time in the file.
     let mut slots: Vec<(u64, Slot)> = Vec::with_capacity(batches.len() + 3);
@@ -216,6 +241,11 @@ fn write_mcap<W: Write + Seek>(
             .iter()
             .enumerate()
             .map(|(i, b)| (b.start_ns, Slot::Strain(i))),
+    );
+    slots.extend(
+        fits.iter()
+            .enumerate()
+            .map(|(i, f)| (f.start_ns, Slot::Fit(i))),
     );
     slots.sort_by_key(|(t, _)| *t);
     let first_time = slots.first().map_or(0, |(t, _)| *t);
@@ -239,6 +269,7 @@ fn write_mcap<W: Write + Seek>(
                 let seq = u32::try_from(b.seq).unwrap_or(u32::MAX);
                 (id, seq, data)
             }
+            Slot::Fit(i) => (fit_chans[i], 0, encode(&fits[i].topic(), &fits[i])?),
         };
         w.write_to_known_channel(
             &mcap::records::MessageHeader {

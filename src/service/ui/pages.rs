@@ -233,18 +233,24 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
         body,
         "<dl class=\"facts\"><dt>Train</dt><dd>{}</dd><dt>Time (UTC)</dt><dd>{}</dd>\
          <dt>Status</dt><dd><span class=\"status {s}\">{s}</span></dd>\
-         <dt>Opened by</dt><dd>{}</dd><dt>Speed</dt><dd>{}</dd><dt>Axles</dt><dd>{}</dd>\
+         <dt>Opened by</dt><dd>{}</dd><dt>Speed</dt><dd>{}</dd>\
+         <dt>Acceleration</dt><dd data-fact=\"acceleration\">{}</dd><dt>Axles</dt><dd>{}</dd>\
          <dt>Gross</dt><dd>{}</dd><dt>Recording</dt><dd>{}</dd></dl>",
         escape(r.train_id.as_deref().unwrap_or("–")),
         time(r.first_axle_time_ns.unwrap_or(r.window_start_ns)),
         r.trigger.as_str(),
         est.map(|e| format!("{:.1} km/h ({:.2} m/s)", e.speed_mps * 3.6, e.speed_mps))
             .unwrap_or("–".into()),
+        est.map(|e| format!("{:+.3} m/s²", e.acceleration_mps2))
+            .unwrap_or("–".into()),
         est.map(|e| e.axle_count.to_string()).unwrap_or("–".into()),
         est.map(|e| format!("{:.2} t", e.train_mass_t))
             .unwrap_or("–".into()),
         match &r.recording {
-            Some(_) => format!("<a href=\"/passes/{id}/recording\" download>MCAP</a>"),
+            Some(_) => format!(
+                "<a href=\"/passes/{id}/recording\" download>MCAP</a> (opens in Foxglove \
+                 with the <a href=\"/foxglove-layout.json\" download>station's layout</a>)"
+            ),
             None => "none (expired or not written)".into(),
         },
         s = r.status.as_str(),

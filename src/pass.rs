@@ -86,6 +86,23 @@ pub enum Direction {
     Down,
 }
 
+impl Direction {
+    /// The direction as the result, the store and the pages spell it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Direction::Up => "up",
+            Direction::Down => "down",
+        }
+    }
+
+    /// The direction `as_str` spells `s`, if any.
+    pub fn parse(s: &str) -> Option<Direction> {
+        [Direction::Up, Direction::Down]
+            .into_iter()
+            .find(|d| d.as_str() == s)
+    }
+}
+
 /// The speed/axle message: what the wheel detectors tell the station about a train.
 ///
 /// These are the paper's external inputs (V, n, x_a): the speed, the axle count and each

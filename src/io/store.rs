@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::estimate::AxleEstimate;
-use crate::pass::Side;
+use crate::pass::{Direction, Side};
 
 #[derive(Debug, Error)]
 pub enum StoreError {
@@ -105,6 +105,8 @@ const MIGRATIONS: &[&str] = &[
         station TEXT PRIMARY KEY,
         reserved INTEGER NOT NULL
     );",
+    // 4: the direction of travel ('up' or 'down'; NULL without an axle message).
+    "ALTER TABLE passes ADD COLUMN direction TEXT;",
 ];
 
 /// One line of `GET /passes`.
@@ -112,6 +114,9 @@ const MIGRATIONS: &[&str] = &[
 pub struct PassSummary {
     pub pass_id: String,
     pub train_id: Option<String>,
+    /// From the axle message, when one came.
+    #[serde(default)]
+    pub direction: Option<Direction>,
     pub status: String,
     pub trigger: String,
     /// First axle at the detector (or the window start), ns since the Unix epoch.
@@ -245,8 +250,8 @@ impl Store {
         tx.execute(
             "INSERT INTO passes (id, station, train_id, status, trigger, time_ns, closed_ns,
                 speed_mps, axle_count, train_mass_t, alarm_count, pending_recording, result,
-                published)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, 0)",
+                published, direction)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, 0, ?14)",
             params![
                 p.pass_id,
                 r.station,
@@ -261,6 +266,7 @@ impl Store {
                 r.alarms.len() as i64,
                 p.recording,
                 r.result,
+                p.direction.map(Direction::as_str),
             ],
         )?;
         let seq = tx.last_insert_rowid();
@@ -398,7 +404,7 @@ impl Store {
     ) -> Result<Vec<PassSummary>, StoreError> {
         let mut stmt = self.conn.prepare(
             "SELECT id, train_id, status, trigger, time_ns, closed_ns, speed_mps, axle_count,
-                    train_mass_t, alarm_count, recording
+                    train_mass_t, alarm_count, recording, direction
              FROM passes WHERE time_ns >= ?1 AND time_ns < ?2
              ORDER BY time_ns DESC, seq DESC LIMIT ?3",
         )?;
@@ -421,6 +427,9 @@ impl Store {
                     train_mass_t: r.get(8)?,
                     alarm_count: r.get::<_, i64>(9)? as usize,
                     recording: r.get(10)?,
+                    direction: r
+                        .get::<_, Option<String>>(11)?
+                        .and_then(|d| Direction::parse(&d)),
                 })
             },
         )?;

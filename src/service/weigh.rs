@@ -230,6 +230,7 @@ pub fn row(r: &PassResult) -> PassRow {
         summary: PassSummary {
             pass_id: r.pass_id.clone(),
             train_id: r.train_id.clone(),
+            direction: r.direction,
             status: r.status.as_str().into(),
             trigger: r.trigger.as_str().into(),
             time_ns: r.first_axle_time_ns.unwrap_or(r.window_start_ns),

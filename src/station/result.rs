@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::alarms::Alarm;
 use super::passes::{PassFlag, Trigger};
 use crate::estimate::PassEstimate;
+use crate::pass::Direction;
 
 /// Whether a pass's loads may be reported as a weighing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
@@ -53,6 +54,9 @@ pub struct PassResult {
     pub pass_id: String,
     /// From the axle message, when one came.
     pub train_id: Option<String>,
+    /// From the axle message, when one came: `up` towards increasing track position.
+    #[serde(default)]
+    pub direction: Option<Direction>,
     pub status: PassStatus,
     pub trigger: Trigger,
     /// The first axle's passage at the wheel detector, ns since the Unix epoch.

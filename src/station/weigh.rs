@@ -157,6 +157,7 @@ pub fn unweighed(config: &Weighing, p: &AssembledPass, closed_ns: u64, why: Stri
         station: config.station.to_string(),
         pass_id: p.recording.pass_id.clone(),
         train_id: p.has_train.then(|| p.recording.train.train_id.clone()),
+        direction: p.has_train.then_some(p.recording.train.direction),
         status: PassStatus::NotWeighed,
         trigger: p.trigger,
         first_axle_time_ns: p.has_train.then_some(p.recording.train.first_axle_time_ns),

@@ -542,7 +542,10 @@ async fn the_pages_show_the_passes_and_their_alarms(
     let list = page(station, "/ui/passes").await;
     for p in [r, r2] {
         assert!(list.contains(&format!("href=\"/ui/passes/{}\"", p.pass_id)));
+        // Each pass's direction, from its axle message.
+        assert_eq!(p.direction, Some(railwim::pass::Direction::Up));
     }
+    assert_eq!(list.matches("<td>up</td>").count(), 2, "{list}");
     let only = page(station, "/ui/passes?alarms=1&since=").await;
     assert!(only.contains(&r2.pass_id) && only.contains("checked"));
     let one = page(station, &format!("/ui/passes/{}", r2.pass_id)).await;
@@ -578,6 +581,7 @@ async fn the_pages_show_the_passes_and_their_alarms(
         est.acceleration_mps2
     )));
     assert!(one.contains("href=\"/foxglove-layout.json\""));
+    assert!(one.contains("data-fact=\"direction\">up<"));
     the_recording_opens_in_foxglove(station, r2).await;
     let alarms = page(station, "/ui/alarms").await;
     assert_eq!(alarms.matches("wheel loads unbalanced").count(), 4);
@@ -1092,6 +1096,8 @@ fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
         summary: PassSummary {
             pass_id: id.into(),
             train_id: None,
+            // The direction is kept as the axle message gave it (none for demo-8).
+            direction: (id == "demo-7").then_some(railwim::pass::Direction::Down),
             status: "not-weighed".into(),
             trigger: "strain".into(),
             time_ns: 1,
@@ -1131,6 +1137,14 @@ fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
     assert!(
         named.contains(&Some("demo-7.mcap".into())) && named.contains(&None),
         "{named:?}"
+    );
+    let directions: Vec<_> = listed.iter().map(|p| (&*p.pass_id, p.direction)).collect();
+    assert_eq!(
+        directions,
+        [
+            ("demo-8", None),
+            ("demo-7", Some(railwim::pass::Direction::Down))
+        ]
     );
     // Numbers: past the stored ones, and past every reservation, which never shrinks.
     assert_eq!(store.next_pass_number("demo").unwrap(), 9);

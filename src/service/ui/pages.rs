@@ -7,6 +7,7 @@ use std::fmt::Write;
 use super::html::{escape, num, page, table, time, Nav};
 use crate::io::plot::pass::train_diagram;
 use crate::io::store::{PassSummary, StoredAlarm};
+use crate::pass::Direction;
 use crate::station::alarms::Alarm;
 use crate::station::result::{PassResult, StatusMessage};
 
@@ -102,6 +103,11 @@ pub fn station(status: &StatusMessage, counters: &[(String, u64)]) -> String {
     page(&status.station, "Station", Nav::Station, "status", &body)
 }
 
+/// A pass's direction of travel, "–" without an axle message.
+fn direction(d: Option<Direction>) -> &'static str {
+    d.map_or("–", Direction::as_str)
+}
+
 fn uptime(s: f64) -> String {
     let s = s.max(0.0) as u64;
     format!(
@@ -123,6 +129,7 @@ pub fn passes(station: &str, passes: &[PassSummary], filter: &str) -> String {
                 format!("<a href=\"/ui/passes/{id}\">{id}</a>"),
                 time(p.time_ns),
                 escape(p.train_id.as_deref().unwrap_or("–")),
+                direction(p.direction).into(),
                 num(p.speed_mps.map(|v| v * 3.6), 1),
                 p.axle_count.map(|n| n.to_string()).unwrap_or("–".into()),
                 num(p.train_mass_t, 1),
@@ -150,6 +157,7 @@ pub fn passes(station: &str, passes: &[PassSummary], filter: &str) -> String {
                 "Pass",
                 "Time (UTC)",
                 "Train",
+                "Direction",
                 "Speed (km/h)",
                 "Axles",
                 "Gross (t)",
@@ -232,12 +240,14 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
     let _ = writeln!(
         body,
         "<dl class=\"facts\"><dt>Train</dt><dd>{}</dd><dt>Time (UTC)</dt><dd>{}</dd>\
+         <dt>Direction</dt><dd data-fact=\"direction\">{}</dd>\
          <dt>Status</dt><dd><span class=\"status {s}\">{s}</span></dd>\
          <dt>Opened by</dt><dd>{}</dd><dt>Speed</dt><dd>{}</dd>\
          <dt>Acceleration</dt><dd data-fact=\"acceleration\">{}</dd><dt>Axles</dt><dd>{}</dd>\
          <dt>Gross</dt><dd>{}</dd><dt>Recording</dt><dd>{}</dd></dl>",
         escape(r.train_id.as_deref().unwrap_or("–")),
         time(r.first_axle_time_ns.unwrap_or(r.window_start_ns)),
+        direction(r.direction),
         r.trigger.as_str(),
         est.map(|e| format!("{:.1} km/h ({:.2} m/s)", e.speed_mps * 3.6, e.speed_mps))
             .unwrap_or("–".into()),

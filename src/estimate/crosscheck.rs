@@ -9,6 +9,12 @@
 //! point against its elementary function. Consecutive axles' columns overlap, so the
 //! shifts are found together, by a banded solve of their normal equations.
 //!
+//! Held at the first fit's loads, the shifts come out short: while the axles are misplaced
+//! the loads are biased, and part of the misfit is in them. So the shifts are solved
+//! jointly with the loads and zeros, a Gauss–Newton step on the whole fit: the unknowns
+//! (α_i, δ_i) side by side keep the system banded (half-bandwidth 2·kd + 1, the zeros as
+//! its border), so the step costs what the loads' own fit does.
+//!
 //! The same filter on one measure point's rows alone gives each axle's own shift at that
 //! point, hence its arrival time there as the strain saw it ([`PointArrival`]), and from
 //! the arrivals across the points a speed through the site that owes nothing to the
@@ -37,6 +43,9 @@ pub struct AxleShifts {
     /// `at_points[i][p]`: axle i's further shift at point p, its rows alone, m (None where
     /// the axle has no rows at the point).
     pub at_points: Vec<Vec<Option<f64>>>,
+    /// The shifts were solved jointly with the loads and zeros (a Gauss–Newton step), not
+    /// with the loads held (the fallback where the joint system cannot be factored).
+    pub with_loads: bool,
 }
 
 /// Each axle's position error in the message the columns `cols` were built on, from the
@@ -73,21 +82,34 @@ pub fn axle_shifts(
             if let Some(zero) = fit.zeros.get(p) {
                 super::zero::subtract_zero(&mut r, zero);
             }
-            SlopeProducts::new(&slopes[p], &r, kd)
+            let mut q = SlopeProducts::new(&slopes[p], &r, kd);
+            q.couple(&slopes[p], &cols.segments[p], s.len(), fit.terms);
+            q
         })
         .collect();
     // The detector's precision as a prior: a weak signal (few points, noise) moves the
     // axles little, a strong one as far as it shows.
     let sigma = fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
-    let joint = solve_shifts(&products, loads, kd, ridge, corrected);
-    // Each point alone, on the residual left by the joint shifts: ⟨g_i, r − Σ g_j δ_j⟩.
+    let step = solve_joint(&products, fit, kd, ridge, corrected);
+    let with_loads = step.is_some();
+    let step = step.unwrap_or_else(|| JointStep {
+        shifts: solve_shifts(&products, loads, kd, ridge, corrected),
+        loads: vec![0.0; n],
+        zeros: vec![0.0; fit.normal.bordered()],
+    });
+    let joint = step.shifts.clone();
+    // Each point alone, on the residual the joint step leaves:
+    // ⟨g_i, r − Σ g_j δ_j − Σ c_j Δα_j − Z Δz⟩.
     let ridge_point = (sigma / POINT_PRIOR_M).powi(2);
     let zero = vec![0.0; n];
     let per_point: Vec<Vec<f64>> = products
         .par_iter()
-        .map(|q| {
-            let left = q.after(loads, &joint);
+        .enumerate()
+        .map(|(p, q)| {
+            let t = fit.terms;
+            let dz = step.zeros.get(p * t..(p + 1) * t).unwrap_or(&[]);
+            let left = q.after(loads, &step.shifts, &step.loads, dz);
             solve_shifts(std::slice::from_ref(&left), loads, kd, ridge_point, &zero)
         })
         .collect();
@@ -106,6 +128,7 @@ pub fn axle_shifts(
             .map(|s| (s.point.clone(), s.position))
             .collect(),
         at_points,
+        with_loads,
     }
 }
 
@@ -119,6 +142,12 @@ struct SlopeProducts {
     band: Vec<f64>,
     rhs: Vec<f64>,
     seen: Vec<bool>,
+    /// With the columns c_j: `cross[i·(2kd+1) + (j + kd − i)]` = ⟨c_j, s_i⟩ for
+    /// |i − j| ≤ kd ([`SlopeProducts::couple`]; empty before).
+    cross: Vec<f64>,
+    /// With the point's zero terms P_k: `zs[i·terms + k]` = ⟨P_k, s_i⟩.
+    zs: Vec<f64>,
+    terms: usize,
 }
 
 impl SlopeProducts {
@@ -140,7 +169,48 @@ impl SlopeProducts {
             band,
             rhs,
             seen: slopes.iter().map(Option::is_some).collect(),
+            cross: Vec::new(),
+            zs: Vec::new(),
+            terms: 0,
         }
+    }
+
+    /// Adds the products with the point's columns `cols` and its `terms` zero terms over
+    /// `len` rows: what couples the shifts to the loads and zeros in the joint step.
+    fn couple(
+        &mut self,
+        slopes: &[Option<Segment>],
+        cols: &[Option<Segment>],
+        len: usize,
+        terms: usize,
+    ) {
+        let n = slopes.len();
+        let kd = self.w - 1;
+        let wide = 2 * kd + 1;
+        self.cross = vec![0.0; n * wide];
+        self.zs = vec![0.0; n * terms];
+        self.terms = terms;
+        for (i, a) in slopes.iter().enumerate() {
+            let Some(a) = a else { continue };
+            let lo = i.saturating_sub(kd);
+            let near = cols.iter().enumerate().take(i + kd + 1).skip(lo);
+            for (j, c) in near {
+                if let Some(c) = c {
+                    self.cross[i * wide + j + kd - i] = super::assembly::overlap_dot(c, a);
+                }
+            }
+            let z = super::zero::legendre_sums(&a.values, a.first, len);
+            self.zs[i * terms..(i + 1) * terms].copy_from_slice(&z[..terms]);
+        }
+    }
+
+    /// ⟨c_j, s_i⟩, zero beyond the band.
+    fn cross_at(&self, i: usize, j: usize) -> f64 {
+        let kd = self.w - 1;
+        if i.abs_diff(j) > kd || self.cross.is_empty() {
+            return 0.0;
+        }
+        self.cross[i * (2 * kd + 1) + j + kd - i]
     }
 
     /// ⟨s_i, s_j⟩, zero beyond the band.
@@ -153,17 +223,25 @@ impl SlopeProducts {
         }
     }
 
-    /// The same products on the residual less Σ_j N̂_j·s_j·δ_j.
-    fn after(&self, loads: &[f64], shifts: &[f64]) -> SlopeProducts {
+    /// The same products on the residual less the joint step: Σ_j N̂_j·s_j·δ_j, the
+    /// load changes Σ_j c_j·Δα_j and the point's zero change Z·Δz.
+    fn after(&self, loads: &[f64], shifts: &[f64], dloads: &[f64], dzero: &[f64]) -> SlopeProducts {
         let n = self.seen.len();
         let rhs = (0..n)
             .map(|i| {
                 let lo = i.saturating_sub(self.w - 1);
                 let hi = (i + self.w).min(n);
+                let zs = self
+                    .zs
+                    .get(i * self.terms..(i + 1) * self.terms)
+                    .unwrap_or(&[]);
                 self.rhs[i]
                     - (lo..hi)
-                        .map(|j| self.at(i, j) * loads[j] * shifts[j])
+                        .map(|j| {
+                            self.at(i, j) * loads[j] * shifts[j] + self.cross_at(i, j) * dloads[j]
+                        })
                         .sum::<f64>()
+                    - zs.iter().zip(dzero).map(|(a, b)| a * b).sum::<f64>()
             })
             .collect();
         SlopeProducts {
@@ -210,6 +288,85 @@ fn solve_shifts(
         }
         Err(_) => vec![0.0; n],
     }
+}
+
+/// A joint step: the shifts δ, m, and the changes of the loads Δα (units of N_f) and of
+/// the zero coefficients Δz (`terms` per point, in point order).
+struct JointStep {
+    shifts: Vec<f64>,
+    loads: Vec<f64>,
+    zeros: Vec<f64>,
+}
+
+/// The Gauss–Newton step on the loads, zeros and shifts together from the fit `fit`
+/// (whose residual the products hold): with C the loads' and zeros' columns and
+/// g_i = N̂_i·s_i,
+///
+///   [CᵀC  CᵀG    ] [Δθ]   [0                ]
+///   [GᵀC  GᵀG + ρI] [δ ] = [Gᵀr − ρ·before]
+///
+/// (CᵀC is the fit's own normal matrix, Tikhonov terms included, so its gradient at the
+/// fit is zero). Unknowns α_i and δ_i are interleaved, 2i and 2i + 1, so the system is
+/// banded with the zeros as its border, factored as the loads' fit is. None where it
+/// cannot be factored (the caller then holds the loads).
+fn solve_joint(
+    points: &[SlopeProducts],
+    fit: &Loads,
+    kd: usize,
+    ridge: f64,
+    before: &[f64],
+) -> Option<JointStep> {
+    let base = &fit.normal;
+    let (n, m, kb) = (before.len(), base.bordered(), base.kd());
+    if base.banded() != n || points.iter().any(|q| q.cross.is_empty()) {
+        return None;
+    }
+    let loads = &fit.alpha;
+    let t = fit.terms;
+    let mut mat = NormalMatrix::zeros(2 * n, 2 * kb.max(kd) + 1, m);
+    let mut rhs = vec![0.0; 2 * n + m];
+    for i in 0..n {
+        for j in i.saturating_sub(kb)..=i {
+            mat.add_band(2 * i, 2 * j, base.band_at(i, j));
+        }
+        for c in 0..m {
+            mat.add_border(2 * i, c, base.border_at(i, c));
+        }
+    }
+    for c in 0..m {
+        for d in c..m {
+            mat.add_corner(c, d, base.corner_at(c, d));
+        }
+    }
+    for i in 0..n {
+        let d = 2 * i + 1;
+        if !points.iter().any(|q| q.seen[i]) {
+            mat.add_band(d, d, 1.0);
+            continue;
+        }
+        rhs[d] = loads[i] * points.iter().map(|q| q.rhs[i]).sum::<f64>() - ridge * before[i];
+        mat.add_band(d, d, ridge);
+        for j in i..(i + kd + 1).min(n) {
+            let h: f64 = points.iter().map(|q| q.at(i, j)).sum();
+            mat.add_band(d, 2 * j + 1, loads[i] * loads[j] * h);
+        }
+        for j in i.saturating_sub(kd)..(i + kd + 1).min(n) {
+            let h: f64 = points.iter().map(|q| q.cross_at(i, j)).sum();
+            mat.add_band(2 * j, d, loads[i] * h);
+        }
+        for (p, q) in points.iter().enumerate() {
+            for k in 0..t {
+                mat.add_border(d, p * t + k, loads[i] * q.zs[i * t + k]);
+            }
+        }
+    }
+    let factor = mat.factor().ok()?;
+    factor.solve(&mut rhs);
+    Some(JointStep {
+        shifts: (0..n).map(|i| rhs[2 * i + 1]).collect(),
+        loads: (0..n).map(|i| rhs[2 * i]).collect(),
+        zeros: rhs[2 * n..].to_vec(),
+    })
 }
 
 /// One axle's arrival at one measure point as the strain saw it.

@@ -174,6 +174,11 @@ pub struct Loads {
     pub alpha: Vec<f64>,
     pub zeros: Vec<Vec<f64>>,
     pub residual_rms_ue: f64,
+    /// The fit's normal matrix (loads, then `terms` zero coefficients per point): the
+    /// load and zero block of the refinement's joint step.
+    pub normal: NormalMatrix,
+    /// Zero-drift terms per point.
+    pub terms: usize,
 }
 
 /// Options of one least-squares fit.
@@ -339,7 +344,8 @@ impl FitSetup<'_> {
     fn mean_loads(&self) -> Result<Loads, EstimateError> {
         let (n, t) = (self.cols.n_axles, self.terms);
         let ones = vec![1.0; self.signals.len()];
-        let factor = self.factor(&self.normal(&ones))?;
+        let normal = self.normal(&ones);
+        let factor = self.factor(&normal)?;
         let mut x = self.rhs(Rail::Mean, &ones);
         factor.solve(&mut x);
         let rss: f64 = (0..self.signals.len())
@@ -352,6 +358,8 @@ impl FitSetup<'_> {
                 .map(|p| x[n + p * t..n + (p + 1) * t].to_vec())
                 .collect(),
             residual_rms_ue: (rss / rows.max(1) as f64).sqrt(),
+            normal,
+            terms: t,
         })
     }
 
@@ -561,6 +569,14 @@ fn weigh_pass(
             .filter(|&i| found.joint[i].abs() > SECOND_ORDER_REACH_M)
             .collect();
         state.cols.shift_along(&mut state.slopes, &found.joint);
+        if found.with_loads && far.is_empty() {
+            // A Gauss–Newton step on loads, zeros and shifts together, every axle moved
+            // within the columns' second-order reach: what it leaves of the position
+            // errors is of second order in the step, a few hundredths of a millimetre
+            // (the test of the refinement measures it), so the pass is weighed on it.
+            (state.traj, state.msg, state.total, state.last) = (traj, msg, next, Some(found));
+            break;
+        }
         let round = |cols: &mut Columns, slopes: &mut Slopes| -> Result<_, EstimateError> {
             if !far.is_empty() {
                 let rebuilt = block_columns_of(bank, &signals, &traj, config.cutoff_hz, &far)?;

@@ -74,6 +74,31 @@ impl NormalMatrix {
         }
     }
 
+    /// The banded block's order n (the unknowns before the border).
+    pub fn banded(&self) -> usize {
+        self.n
+    }
+
+    /// The border's width m.
+    pub fn bordered(&self) -> usize {
+        self.m
+    }
+
+    /// B[i][j]: zero beyond the band.
+    pub fn band_at(&self, i: usize, j: usize) -> f64 {
+        self.b(i, j)
+    }
+
+    /// C[i][c].
+    pub fn border_at(&self, i: usize, c: usize) -> f64 {
+        self.border[i * self.m + c]
+    }
+
+    /// D[c][d].
+    pub fn corner_at(&self, c: usize, d: usize) -> f64 {
+        self.corner[c * self.m + d]
+    }
+
     fn b(&self, i: usize, j: usize) -> f64 {
         let (i, j) = if i >= j { (i, j) } else { (j, i) };
         if i - j > self.kd {

@@ -693,14 +693,22 @@ fn accelerating_and_braking_trains_are_weighed_from_detector_times_alone() {
                 },
             )
             .unwrap();
-            e_max(&est, p)
+            (e_max(&est, p), est.acceleration_mps2)
         });
+        let fitted = worst[0].1;
+        let worst = worst.map(|(e, _)| e);
         println!(
-            "{v0} m/s, {accel:+} m/s²: detector times {:.3} %, constant speed {:.1} %, \
-             per-axle speed {:.1} %",
+            "{v0} m/s, {accel:+} m/s²: detector times {:.3} % (acceleration {fitted:+.7} \
+             m/s²), constant speed {:.1} %, per-axle speed {:.1} %",
             100.0 * worst[0],
             100.0 * worst[1],
             100.0 * worst[2]
+        );
+        // The result reports the acceleration the timing fitted (the pass page shows it):
+        // off by 0.5·10⁻⁶ and 1.3·10⁻⁶ m/s², the detector times' nanosecond rounding.
+        assert!(
+            (fitted - accel).abs() < 4e-6,
+            "acceleration {fitted} for {accel}"
         );
         assert!(worst[0] <= 0.0015, "detector times: {} %", 100.0 * worst[0]);
         assert!(worst[1] > 10.0 * worst[0], "constant speed {}", worst[1]);
@@ -892,6 +900,64 @@ fn the_strain_signals_refine_the_detectors_axle_positions_and_flag_a_wrong_detec
         est.flags,
         est.position_corrections_m
     );
+}
+
+#[test]
+fn one_joint_step_finds_known_axle_position_errors() {
+    // Noise-free, nine points, 12 m/s: the message misplaces the axles by known amounts of
+    // up to 6 mm (distances and detector times alike). The joint Gauss–Newton step on
+    // loads, zeros and shifts must find them, not fall short as the loads held would.
+    let bank = bank_10_40();
+    let mut sim = simulate_benchmark(
+        "nine-point",
+        SimulationSpec {
+            speed: 12.0,
+            ..SimulationSpec::default()
+        },
+    );
+    let truth = estimate(bank, &sim.recording, &EstimatorConfig::default()).unwrap();
+    let errors_m = [
+        0.0, -0.006, 0.002, 0.005, -0.003, 0.004, -0.005, 0.006, -0.002, 0.003, -0.004, 0.001,
+    ];
+    let train = &mut sim.recording.train;
+    assert_eq!(train.axle_distances_m.len(), errors_m.len());
+    for (d, e) in train.axle_distances_m.iter_mut().zip(errors_m) {
+        *d += e;
+    }
+    let v = train.speed_mps;
+    if let Some(times) = &mut train.axle_times_ns {
+        for (t, e) in times.iter_mut().zip(errors_m) {
+            *t = (*t as i64 + (e / v * 1e9).round() as i64) as u64;
+        }
+    }
+    let on = estimate(bank, &sim.recording, &EstimatorConfig::default()).unwrap();
+    let off = estimate(
+        bank,
+        &sim.recording,
+        &EstimatorConfig {
+            refine_positions: false,
+            ..EstimatorConfig::default()
+        },
+    )
+    .unwrap();
+    let c = &on.position_corrections_m;
+    // What the clean message itself needed (the simulation's own positions).
+    let c0 = &truth.position_corrections_m;
+    let miss = (0..c.len())
+        .map(|i| ((c[i] - c[0]) - (c0[i] - c0[0]) - errors_m[i]).abs())
+        .fold(0.0f64, f64::max);
+    println!(
+        "joint step: largest position miss {:.4} mm; max |e| {:.4} % refined, {:.4} % with \
+         the clean message, {:.3} % from the misplaced message",
+        1e3 * miss,
+        100.0 * e_max(&on, &sim.recording),
+        100.0 * e_max(&truth, &sim.recording),
+        100.0 * e_max(&off, &sim.recording)
+    );
+    // Measured: 0.06 mm; 0.025 % against 0.025 % on the clean message, 0.28 % held.
+    assert!(miss < 1.5e-4, "{c:?} for {errors_m:?}");
+    assert!(e_max(&on, &sim.recording) < 1.5 * e_max(&truth, &sim.recording));
+    assert!(e_max(&off, &sim.recording) > 5.0 * e_max(&on, &sim.recording));
 }
 
 #[test]

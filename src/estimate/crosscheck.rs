@@ -32,6 +32,10 @@ use serde::{Deserialize, Serialize};
 /// passages of close axles (a bogie) stay determined on a single point's rows.
 const POINT_PRIOR_M: f64 = 0.05;
 
+/// A refinement whose shifts all stay under this has settled: the columns follow the
+/// move and the pass is weighed on it, m.
+pub const SETTLED_M: f64 = 5e-4;
+
 /// What the strain says of the axles' positions.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AxleShifts {
@@ -69,7 +73,7 @@ pub fn axle_shifts(
     // g_i = N̂_i·∂col_i/∂x, every system below is made of them. The points are
     // independent: one task each, results in point order, here and below.
     let kd = cols.kd;
-    let products: Vec<SlopeProducts> = signals
+    let mut products: Vec<SlopeProducts> = signals
         .par_iter()
         .enumerate()
         .map(|(p, s)| {
@@ -82,19 +86,27 @@ pub fn axle_shifts(
             if let Some(zero) = fit.zeros.get(p) {
                 super::zero::subtract_zero(&mut r, zero);
             }
-            let mut q = SlopeProducts::new(&slopes[p], &r, kd);
-            q.couple(&slopes[p], &cols.segments[p], s.len(), fit.terms);
-            q
+            SlopeProducts::new(&slopes[p], &r, kd)
         })
         .collect();
     // The detector's precision as a prior: a weak signal (few points, noise) moves the
     // axles little, a strong one as far as it shows.
     let sigma = fit.residual_rms_ue.max(1e-6);
     let ridge = (sigma / config.position_uncertainty_m).powi(2);
-    let step = solve_joint(&products, fit, kd, ridge, corrected);
+    // With the loads held first: a move that small is the last (the loads' bias from it is
+    // of its own order again), and the joint step is not needed.
+    let held = solve_shifts(&products, loads, kd, ridge, corrected);
+    let step = if held.iter().all(|d| d.abs() < SETTLED_M) {
+        None
+    } else {
+        products.par_iter_mut().enumerate().for_each(|(p, q)| {
+            q.couple(&slopes[p], &cols.segments[p], signals[p].len(), fit.terms)
+        });
+        solve_joint(&products, fit, kd, ridge, corrected)
+    };
     let with_loads = step.is_some();
     let step = step.unwrap_or_else(|| JointStep {
-        shifts: solve_shifts(&products, loads, kd, ridge, corrected),
+        shifts: held,
         loads: vec![0.0; n],
         zeros: vec![0.0; fit.normal.bordered()],
     });

@@ -15,6 +15,7 @@ use super::assembly::{
     SECOND_ORDER_REACH_M,
 };
 use super::basis::BasisBank;
+use super::crosscheck::SETTLED_M;
 use super::grouping::group;
 use super::normal::NormalMatrix;
 use super::trajectory::{trajectories, Timing};
@@ -557,7 +558,7 @@ fn weigh_pass(
         let Ok(traj) = trajectories_from(&msg, pass.train.first_axle_time_ns, config.timing) else {
             break;
         };
-        if largest < 5e-4 {
+        if largest < SETTLED_M {
             // The last, small move: the columns follow it (see SECOND_ORDER_REACH_M).
             state.cols.shift_along(&mut state.slopes, &found.joint);
             (state.traj, state.msg, state.total, state.last) = (traj, msg, next, Some(found));

@@ -10,23 +10,30 @@
 #   railwim basis build --layout fixtures/layouts/nine-point.toml --speeds 18:22:5 --out bank9.bin
 # Needs valgrind (apt-get install valgrind).
 set -euo pipefail
+usage() { echo "usage: $0 BANK PASS.mcap [PASS.mcap ...] -- RAILWIM [RAILWIM ...]" >&2; exit 2; }
+[ $# -ge 4 ] || usage
+command -v valgrind >/dev/null || { echo "valgrind is not installed" >&2; exit 1; }
 bank=$1
 shift
 passes=()
-while [ "$1" != "--" ]; do passes+=("$1"); shift; done
+while [ $# -gt 0 ] && [ "$1" != "--" ]; do passes+=("$1"); shift; done
+[ $# -ge 2 ] && [ ${#passes[@]} -ge 1 ] || usage
 shift
 out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
 printf '| pass |'; for b in "$@"; do printf ' %s |' "$b"; done; echo
 printf '|---|'; for _ in "$@"; do printf -- '---|'; done; echo
 for p in "${passes[@]}"; do
   printf '| %s |' "$(basename "$p")"
   for b in "$@"; do
-    valgrind --tool=callgrind --callgrind-out-file="$out/cg" "$b" estimate --cutoff 20 \
-      --bank "$bank" --json "$p" >/dev/null 2>&1
+    if ! valgrind --tool=callgrind --callgrind-out-file="$out/cg" "$b" estimate --cutoff 20 \
+      --bank "$bank" --json "$p" >/dev/null 2>"$out/err"; then
+      printf ' failed: %s |' "$(grep -v '^==' "$out/err" | tail -1)"
+      continue
+    fi
     callgrind_annotate --auto=no --inclusive=no --threshold=100 "$out/cg" 2>/dev/null |
-      grep -E "src/estimate/" | grep -v "BasisBank::load\|chain.rs" |
+      { grep -E "src/estimate/" || true; } | { grep -v "BasisBank::load\|chain.rs" || true; } |
       awk '{gsub(",","",$1); s+=$1} END {printf " %.2fM |", s/1e6}'
   done
   echo
 done
-rm -rf "$out"

@@ -12,8 +12,9 @@
 //! Held at the first fit's loads, the shifts come out short: while the axles are misplaced
 //! the loads are biased, and part of the misfit is in them. So the shifts are solved
 //! jointly with the loads and zeros, a Gauss–Newton step on the whole fit: the unknowns
-//! (α_i, δ_i) side by side keep the system banded (half-bandwidth 2·kd + 1, the zeros as
-//! its border), so the step costs what the loads' own fit does.
+//! (α_i, δ_i) side by side keep the system banded (half-bandwidth 2·max(kb, kd) + 1, kb
+//! the loads' own, the zeros as its border), so the step costs a small multiple of the
+//! loads' own fit, linear in the axles.
 //!
 //! The same filter on one measure point's rows alone gives each axle's own shift at that
 //! point, hence its arrival time there as the strain saw it ([`PointArrival`]), and from
@@ -47,8 +48,9 @@ pub struct AxleShifts {
     /// `at_points[i][p]`: axle i's further shift at point p, its rows alone, m (None where
     /// the axle has no rows at the point).
     pub at_points: Vec<Vec<Option<f64>>>,
-    /// The shifts were solved jointly with the loads and zeros (a Gauss–Newton step), not
-    /// with the loads held (the fallback where the joint system cannot be factored).
+    /// The shifts were solved jointly with the loads and zeros (a Gauss–Newton step); not
+    /// where the shifts with the loads held had settled (all under [`SETTLED_M`]), nor
+    /// where the joint system could not be factored (the loads then held).
     pub with_loads: bool,
 }
 

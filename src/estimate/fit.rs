@@ -505,16 +505,8 @@ fn weigh_pass(
         let cols = columns(bank, &raw, &traj)?;
         return weigh(bank, &raw, &cols, &traj, &pass.train, config, series);
     }
-    let traj = trajectories(&pass.train, config.timing)?;
-    let v_max = axle_speeds(bank, &raw, &traj)?
-        .into_iter()
-        .fold(0.0, f64::max);
-    let rate = raw.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
-    // Block means over `block_travel_m` of travel at the fastest axle.
-    let q = block_len(config.block_travel_m, rate, v_max);
-    let signals = block_signals(raw, q);
     let refine = config.refine_positions;
-    let (cols, slopes) = block_columns(bank, &signals, &traj, config.cutoff_hz, refine)?;
+    let (signals, traj, cols, slopes) = block_rows(bank, raw, pass, config, refine)?;
     let (Some(slopes), true) = (slopes, refine) else {
         return weigh(bank, &signals, &cols, &traj, &pass.train, config, series);
     };
@@ -525,10 +517,11 @@ fn weigh_pass(
         .clone()
         .filter(|v| v.len() == n)
         .unwrap_or_else(|| vec![pass.train.speed_mps; n]);
-    // Rounds until the corrections stop moving (0.5 mm; the detector's own errors take one
-    // or two), at most `ROUNDS`: each re-linearises about the corrected positions, so a
-    // large error (a misplaced detector) is followed as well as the detector's small ones.
-    // A round weighs the averaged rails only; the last weighs the pass in full.
+    // Rounds until the corrections settle: a move under SETTLED_M, or a joint step (loads,
+    // zeros and shifts) that keeps every axle within the columns' second-order reach (the
+    // detector's own errors take one round). At most `ROUNDS`: each re-linearises about
+    // the corrected positions, so a large error (a misplaced detector) is followed as
+    // well. A round weighs the averaged rails only; the last weighs the pass in full.
     let mut state = Refined {
         loads: mean_loads(&signals, &cols, &traj, &pass.train, config)?,
         cols,
@@ -669,6 +662,62 @@ pub fn prepare(
 
 /// Where the position refinement stands: the columns and slopes on the moved message, its
 /// averaged loads, each axle's total correction, and the shifts last found.
+/// The block means of the pass's signals (over `block_travel_m` of travel at the fastest
+/// axle), the message's trajectories, and the columns on them, with their slopes when
+/// `sloped`.
+type BlockRows<'a> = (
+    Vec<PointSignal<'a>>,
+    Vec<super::trajectory::AxleTrajectory>,
+    Columns,
+    Option<Slopes>,
+);
+
+fn block_rows<'a>(
+    bank: &BasisBank,
+    raw: Vec<PointSignal<'a>>,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    sloped: bool,
+) -> Result<BlockRows<'a>, EstimateError> {
+    let traj = trajectories(&pass.train, config.timing)?;
+    let v_max = axle_speeds(bank, &raw, &traj)?
+        .into_iter()
+        .fold(0.0, f64::max);
+    let rate = raw.iter().map(|s| s.rate).fold(f64::INFINITY, f64::min);
+    let q = block_len(config.block_travel_m, rate, v_max);
+    let signals = block_signals(raw, q);
+    let (cols, slopes) = block_columns(bank, &signals, &traj, config.cutoff_hz, sloped)?;
+    Ok((signals, traj, cols, slopes))
+}
+
+/// The position refinement's first step on the pass, as [`estimate`] takes it: the shifts
+/// of every axle from the first fit's residual (for tests and diagnostics; the estimate
+/// itself goes on to weigh the pass on them).
+pub fn first_refinement_step(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<super::crosscheck::AxleShifts, EstimateError> {
+    validate(config)?;
+    let raw = point_signals(bank, pass)?;
+    let (signals, traj, cols, slopes) = block_rows(bank, raw, pass, config, true)?;
+    let slopes = slopes.ok_or(EstimateError::Setting {
+        field: "refine_positions",
+        value: 1.0,
+        why: "the columns came without their slopes",
+    })?;
+    let loads = mean_loads(&signals, &cols, &traj, &pass.train, config)?;
+    let none = vec![0.0; pass.train.axle_distances_m.len()];
+    Ok(super::crosscheck::axle_shifts(
+        &signals,
+        &cols,
+        &slopes.first,
+        config,
+        &loads,
+        &none,
+    ))
+}
+
 struct Refined {
     cols: Columns,
     slopes: Slopes,

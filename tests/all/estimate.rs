@@ -956,6 +956,20 @@ fn one_joint_step_finds_known_axle_position_errors() {
     );
     // Measured: 0.06 mm; 0.025 % against 0.025 % on the clean message, 0.28 % held.
     assert!(miss < 1.5e-4, "{c:?} for {errors_m:?}");
+    // Axle 0's message was right: no common shift of the whole train either.
+    assert!((c[0] - c0[0]).abs() < 1.5e-4, "{} vs {}", c[0], c0[0]);
+    // In one step, with the loads and zeros: the first step alone finds them.
+    let step = railwim::estimate::fit::first_refinement_step(
+        bank,
+        &sim.recording,
+        &EstimatorConfig::default(),
+    )
+    .unwrap();
+    assert!(step.with_loads, "the joint step was not taken");
+    for (i, e) in errors_m.iter().enumerate() {
+        let d = (step.joint[i] - step.joint[0]) - (c0[i] - c0[0]);
+        assert!((d - e).abs() < 1.5e-4, "axle {i}: {d} for {e}");
+    }
     assert!(e_max(&on, &sim.recording) < 1.5 * e_max(&truth, &sim.recording));
     assert!(e_max(&off, &sim.recording) > 5.0 * e_max(&on, &sim.recording));
 }

@@ -660,8 +660,6 @@ pub fn prepare(
     Ok(made.iter().sum())
 }
 
-/// Where the position refinement stands: the columns and slopes on the moved message, its
-/// averaged loads, each axle's total correction, and the shifts last found.
 /// The block means of the pass's signals (over `block_travel_m` of travel at the fastest
 /// axle), the message's trajectories, and the columns on them, with their slopes when
 /// `sloped`.
@@ -672,6 +670,7 @@ type BlockRows<'a> = (
     Option<Slopes>,
 );
 
+/// [`BlockRows`] of the pass's point signals `raw`.
 fn block_rows<'a>(
     bank: &BasisBank,
     raw: Vec<PointSignal<'a>>,
@@ -718,6 +717,8 @@ pub fn first_refinement_step(
     ))
 }
 
+/// Where the position refinement stands: the columns and slopes on the moved message, its
+/// averaged loads, each axle's total correction, and the shifts last found.
 struct Refined {
     cols: Columns,
     slopes: Slopes,

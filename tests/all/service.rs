@@ -604,6 +604,30 @@ async fn the_pages_show_the_passes_and_their_alarms(
             "{path}"
         );
     }
+    // A train running down the track: its direction on the passes and pass pages.
+    use railwim::model::simulate::{simulate, SimulationSpec};
+    let wagon =
+        railwim::model::train_file::TrainSpec::load(&fixture("trains/unbalanced-wagon.toml"));
+    let spec = SimulationSpec {
+        station: "demo".into(),
+        speed: 12.0,
+        cutoff: Some(20.0),
+        direction: railwim::pass::Direction::Down,
+        ..SimulationSpec::default()
+    };
+    let down = simulate(
+        &wagon.unwrap(),
+        &crate::common::layout("two-point"),
+        &spec,
+        &|_| {},
+    )
+    .expect("a pass running down");
+    let (r4, _) = replay_and_wait(client, &down.recording, ReplayOptions::default(), clock).await;
+    assert_eq!(r4.direction, Some(railwim::pass::Direction::Down));
+    let one = page(station, &format!("/ui/passes/{}", r4.pass_id)).await;
+    assert!(one.contains("data-fact=\"direction\">down<"), "{one}");
+    let list = page(station, "/ui/passes").await;
+    assert_eq!(list.matches("<td>down</td>").count(), 1, "{list}");
 }
 
 /// A station recording of a weighed pass opens in Foxglove with the station's layout: one

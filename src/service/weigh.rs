@@ -323,10 +323,20 @@ async fn record(
     })
     .await;
     let (written, drawn) = outputs.unwrap_or_else(|e| (Err(e.to_string()), None));
+    // Both outputs' health first (the recording's, then the plot's), so that whoever hears
+    // of the recording finds the health as this pass left it.
+    match &written {
+        Ok(_) => shared.output("recording", Ok(())),
+        Err(e) => output_failed(shared, "recording", &id, e),
+    }
+    match drawn {
+        Some(Ok(())) => shared.output("plot", Ok(())),
+        Some(Err(e)) => output_failed(shared, "plot", &id, &e),
+        None => {}
+    }
     let pid = id.clone();
     let named = match written {
         Ok(bytes) => {
-            shared.output("recording", Ok(()));
             Event::RecordingWritten {
                 pass_id: &id,
                 bytes,
@@ -336,8 +346,7 @@ async fn record(
                 .with_store(move |s| s.recording_written(&pid, &file))
                 .await
         }
-        Err(e) => {
-            output_failed(shared, "recording", &id, &e);
+        Err(_) => {
             shared
                 .with_store(move |s| s.set_recording(&pid, None))
                 .await
@@ -345,11 +354,6 @@ async fn record(
     };
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());
-    }
-    match drawn {
-        Some(Ok(())) => shared.output("plot", Ok(())),
-        Some(Err(e)) => output_failed(shared, "plot", &id, &e),
-        None => {}
     }
 }
 

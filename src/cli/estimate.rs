@@ -246,8 +246,9 @@ fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>,
     }
     for v in &est.vehicles {
         println!(
-            "vehicle {:>3}: axles {}–{}, {:.2} kN = {:.3} t (left {:.2} kN, right {:.2} kN), per bogie {:?} kN",
+            "vehicle {:>3}{}: axles {}–{}, {:.2} kN = {:.3} t (left {:.2} kN, right {:.2} kN), per bogie {:?} kN",
             v.vehicle,
+            v.class.as_ref().map(|c| format!(" ({c})")).unwrap_or_default(),
             v.first_axle,
             v.first_axle + v.axles - 1,
             v.load_kn,
@@ -261,7 +262,7 @@ fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>,
         );
     }
     if est.vehicles.is_empty() {
-        println!("vehicles: not inferred from the axle spacing");
+        println!("vehicles: none recognised in the axle spacing");
     }
     println!(
         "train: {:.2} kN = {:.3} t",

@@ -16,7 +16,7 @@ use super::assembly::{
 };
 use super::basis::BasisBank;
 use super::crosscheck::SETTLED_M;
-use super::grouping::group;
+use super::grouping::{group, GroupingRules};
 use super::normal::NormalMatrix;
 use super::trajectory::{trajectories, Timing};
 use super::zero::{legendre_sums, subtract_zero, zero_gram};
@@ -898,7 +898,14 @@ fn weigh(
             .collect::<Result<_, _>>()?,
     };
     let nf = bank.params.fictitious.load;
-    let groups = group(&msg.axle_distances_m, config.bogie_max_gap_m);
+    let rules = GroupingRules {
+        bogie_max_gap_m: config.bogie_max_gap_m,
+        tolerance_m: config.vehicle_spacing_tolerance_m,
+        types: &config.vehicle_types,
+    };
+    let tags = msg.vehicles.as_deref().unwrap_or_default();
+    let groups = group(&msg.axle_distances_m, tags, &rules);
+    let vehicle_of = groups.vehicle_of();
     // The wheels are the train's, facing its direction of travel; the rails are the
     // track's, facing increasing positions: running down, the left wheels are on the
     // right rail.
@@ -922,13 +929,14 @@ fn weigh(
                 speed_mps: cols.speeds[i],
                 distance_m: msg.axle_distances_m[i],
                 bogie: groups.bogie_of.get(i).copied(),
-                vehicle: groups.vehicle_of.as_ref().map(|v| v[i]),
+                vehicle: vehicle_of[i],
                 arrivals: Vec::new(),
                 strain_speed_mps: None,
+                detection_confidence: None,
             }
         })
         .collect();
-    let vehicles = groups.vehicles(&axles);
+    let vehicles = groups.vehicle_sums(&axles);
     let train_load_kn: f64 = axles.iter().map(|a| a.axle_load_kn).sum();
     let mean = &fits[0];
     let rss: f64 = mean.rss.iter().sum();
@@ -994,6 +1002,7 @@ fn weigh(
         axles,
         flags,
         position_corrections_m: Vec::new(),
+        axle_source: super::AxleSource::Message,
     };
     Ok((est, channel_fits))
 }
@@ -1092,6 +1101,7 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
         ("residual_floor_ue", c.residual_floor_ue),
         ("max_position_mismatch_m", c.max_position_mismatch_m),
         ("position_uncertainty_m", c.position_uncertainty_m),
+        ("vehicle_spacing_tolerance_m", c.vehicle_spacing_tolerance_m),
     ] {
         if !(v.is_finite() && v > 0.0) {
             return bad(field, v, "must be positive");
@@ -1106,6 +1116,19 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
     }
     if !c.min_wheel_load_n.is_finite() {
         return bad("min_wheel_load_n", c.min_wheel_load_n, "must be finite");
+    }
+    for t in &c.vehicle_types {
+        let field = "vehicle_types.axle_spacings_m";
+        if t.axle_spacings_m.is_empty() {
+            return bad(field, 0.0, "a vehicle type needs two axles or more");
+        }
+        if let Some(&v) = t
+            .axle_spacings_m
+            .iter()
+            .find(|v| !(v.is_finite() && **v > 0.0))
+        {
+            return bad(field, v, "must be positive");
+        }
     }
     Ok(())
 }

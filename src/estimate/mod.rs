@@ -6,10 +6,12 @@
 //! [`normal`] solves the banded normal equations; [`fit`] runs a method and reports
 //! loads, uncertainties and fit quality; [`grouping`] groups axles into bogies and
 //! vehicles; [`paper`] is the paper's dense least-squares solve, kept as the baseline;
-//! [`crosscheck`] corrects the message's axle positions from the strain; [`calibrate`]
+//! [`crosscheck`] corrects the message's axle positions from the strain; [`axles`] finds
+//! the axles in the strain alone, when there is no message; [`calibrate`]
 //! tunes the elementary model on a known train.
 
 pub mod assembly;
+pub mod axles;
 pub mod basis;
 pub mod calibrate;
 pub mod chain;
@@ -60,6 +62,8 @@ pub enum EstimateError {
     },
     #[error("the axle message has no axles")]
     NoAxles,
+    #[error("axles from the strain: {why}")]
+    AxleDetection { why: String },
     #[error("axle message field `{field}`: {why}")]
     AxleMessage { field: &'static str, why: String },
     #[error("axle {axle} stops before it reaches the measure points")]
@@ -144,6 +148,10 @@ pub struct EstimatorConfig {
     pub tikhonov_gap_m: f64,
     /// Consecutive axles closer than this belong to one bogie, m.
     pub bogie_max_gap_m: f64,
+    /// Known vehicle types, named when their axle spacings are met (see [`grouping`]).
+    pub vehicle_types: Vec<grouping::VehicleType>,
+    /// Tolerance on each axle spacing when vehicles are recognised, m.
+    pub vehicle_spacing_tolerance_m: f64,
     /// A fit whose relative residual ‖r‖/‖b‖ exceeds this is flagged.
     pub max_relative_residual: f64,
     /// A stretch of 2 m of travel whose residual RMS exceeds this multiple of the
@@ -164,6 +172,8 @@ pub struct EstimatorConfig {
     /// Standard uncertainty of the detector's axle positions, m: the prior of the
     /// correction.
     pub position_uncertainty_m: f64,
+    /// How axles are found in the strain when there is no axle message to weigh on.
+    pub detection: axles::DetectionConfig,
 }
 
 impl Default for EstimatorConfig {
@@ -177,6 +187,8 @@ impl Default for EstimatorConfig {
             tikhonov: 0.0,
             tikhonov_gap_m: 2.7,
             bogie_max_gap_m: 2.7,
+            vehicle_types: Vec::new(),
+            vehicle_spacing_tolerance_m: 0.05,
             max_relative_residual: 0.3,
             max_local_residual_ratio: 2.5,
             residual_floor_ue: 1.0,
@@ -185,6 +197,7 @@ impl Default for EstimatorConfig {
             refine_positions: true,
             max_position_mismatch_m: 0.05,
             position_uncertainty_m: 0.003,
+            detection: axles::DetectionConfig::default(),
         }
     }
 }
@@ -270,6 +283,9 @@ pub struct AxleEstimate {
     /// measure, independent of the wheel detector (two or more points).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub strain_speed_mps: Option<f64>,
+    /// With axles found in the strain alone: how sure the detection is of it, in [0, 1].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection_confidence: Option<f64>,
 }
 
 /// Sums over one vehicle.
@@ -280,6 +296,13 @@ pub struct VehicleEstimate {
     /// 1-based first axle and axle count.
     pub first_axle: usize,
     pub axles: usize,
+    /// Class, from the message's tag or a configured vehicle type.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub class: Option<String>,
+    /// What gave the vehicle's extent: `tag`, `type` or `pattern`.
+    #[serde(default)]
+    pub source: grouping::VehicleSource,
+    /// Gross: the sum of its axle loads, kN, and as a mass, t.
     pub load_kn: f64,
     pub mass_t: f64,
     pub left_kn: f64,
@@ -353,6 +376,24 @@ pub enum Flag {
         shift_m: f64,
         limit_m: f64,
     },
+    /// Weighed on axles found in the strain alone: no axle message came (or the strain
+    /// overruled it). `least_confidence` is the least sure axle's ([`axles`]).
+    AxlesFromStrain { least_confidence: f64 },
+    /// Two axles found in the strain closer than the chain resolves at that speed: they
+    /// may be one, or hide a third.
+    CloseAxles {
+        axle: usize,
+        gap_m: f64,
+        resolution_m: f64,
+    },
+    /// The train slows towards a stop on the site (`speed_mps` at its slowest).
+    Stopping { speed_mps: f64 },
+    /// Fewer than half the measure points saw this axle where the others put it.
+    PointsDisagree {
+        axle: usize,
+        seen: usize,
+        points: usize,
+    },
 }
 
 impl std::fmt::Display for Flag {
@@ -395,6 +436,27 @@ impl std::fmt::Display for Flag {
                 1000.0 * shift_m,
                 1000.0 * limit_m
             ),
+            Flag::AxlesFromStrain { least_confidence } => write!(
+                f,
+                "weighed on axles found in the strain alone (least confidence {least_confidence:.2})"
+            ),
+            Flag::CloseAxles {
+                axle,
+                gap_m,
+                resolution_m,
+            } => write!(
+                f,
+                "axles {axle} and {} are {gap_m:.2} m apart, under the strain's resolution of \
+                 {resolution_m:.2} m",
+                axle + 1
+            ),
+            Flag::Stopping { speed_mps } => {
+                write!(f, "the train slows to {speed_mps:.2} m/s on the site")
+            }
+            Flag::PointsDisagree { axle, seen, points } => write!(
+                f,
+                "axle {axle} was seen at {seen} of {points} measure points only"
+            ),
         }
     }
 }
@@ -423,6 +485,22 @@ pub struct PassEstimate {
     /// (positive: further ahead than the message said); empty when not refined.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub position_corrections_m: Vec<f64>,
+    /// What the axles were weighed on: the axle `message`, or the `strain` alone.
+    #[serde(default)]
+    pub axle_source: AxleSource,
+}
+
+/// Where a pass's axle list came from.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum AxleSource {
+    /// The wheel detector's axle message.
+    #[default]
+    Message,
+    /// The strain signals alone ([`axles`]).
+    Strain,
 }
 
 #[cfg(test)]

@@ -1341,3 +1341,117 @@ fn the_second_order_shift_follows_rebuilt_columns() {
     let (_, _, beyond) = errors[errors.len() - 1];
     assert!(beyond > 5e-5, "at 20 mm: {beyond:e} of the peak");
 }
+
+/// Each vehicle's axles (1-based first axle, count) in running order.
+fn vehicle_spans(of: impl IntoIterator<Item = usize>) -> Vec<(usize, usize)> {
+    let mut out: Vec<(usize, usize, usize)> = Vec::new(); // (vehicle, first, count)
+    for (i, v) in of.into_iter().enumerate() {
+        match out.last_mut() {
+            Some(last) if last.0 == v => last.2 += 1,
+            _ => out.push((v, i + 1, 1)),
+        }
+    }
+    out.into_iter().map(|(_, f, n)| (f, n)).collect()
+}
+
+#[test]
+fn every_fixture_train_is_grouped_into_its_own_vehicles() {
+    use railwim::estimate::grouping::{group, GroupingRules};
+    use railwim::model::vehicle::Train;
+    let c = EstimatorConfig::default();
+    let rules = GroupingRules {
+        bogie_max_gap_m: c.bogie_max_gap_m,
+        tolerance_m: c.vehicle_spacing_tolerance_m,
+        types: &c.vehicle_types,
+    };
+    let dir = fixture("trains");
+    let mut names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    names.sort();
+    assert!(names.len() >= 6, "{names:?}");
+    for path in names {
+        let train =
+            Train::build(&railwim::model::vehicle::TrainSpec::load(&path).unwrap()).unwrap();
+        let d: Vec<f64> = train.axles.iter().map(|a| a.behind_first).collect();
+        let g = group(&d, &[], &rules);
+        let found: Vec<(usize, usize)> =
+            g.vehicles.iter().map(|v| (v.first + 1, v.axles)).collect();
+        let truth = vehicle_spans(train.axles.iter().map(|a| a.vehicle));
+        assert_eq!(found, truth, "{}", path.display());
+        println!("{}: {} vehicles", path.display(), found.len());
+    }
+}
+
+#[test]
+fn the_benchmark_trains_vehicles_have_their_gross_weights_and_a_tag_overrides_the_pattern() {
+    let sim = simulate_benchmark(
+        "nine-point",
+        SimulationSpec {
+            speed: 20.0,
+            ..SimulationSpec::default()
+        },
+    );
+    let truth = sim.recording.truth.as_ref().unwrap();
+    let gross = |first: usize, n: usize| -> f64 {
+        truth.axles[first - 1..first - 1 + n]
+            .iter()
+            .map(|a| (a.left_n + a.right_n) / 1000.0)
+            .sum()
+    };
+    let est = estimate(bank_10_40(), &sim.recording, &EstimatorConfig::default()).unwrap();
+    let spans: Vec<(usize, usize)> = est
+        .vehicles
+        .iter()
+        .map(|v| (v.first_axle, v.axles))
+        .collect();
+    // The Bo-Bo-Bo locomotive, the two-axle wagon and the bogie wagon.
+    assert_eq!(spans, vec![(1, 6), (7, 2), (9, 4)]);
+    assert_eq!(spans, vehicle_spans(truth.axles.iter().map(|a| a.vehicle)));
+    let mut worst = 0.0f64;
+    for v in &est.vehicles {
+        let e = v.load_kn / gross(v.first_axle, v.axles) - 1.0;
+        println!(
+            "vehicle {}: {:.3} kN, {:+.4} %",
+            v.vehicle,
+            v.load_kn,
+            100.0 * e
+        );
+        worst = worst.max(e.abs());
+        assert_eq!(
+            v.source,
+            railwim::estimate::grouping::VehicleSource::Pattern
+        );
+        assert!((v.mass_t - v.load_kn / 9.81).abs() < 1e-9 * v.mass_t);
+    }
+    assert!(worst < 6e-4, "worst vehicle error {:.4} %", 100.0 * worst);
+    // The message's tags: the locomotive and the two-axle wagon as one vehicle (say a
+    // coupled pair the interlocking lists as one), then the bogie wagon.
+    let mut tagged = sim.recording.clone();
+    tagged.train.vehicles = Some(vec![
+        railwim::pass::VehicleTag {
+            first_axle: 1,
+            class: "loco+wagon".into(),
+        },
+        railwim::pass::VehicleTag {
+            first_axle: 9,
+            class: "Sgns".into(),
+        },
+    ]);
+    let est = estimate(bank_10_40(), &tagged, &EstimatorConfig::default()).unwrap();
+    let spans: Vec<(usize, usize)> = est
+        .vehicles
+        .iter()
+        .map(|v| (v.first_axle, v.axles))
+        .collect();
+    assert_eq!(spans, vec![(1, 8), (9, 4)]);
+    assert_eq!(est.vehicles[0].class.as_deref(), Some("loco+wagon"));
+    assert_eq!(
+        est.vehicles[1].source,
+        railwim::estimate::grouping::VehicleSource::Tag
+    );
+    assert!((est.vehicles[0].load_kn / gross(1, 8) - 1.0).abs() < 6e-4);
+    assert_eq!(est.axles[7].vehicle, Some(1));
+    assert_eq!(est.axles[8].vehicle, Some(2));
+}

@@ -1,6 +1,7 @@
 //! The single integration-test binary: one module per area, shared helpers in `common`.
 
 mod alarms;
+mod axles;
 mod basis;
 mod calibrate;
 mod campaign;

@@ -379,6 +379,9 @@ fn vehicle_table(e: &crate::estimate::PassEstimate) -> String {
         .map(|v| {
             vec![
                 v.vehicle.to_string(),
+                v.class
+                    .as_deref()
+                    .map_or_else(|| "—".into(), |c| escape(c).to_string()),
                 format!("{}–{}", v.first_axle, v.first_axle + v.axles - 1),
                 format!("{:.2}", v.mass_t),
                 format!("{:.1}", v.left_kn),
@@ -397,6 +400,7 @@ fn vehicle_table(e: &crate::estimate::PassEstimate) -> String {
             "vehicles",
             &[
                 "Vehicle",
+                "Class",
                 "Axles",
                 "Mass (t)",
                 "Left (kN)",

@@ -1,0 +1,183 @@
+//! Axles, speeds and spacings from the strain alone (no wheel detector), and the loads
+//! weighed on them against the loads weighed on the message.
+
+use railwim::estimate::axles::weigh_from_strain;
+use railwim::estimate::{estimate, AxleSource, EstimatorConfig, Flag, PassEstimate};
+use railwim::model::measurement::Disturbances;
+use railwim::model::simulate::{simulate, SimulatedPass, SimulationSpec};
+use railwim::model::vehicle::TrainSpec;
+use railwim::pass::PassRecording;
+
+use crate::common::*;
+use crate::estimate::bank_10_40;
+
+/// Largest relative error of N̂ against the truth.
+fn e_max(est: &PassEstimate, pass: &PassRecording) -> f64 {
+    let t = pass.truth.as_ref().unwrap();
+    est.axles
+        .iter()
+        .zip(&t.axles)
+        .map(|(a, t)| (a.wheel_load_n / t.mean_wheel_load_n() - 1.0).abs())
+        .fold(0.0, f64::max)
+}
+
+fn case(train: &TrainSpec, layout_name: &str, speed: f64, accel: f64, seed: u64) -> SimulatedPass {
+    simulate(
+        train,
+        &layout(layout_name),
+        &SimulationSpec {
+            speed,
+            accel,
+            cutoff: Some(20.0),
+            noise: Some(Disturbances::default()),
+            seed,
+            ..SimulationSpec::default()
+        },
+        &|_| {},
+    )
+    .expect("simulate")
+}
+
+/// One cell: the detection against the truth, the loads against the message's.
+struct Cell {
+    name: String,
+    axles: usize,
+    count_error: i64,
+    /// Worst error of a gap between consecutive axles, m: from the strain alone, and
+    /// with the message (the detector's gaps as the strain refined them).
+    gap_error_m: f64,
+    gap_error_message_m: f64,
+    speed_error: f64,
+    e_message: f64,
+    e_strain: f64,
+}
+
+fn run_cell(name: String, sim: &SimulatedPass, config: &EstimatorConfig) -> Cell {
+    let rec = &sim.recording;
+    let t = rec.truth.as_ref().unwrap();
+    let with_msg = estimate(bank_10_40(), rec, config).unwrap();
+    let (est, _, found) = weigh_from_strain(bank_10_40(), rec, config).unwrap();
+    assert_eq!(est.axle_source, AxleSource::Strain);
+    assert!(
+        matches!(est.flags.last(), Some(Flag::AxlesFromStrain { least_confidence }) if *least_confidence > 0.5),
+        "{name}: {:?}",
+        est.flags
+    );
+    let count_error = est.axles.len() as i64 - t.axles.len() as i64;
+    // The gaps an estimate puts between consecutive axles, against the truth's.
+    let gap_error = |est: &PassEstimate| {
+        est.axles
+            .windows(2)
+            .zip(t.axles.windows(2))
+            .map(|(a, b)| {
+                let found = a[1].distance_m - a[0].distance_m;
+                let truth = (b[0].initial_position_m - b[1].initial_position_m).abs();
+                (found - truth).abs()
+            })
+            .fold(0.0, f64::max)
+    };
+    let (gap_error_m, e_strain) = if count_error == 0 {
+        (gap_error(&est), e_max(&est, rec))
+    } else {
+        (f64::NAN, f64::NAN)
+    };
+    // The first axle's true speed when it reached the middle of the station.
+    let tm = (found.message.first_axle_time_ns as i128 - t.t0_ns as i128) as f64 * 1e-9;
+    let v_true = t.speed_mps + t.acceleration_mps2 * tm;
+    Cell {
+        name,
+        axles: t.axles.len(),
+        count_error,
+        gap_error_m,
+        gap_error_message_m: gap_error(&with_msg),
+        speed_error: est.speed_mps / v_true - 1.0,
+        e_message: e_max(&with_msg, rec),
+        e_strain,
+    }
+}
+
+#[test]
+fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train() {
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let bench = benchmark_train();
+    let mut cells = Vec::new();
+    for (layout_name, speeds) in [
+        ("nine-point", &[11.0, 20.0, 30.0, 39.0][..]),
+        ("two-point", &[20.0, 39.0][..]),
+    ] {
+        for (k, &speed) in speeds.iter().enumerate() {
+            let sim = case(&bench, layout_name, speed, 0.0, 1 + k as u64);
+            cells.push(run_cell(
+                format!("{layout_name} {speed} m/s"),
+                &sim,
+                &config,
+            ));
+        }
+        let sim = case(&bench, layout_name, 16.0, -0.6, 7);
+        cells.push(run_cell(
+            format!("{layout_name} braking 16 m/s −0.6 m/s²"),
+            &sim,
+            &config,
+        ));
+    }
+    // The 50-wagon freight fixture cut to one or a few wagons of each of its kinds
+    // (loaded, unbalanced, part-loaded, empty next to loaded, overloaded), to keep the
+    // simulation short: 12 vehicles, 48 axles.
+    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
+    for v in &mut freight.vehicles {
+        v.count = v.count.min(2);
+    }
+    let sim = case(&freight, "nine-point", 20.0, 0.0, 4);
+    cells.push(run_cell(
+        "nine-point freight-50, cut, 20 m/s".into(),
+        &sim,
+        &config,
+    ));
+    println!("| cell | axles | found − true | worst gap error, strain (message) | speed error | e_max message | e_max strain |");
+    println!("|---|---|---|---|---|---|---|");
+    for c in &cells {
+        println!(
+            "| {} | {} | {:+} | {:.1} mm ({:.1} mm) | {:+.3} % | {:.3} % | {:.3} % |",
+            c.name,
+            c.axles,
+            c.count_error,
+            1e3 * c.gap_error_m,
+            1e3 * c.gap_error_message_m,
+            100.0 * c.speed_error,
+            100.0 * c.e_message,
+            100.0 * c.e_strain
+        );
+    }
+    let total: usize = cells.iter().map(|c| c.axles).sum();
+    println!("{total} axles in {} cells", cells.len());
+    for c in &cells {
+        assert_eq!(c.count_error, 0, "{}: axles found − true", c.name);
+        assert!(
+            c.speed_error.abs() < 2e-3,
+            "{}: speed off by {:.3} %",
+            c.name,
+            100.0 * c.speed_error
+        );
+        // Within 1 cm on nine points, or within twice what the strain makes of the
+        // detector's own gaps (the light wagons' arrivals are as noisy either way).
+        if c.name.starts_with("nine-point") {
+            assert!(
+                c.gap_error_m < 0.01f64.max(2.0 * c.gap_error_message_m),
+                "{}: a gap off by {:.1} mm ({:.1} mm with the message)",
+                c.name,
+                1e3 * c.gap_error_m,
+                1e3 * c.gap_error_message_m
+            );
+        }
+        assert!(
+            c.e_strain <= 1.5 * c.e_message,
+            "{}: {:.3} % without the message, {:.3} % with it",
+            c.name,
+            100.0 * c.e_strain,
+            100.0 * c.e_message
+        );
+    }
+}

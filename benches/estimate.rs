@@ -10,11 +10,15 @@
 //! - `paper normal equations`: Eq. 27 as written, dense AᵀA·α = Aᵀb by Cholesky, for
 //!   the N̂ fit only (assembly of the dense A included).
 //!
+//! Then the axles from the strain alone: the detection's cost per pass at 1 and 10 kHz,
+//! and weighing on it end to end against weighing on the message.
+//!
 //! File reading is excluded throughout.
 
 use std::time::Instant;
 
 use railwim::estimate::assembly::{block_columns, block_signals, columns, point_signals, Rail};
+use railwim::estimate::axles::{detect, weigh_from_strain};
 use railwim::estimate::basis::{BasisBank, BasisParams};
 use railwim::estimate::trajectory::{trajectories, Timing};
 use railwim::estimate::{estimate, paper, EstimatorConfig, Method};
@@ -41,12 +45,17 @@ fn distances(n: usize) -> Vec<f64> {
 
 /// A pass whose strain is the superposition of the bank's functions, filtered at CUTOFF.
 fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
+    synthetic_at(bank, points, n, RATE)
+}
+
+/// [`synthetic`] sampled at `rate`, Hz.
+fn synthetic_at(bank: &BasisBank, points: &[f64], n: usize, rate: f64) -> PassRecording {
     let d = distances(n);
     let detector = points[0] - 5.3;
     let lead = 8.0;
     let span = d[d.len() - 1];
     let duration = (lead + (points[points.len() - 1] - points[0]) + span + 8.0) / SPEED;
-    let samples = (duration * RATE) as usize;
+    let samples = (duration * rate) as usize;
     let start_ns = T0;
     // The first axle passes the detector `t_det` after the recording starts.
     let t_det = (lead - (points[0] - detector)) / SPEED;
@@ -54,7 +63,7 @@ fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
     let loads: Vec<f64> = (0..n)
         .map(|i| 40_000.0 + 5_000.0 * ((i * 7) % 5) as f64)
         .collect();
-    let filter = Butterworth2::low_pass(CUTOFF, RATE).expect("filter");
+    let filter = Butterworth2::low_pass(CUTOFF, rate).expect("filter");
     let mut channels = Vec::new();
     for (pi, &p) in points.iter().enumerate() {
         let bp = bank
@@ -64,7 +73,7 @@ fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
             .expect("point in bank");
         let mut y = vec![0.0; samples];
         for (k, v) in y.iter_mut().enumerate() {
-            let t = k as f64 / RATE - t_det;
+            let t = k as f64 / rate - t_det;
             for (i, di) in d.iter().enumerate() {
                 let x = detector + SPEED * t - di;
                 *v += loads[i] / nf * bank.eval(bp, SPEED, x - p).expect("in bank");
@@ -76,7 +85,7 @@ fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
                 point: format!("m{}", pi + 1),
                 position_m: p,
                 side,
-                sample_rate_hz: RATE,
+                sample_rate_hz: rate,
                 start_ns,
                 samples: y.clone(),
             });
@@ -257,6 +266,44 @@ fn main() {
             t_default * 1e3,
             t_best * 1e3,
             100.0 * err
+        );
+    }
+    detection(&bank, &nine, &two, &ours);
+}
+
+/// Axles from the strain alone (`estimate::axles`): the detection's own cost per pass, and
+/// weighing on it end to end, against weighing on the message.
+fn detection(bank: &BasisBank, nine: &[f64], two: &[f64], config: &EstimatorConfig) {
+    println!();
+    println!("axles points  rate Hz  found  detect ms  weigh from strain ms  weigh on message ms");
+    for (n, points, rate) in [
+        (12, nine, 1000.0),
+        (12, two, 1000.0),
+        (12, nine, 10_000.0),
+        (134, nine, 1000.0),
+        (400, nine, 1000.0),
+    ] {
+        let pass = synthetic_at(bank, points, n, rate);
+        let runs = if n <= 12 { 20 } else { 3 };
+        let mut found = 0;
+        let t_detect = time(runs, || {
+            found = detect(bank, &pass, config.cutoff_hz, &config.detection)
+                .expect("detect")
+                .axles
+                .len();
+        });
+        let t_strain = time(runs, || {
+            weigh_from_strain(bank, &pass, config).expect("weigh from strain");
+        });
+        let t_message = time(runs, || {
+            estimate(bank, &pass, config).expect("estimate");
+        });
+        println!(
+            "{n:>5} {:>6} {rate:>8} {found:>6} {:>10.3} {:>21.3} {:>20.3}",
+            points.len(),
+            t_detect * 1e3,
+            t_strain * 1e3,
+            t_message * 1e3
         );
     }
 }

@@ -8,8 +8,10 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde::Serialize;
 
+use crate::estimate::axles::{coarse_kinematics, weigh_from_strain};
 use crate::estimate::basis::BasisBank;
-use crate::estimate::{estimate, EstimationConfig, Method, PassEstimate};
+use crate::estimate::detector::weigh_checked;
+use crate::estimate::{estimate, AxleSource, EstimationConfig, Method, PassEstimate};
 use crate::io::recording::read_pass;
 use crate::pass::PassRecording;
 
@@ -41,6 +43,15 @@ pub struct EstimateArgs {
     /// against the fitted model with the residual.
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Weigh on the axles found in the strain alone, ignoring the axle message (as the
+    /// station does for a pass without one; a recording without axles is always weighed so).
+    #[arg(long, conflicts_with = "check_detector")]
+    axles_from_strain: bool,
+    /// Check the axle message against the strain as the station does: a missing or phantom
+    /// axle, a wrong speed or another train's message is reported, and the pass weighed on
+    /// the strain's axles.
+    #[arg(long)]
+    check_detector: bool,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -103,26 +114,38 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             }
             bank
         }
-        None => build_bank(&config, &pass)?,
+        None => build_bank(&config, &pass, a.axles_from_strain || a.check_detector)?,
     };
+    let from_strain = a.axles_from_strain || pass.train.axle_distances_m.is_empty();
     // The chain functions this pass needs, made before the clock starts, as a station's
-    // bank holds them (their cost is reported apart).
+    // bank holds them (their cost is reported apart); from the strain, they are made as
+    // the axles are found.
     let started = Instant::now();
-    let prepared = crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
-        .with_context(|| format!("cannot weigh {}", a.pass.display()))?;
+    let prepared = if from_strain {
+        0
+    } else {
+        crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
+            .with_context(|| format!("cannot weigh {}", a.pass.display()))?
+    };
     let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = Instant::now();
-    let est = estimate(&bank, &pass, &config.estimator)
-        .with_context(|| format!("cannot weigh {}", a.pass.display()))?;
+    let weighed = if from_strain {
+        weigh_from_strain(&bank, &pass, &config.estimator).map(|(e, f, _)| (e, f))
+    } else if a.check_detector {
+        weigh_checked(&bank, &pass, &config.estimator)
+    } else {
+        estimate(&bank, &pass, &config.estimator).map(|e| (e, Vec::new()))
+    };
+    let (est, fits) = weighed.with_context(|| format!("cannot weigh {}", a.pass.display()))?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
     if let Some(path) = &a.plot {
-        plot(&bank, &pass, &config, path)
+        plot(&bank, &pass, &config, (&est, &fits), path)
             .with_context(|| format!("cannot draw {} into {}", a.pass.display(), path.display()))?;
     }
     if let Some(t) = &pass.truth {
         if t.axles.len() != est.axles.len() {
             bail!(
-                "{}: the ground truth has {} axles but the axle message {}",
+                "{}: the ground truth has {} axles but the weighed list {}",
                 a.pass.display(),
                 t.axles.len(),
                 est.axles.len()
@@ -178,13 +201,24 @@ fn simulated_cutoff(pass: &PassRecording) -> Option<f64> {
         .as_f64()
 }
 
-/// A bank over the pass's speeds.
-fn build_bank(config: &EstimationConfig, pass: &PassRecording) -> Result<BasisBank> {
+/// A bank over the pass's speeds: the message's, and with `strain` (or without axles in
+/// the message) the strain's own, from its first and last axles' passages, 5 % wider.
+fn build_bank(config: &EstimationConfig, pass: &PassRecording, strain: bool) -> Result<BasisBank> {
     let msg = &pass.train;
-    let speeds = msg
-        .axle_speeds_mps
-        .clone()
-        .unwrap_or_else(|| vec![msg.speed_mps]);
+    let mut speeds = if msg.axle_distances_m.is_empty() {
+        Vec::new()
+    } else {
+        msg.axle_speeds_mps
+            .clone()
+            .unwrap_or_else(|| vec![msg.speed_mps])
+    };
+    if strain || speeds.is_empty() {
+        let k = coarse_kinematics(pass).context("cannot find the train's speed in the strain")?;
+        speeds.extend([
+            0.95 * k.front_mps.min(k.back_mps),
+            1.05 * k.front_mps.max(k.back_mps),
+        ]);
+    }
     let (lo, hi) = speeds
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
@@ -213,6 +247,12 @@ fn print_table(pass: &PassRecording, est: &PassEstimate, errors: Option<&[f64]>,
             .map(|f| format!("{f} Hz"))
             .unwrap_or_else(|| "none".into())
     );
+    if est.axle_source == AxleSource::Strain {
+        println!("axles: found in the strain alone, not the axle message");
+    }
+    for f in &est.detector_faults {
+        println!("wheel detector fault: {f}");
+    }
     let truth = pass.truth.as_ref();
     print!("axle  dist m  v m/s  bogie veh   N̂ kN    ± u kN   left kN  right kN  axle kN  axle t");
     if truth.is_some() {
@@ -296,16 +336,24 @@ fn plot(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimationConfig,
+    (est, fits): (&PassEstimate, &[crate::estimate::ChannelFit]),
     path: &std::path::Path,
 ) -> Result<()> {
-    let (est, fits) = crate::estimate::estimate_with_fits(bank, pass, &config.estimator)?;
+    // The plain estimate keeps no fits (its clock is the estimator's alone): made here.
+    let own;
+    let (est, fits) = if fits.is_empty() {
+        own = crate::estimate::estimate_with_fits(bank, pass, &config.estimator)?;
+        (&own.0, &own.1[..])
+    } else {
+        (est, fits)
+    };
     let alarms = crate::station::alarms::AlarmConfig::default();
     let alarmed = alarms
-        .check(&est, &[])
+        .check(est, &[])
         .iter()
         .filter_map(crate::station::alarms::Alarm::axle)
         .collect();
-    let figure = crate::io::plot::pass::pass_figure(&est, &fits, &alarmed, alarms.axle_limit());
+    let figure = crate::io::plot::pass::pass_figure(est, fits, &alarmed, alarms.axle_limit());
     std::fs::write(path, figure.svg())?;
     Ok(())
 }

@@ -12,10 +12,12 @@
 //!    measurement chain at the train's speed ([`super::chain`]), on rows of at most 2 cm
 //!    of travel, so that an axle arriving at the point at time t gives a peak at t.
 //! 3. **Delay and sum**: the points' filter outputs, each delayed by its travel time to
-//!    the middle of the station, are summed; each peak of the sum above the noise
-//!    (`min_snr` robust standard deviations of the sum's quiet ends) and above
-//!    `min_relative_peak` of the largest is an axle, no two closer than
-//!    `min_axle_spacing_m` of travel.
+//!    the middle of the station, are summed. Its peaks above the noise (`min_snr`
+//!    standard deviations, from the samples' first differences) and above
+//!    `min_relative_peak` of the largest are axles, no two closer than
+//!    `min_axle_spacing_m` of travel. A heavy axle's passage also leaves small side lobes
+//!    about 3 m either side (the rail's uplift): a peak there is weighed with the rest,
+//!    carries no load, and is dropped ([`weigh_on`]).
 //! 4. **Arrivals**: each axle's peak at each point, near where the sum puts it, to a
 //!    fraction of a row by a parabola; across the points they give its speed (the slope of
 //!    position against time) and its arrival at the middle. The speeds over time give the
@@ -747,53 +749,107 @@ pub fn weigh_from_strain(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>, DetectedAxles), EstimateError> {
-    let mut found = detect(bank, pass, config.cutoff_hz, &config.detection)?;
-    let cfg = EstimatorConfig {
-        position_uncertainty_m: config.detection.position_uncertainty_m,
-        ..config.clone()
-    };
-    let mut rec = PassRecording {
-        train: found.message.clone(),
-        ..pass.clone()
-    };
-    let (mut est, mut fits) = estimate_with_fits(bank, &rec, &cfg)?;
-    // A peak that carries no load is no axle (a side lobe of a heavy axle's passage): the
-    // axles the fit weighs under `min_wheel_load_n` are dropped and the rest weighed again.
-    for _ in 0..PRUNE_ROUNDS {
-        let keep: Vec<usize> = (0..est.axles.len())
-            .filter(|&i| est.axles[i].wheel_load_n >= config.min_wheel_load_n)
-            .collect();
-        if keep.len() == est.axles.len() || keep.is_empty() {
-            break;
+    let found = detect(bank, pass, config.cutoff_hz, &config.detection)?;
+    weigh_on(bank, pass, config, found)
+}
+
+/// [`weigh_from_strain`] on axles already `found` in `pass`.
+pub fn weigh_on(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    found: DetectedAxles,
+) -> Result<(PassEstimate, Vec<ChannelFit>, DetectedAxles), EstimateError> {
+    StrainWeighing::pruned(bank, pass, config, found)?.finish(bank, pass)
+}
+
+/// A pass weighed on axles from its strain, part way: the axles found, weighed, and those
+/// that carried no load dropped.
+pub struct StrainWeighing {
+    /// The axles that carry load.
+    pub found: DetectedAxles,
+    rec: PassRecording,
+    est: PassEstimate,
+    fits: Vec<ChannelFit>,
+    cfg: EstimatorConfig,
+}
+
+impl StrainWeighing {
+    /// Weighs `pass` on the axles `found`. A peak that carries no load is no axle (a side
+    /// lobe of a heavy axle's passage): the axles the fit weighs under `min_wheel_load_n`
+    /// are dropped and the rest weighed again.
+    pub fn pruned(
+        bank: &BasisBank,
+        pass: &PassRecording,
+        config: &EstimatorConfig,
+        mut found: DetectedAxles,
+    ) -> Result<StrainWeighing, EstimateError> {
+        let cfg = EstimatorConfig {
+            position_uncertainty_m: config.detection.position_uncertainty_m,
+            ..config.clone()
+        };
+        let mut rec = PassRecording {
+            train: found.message.clone(),
+            ..pass.clone()
+        };
+        let (mut est, mut fits) = estimate_with_fits(bank, &rec, &cfg)?;
+        for _ in 0..PRUNE_ROUNDS {
+            let keep: Vec<usize> = (0..est.axles.len())
+                .filter(|&i| est.axles[i].wheel_load_n >= config.min_wheel_load_n)
+                .collect();
+            if keep.len() == est.axles.len() || keep.is_empty() {
+                break;
+            }
+            found = found.keep(&keep);
+            rec.train = found.message.clone();
+            (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
         }
-        found = found.keep(&keep);
-        rec.train = found.message.clone();
-        (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
+        Ok(StrainWeighing {
+            found,
+            rec,
+            est,
+            fits,
+            cfg,
+        })
     }
-    // The refined arrivals at the points time the axles better than the filter's peaks
-    // (neighbouring axles' passages overlap there): the motion is fitted again on them
-    // and the pass weighed on it.
-    let positions = point_positions(pass);
-    for _ in 0..RETIMES {
-        if !est.axles.iter().all(|a| !a.arrivals.is_empty()) {
-            break;
+
+    /// The refined arrivals at the points time the axles better than the filter's peaks
+    /// (neighbouring axles' passages overlap there): the motion is fitted again on them
+    /// and the pass weighed on it; the estimate, its fits and the axles.
+    pub fn finish(
+        self,
+        bank: &BasisBank,
+        pass: &PassRecording,
+    ) -> Result<(PassEstimate, Vec<ChannelFit>, DetectedAxles), EstimateError> {
+        let StrainWeighing {
+            mut found,
+            mut rec,
+            mut est,
+            mut fits,
+            cfg,
+        } = self;
+        let positions = point_positions(pass);
+        for _ in 0..RETIMES {
+            if !est.axles.iter().all(|a| !a.arrivals.is_empty()) {
+                break;
+            }
+            found = found.with_arrivals(&est, &positions);
+            rec.train = found.message.clone();
+            (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
         }
-        found = found.with_arrivals(&est, &positions);
-        rec.train = found.message.clone();
-        (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
+        est.axle_source = AxleSource::Strain;
+        est.flags
+            .retain(|f| !matches!(f, Flag::DetectorMismatch { .. }));
+        for (a, d) in est.axles.iter_mut().zip(&found.axles) {
+            a.detection_confidence = Some(d.confidence);
+        }
+        let least = found.axles.iter().map(|a| a.confidence).fold(1.0, f64::min);
+        est.flags.push(Flag::AxlesFromStrain {
+            least_confidence: least,
+        });
+        est.flags.extend(found.flags.iter().cloned());
+        Ok((est, fits, found))
     }
-    est.axle_source = AxleSource::Strain;
-    est.flags
-        .retain(|f| !matches!(f, Flag::DetectorMismatch { .. }));
-    for (a, d) in est.axles.iter_mut().zip(&found.axles) {
-        a.detection_confidence = Some(d.confidence);
-    }
-    let least = found.axles.iter().map(|a| a.confidence).fold(1.0, f64::min);
-    est.flags.push(Flag::AxlesFromStrain {
-        least_confidence: least,
-    });
-    est.flags.extend(found.flags.iter().cloned());
-    Ok((est, fits, found))
 }
 
 #[cfg(test)]

@@ -1003,6 +1003,7 @@ fn weigh(
         flags,
         position_corrections_m: Vec::new(),
         axle_source: super::AxleSource::Message,
+        detector_faults: Vec::new(),
     };
     Ok((est, channel_fits))
 }

@@ -7,7 +7,8 @@
 //! loads, uncertainties and fit quality; [`grouping`] groups axles into bogies and
 //! vehicles; [`paper`] is the paper's dense least-squares solve, kept as the baseline;
 //! [`crosscheck`] corrects the message's axle positions from the strain; [`axles`] finds
-//! the axles in the strain alone, when there is no message; [`calibrate`]
+//! the axles in the strain alone, when there is no message, and [`detector`] checks a
+//! message against them; [`calibrate`]
 //! tunes the elementary model on a known train.
 
 pub mod assembly;
@@ -16,6 +17,7 @@ pub mod basis;
 pub mod calibrate;
 pub mod chain;
 pub mod crosscheck;
+pub mod detector;
 pub mod fit;
 pub mod grouping;
 pub mod normal;
@@ -174,6 +176,8 @@ pub struct EstimatorConfig {
     pub position_uncertainty_m: f64,
     /// How axles are found in the strain when there is no axle message to weigh on.
     pub detection: axles::DetectionConfig,
+    /// How the axle message is checked against the strain ([`detector`]).
+    pub detector: detector::DetectorCheck,
 }
 
 impl Default for EstimatorConfig {
@@ -198,6 +202,7 @@ impl Default for EstimatorConfig {
             max_position_mismatch_m: 0.05,
             position_uncertainty_m: 0.003,
             detection: axles::DetectionConfig::default(),
+            detector: detector::DetectorCheck::default(),
         }
     }
 }
@@ -488,6 +493,10 @@ pub struct PassEstimate {
     /// What the axles were weighed on: the axle `message`, or the `strain` alone.
     #[serde(default)]
     pub axle_source: AxleSource,
+    /// Where the axle message disagreed with the strain (the pass then weighed on the
+    /// strain's axles).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub detector_faults: Vec<detector::DetectorFault>,
 }
 
 /// Where a pass's axle list came from.

@@ -11,6 +11,7 @@
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+use crate::estimate::detector::DetectorFault;
 use crate::estimate::{Flag, PassEstimate};
 use crate::model::vehicle::GRAVITY;
 use crate::pass::Side;
@@ -128,6 +129,10 @@ pub enum Alarm {
     /// A train passed but could not be weighed (no axle message, no usable channel, or
     /// the estimator refused the pass, e.g. on a damaged basis): `reason` says why.
     NotWeighed { reason: String },
+    /// The wheel detector's axle message disagrees with the strain (a missing or phantom
+    /// axle, a wrong speed, another train's message): the pass was weighed on the strain's
+    /// axles; the detector needs checking.
+    DetectorFault { fault: DetectorFault },
 }
 
 /// What is wrong with a channel.
@@ -241,6 +246,7 @@ impl std::fmt::Display for Alarm {
                 100.0 * limit
             ),
             Alarm::NotWeighed { reason } => write!(f, "not weighed: {reason}"),
+            Alarm::DetectorFault { fault } => write!(f, "wheel detector fault: {fault}"),
         }
     }
 }
@@ -260,6 +266,11 @@ impl AlarmConfig {
             .iter()
             .map(|f| Alarm::Unreliable { flag: f.clone() })
             .collect();
+        out.extend(
+            est.detector_faults
+                .iter()
+                .map(|f| Alarm::DetectorFault { fault: f.clone() }),
+        );
         let limit = self.axle_limit();
         for a in &est.axles {
             if a.axle_mass_t > limit {

@@ -684,11 +684,12 @@ impl PassAssembler {
         let dt = 1e9 / self.rate;
         let mut peak = 0.0_f64;
         let start_ns = self.window_start(&p);
+        let end_ns = self.window_end(&p);
         for c in &self.channels {
             let b = &c.buffer;
             let (Some(k0), Some(k1), Some(kq)) = (
                 b.index_at(start_ns),
-                b.index_at(p.end_ns),
+                b.index_at(end_ns),
                 b.index_at(p.quiet_end_ns),
             ) else {
                 flags.push(PassFlag::MissingSamples {
@@ -781,8 +782,29 @@ impl PassAssembler {
             trigger: p.trigger,
             has_train,
             window_start_ns: start_ns,
-            window_end_ns: p.end_ns,
+            window_end_ns: end_ns,
             quiet_end_ns: p.quiet_end_ns,
+        }
+    }
+
+    /// Where the window of `p` ends: at its planned end, or, for a strain-triggered pass
+    /// closed while every stream had stopped before that end (a replayed pass, amplifiers
+    /// switched off), at the last sample any of them sent: the samples never sent are not
+    /// missing from a channel, there were none. A channel that stopped before the others
+    /// still misses its samples to their end.
+    fn window_end(&self, p: &OpenPass) -> u64 {
+        if p.train.is_some() {
+            return p.end_ns;
+        }
+        let period = (1e9 / self.rate).ceil() as u64;
+        let latest = self
+            .channels
+            .iter()
+            .filter_map(|c| c.buffer.filled_end_time_ns())
+            .max();
+        match latest {
+            Some(e) if e < p.end_ns && e > p.start_ns.saturating_add(period) => e - period,
+            _ => p.end_ns,
         }
     }
 

@@ -111,6 +111,7 @@ impl Alarm {
             Alarm::SensorFault { .. } => "sensor-fault",
             Alarm::GainDrift { .. } => "gain-drift",
             Alarm::NotWeighed { .. } => "not-weighed",
+            Alarm::DetectorFault { .. } => "detector-fault",
         }
     }
 }

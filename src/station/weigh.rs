@@ -10,7 +10,8 @@ use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
 use crate::estimate::basis::BasisBank;
-use crate::estimate::{estimate_with_fits, ChannelFit, EstimatorConfig};
+use crate::estimate::detector::weigh_checked;
+use crate::estimate::{ChannelFit, EstimatorConfig};
 use crate::layout::LayoutSection;
 use crate::pass::PassRecording;
 
@@ -61,9 +62,9 @@ pub fn weigh_pass(
         .flags
         .iter()
         .any(|f| matches!(f, PassFlag::NoTrainInSignal { .. }));
-    let (estimate, not_weighed) = if !p.has_train {
-        (None, Some("no axle message came for this pass".to_string()))
-    } else if no_signal {
+    // Without an axle message the pass is weighed on the axles in its strain; with one,
+    // the message is checked against them (`estimate::detector`).
+    let (estimate, not_weighed) = if no_signal {
         (
             None,
             Some("the axle message has no train in the strain signal".to_string()),
@@ -82,7 +83,7 @@ pub fn weigh_pass(
         if config.drift.enabled && config.drift.apply {
             drift::correct(rec.to_mut(), tracked);
         }
-        match estimate_with_fits(bank, &rec, config.estimator) {
+        match weigh_checked(bank, &rec, config.estimator) {
             Ok((e, f)) => {
                 fits = f;
                 // Kept for the drift step only where there are references to follow.

@@ -47,7 +47,8 @@ fn problem_wagons_raise_their_alarms_and_the_reference_wagon_none() {
             Alarm::Unreliable { .. }
             | Alarm::SensorFault { .. }
             | Alarm::GainDrift { .. }
-            | Alarm::NotWeighed { .. } => false,
+            | Alarm::NotWeighed { .. }
+            | Alarm::DetectorFault { .. } => false,
         })
     };
     assert_eq!(

@@ -2,11 +2,12 @@
 //! weighed on them against the loads weighed on the message.
 
 use railwim::estimate::axles::weigh_from_strain;
+use railwim::estimate::detector::{weigh_checked, DetectorFault};
 use railwim::estimate::{estimate, AxleSource, EstimatorConfig, Flag, PassEstimate};
 use railwim::model::measurement::Disturbances;
 use railwim::model::simulate::{simulate, SimulatedPass, SimulationSpec};
 use railwim::model::vehicle::TrainSpec;
-use railwim::pass::PassRecording;
+use railwim::pass::{PassRecording, TrainMessage};
 
 use crate::common::*;
 use crate::estimate::bank_10_40;
@@ -179,5 +180,150 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
             100.0 * c.e_strain,
             100.0 * c.e_message
         );
+    }
+}
+
+/// The message less axle `k` (0-based).
+fn without_axle(msg: &TrainMessage, k: usize) -> TrainMessage {
+    let mut m = msg.clone();
+    m.axle_distances_m.remove(k);
+    if let Some(t) = &mut m.axle_times_ns {
+        t.remove(k);
+    }
+    if let Some(v) = &mut m.axle_speeds_mps {
+        v.remove(k);
+    }
+    m
+}
+
+/// The message with an axle `d` metres behind the first that the train does not have.
+fn with_phantom(msg: &TrainMessage, d: f64) -> TrainMessage {
+    let mut m = msg.clone();
+    let k = m.axle_distances_m.iter().position(|&x| x > d).unwrap();
+    m.axle_distances_m.insert(k, d);
+    if let Some(t) = &mut m.axle_times_ns {
+        let at = m.first_axle_time_ns + (d / m.speed_mps * 1e9) as u64;
+        t.insert(k, at);
+    }
+    if let Some(v) = &mut m.axle_speeds_mps {
+        v.insert(k, m.speed_mps);
+    }
+    m
+}
+
+#[test]
+fn a_message_that_disagrees_with_the_strain_raises_its_detector_fault_and_the_strain_weighs_the_pass(
+) {
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let sim = case(&benchmark_train(), "nine-point", 20.0, 0.0, 5);
+    let rec = &sim.recording;
+    let clean = estimate(bank_10_40(), rec, &config).unwrap();
+    let e_clean = e_max(&clean, rec);
+    // The true message agrees: weighed on it, as the plain estimate is.
+    let (est, _) = weigh_checked(bank_10_40(), rec, &config).unwrap();
+    assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
+    assert_eq!(est.axle_source, AxleSource::Message);
+    assert_eq!(est, clean);
+    let mut faster = rec.train.clone();
+    faster.speed_mps *= 1.03;
+    faster.axle_speeds_mps = faster
+        .axle_speeds_mps
+        .map(|v| v.iter().map(|s| s * 1.03).collect());
+    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
+    freight.vehicles.truncate(3);
+    freight.vehicles[1].count = 2;
+    let other = case(&freight, "nine-point", 20.0, 0.0, 6).recording.train;
+    let cases: Vec<(&str, TrainMessage, DetectorFault)> = vec![
+        (
+            "axle 7 missing",
+            without_axle(&rec.train, 6),
+            DetectorFault::MissingAxle {
+                axle: 7,
+                distance_m: 0.0,
+            },
+        ),
+        (
+            "a phantom axle at 30 m",
+            with_phantom(&rec.train, 30.0),
+            DetectorFault::PhantomAxle { axle: 9 },
+        ),
+        (
+            "speed 3 % high",
+            faster,
+            DetectorFault::WrongSpeed {
+                message_mps: 0.0,
+                strain_mps: 0.0,
+            },
+        ),
+        (
+            "another train's message",
+            other,
+            DetectorFault::OtherTrain {
+                matched: 0,
+                message_axles: 0,
+                strain_axles: 0,
+            },
+        ),
+    ];
+    for (what, msg, want) in cases {
+        let pass = PassRecording {
+            train: msg,
+            ..rec.clone()
+        };
+        let (est, _) = weigh_checked(bank_10_40(), &pass, &config).unwrap();
+        println!(
+            "{what}: {} → e_max {:.3} % (true message {:.3} %)",
+            est.detector_faults
+                .iter()
+                .map(|f| f.to_string())
+                .collect::<Vec<_>>()
+                .join("; "),
+            100.0 * e_max(&est, rec),
+            100.0 * e_clean
+        );
+        assert_eq!(
+            est.detector_faults.len(),
+            1,
+            "{what}: {:?}",
+            est.detector_faults
+        );
+        let got = &est.detector_faults[0];
+        assert_eq!(
+            std::mem::discriminant(got),
+            std::mem::discriminant(&want),
+            "{what}: {got:?}"
+        );
+        match (got, &want) {
+            (
+                DetectorFault::MissingAxle { axle, distance_m },
+                DetectorFault::MissingAxle { axle: a, .. },
+            ) => {
+                assert_eq!(axle, a);
+                assert!((distance_m - 18.35).abs() < 0.3, "{distance_m}");
+            }
+            (DetectorFault::PhantomAxle { axle }, DetectorFault::PhantomAxle { axle: a }) => {
+                assert_eq!(axle, a)
+            }
+            (
+                DetectorFault::WrongSpeed {
+                    message_mps,
+                    strain_mps,
+                },
+                _,
+            ) => {
+                assert!(
+                    (message_mps / strain_mps - 1.03).abs() < 2e-3,
+                    "{message_mps} {strain_mps}"
+                );
+            }
+            _ => {}
+        }
+        // Weighed on the strain's axles, as well as on the true message.
+        assert_eq!(est.axle_source, AxleSource::Strain);
+        assert_eq!(est.axles.len(), 12);
+        assert!(e_max(&est, rec) <= 1.5 * e_clean, "{what}");
     }
 }

@@ -310,6 +310,44 @@ fn estimate_prints_the_table_and_json_with_errors_against_the_truth() {
 }
 
 #[test]
+fn estimate_weighs_on_the_axles_in_the_strain_and_checks_a_message_against_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pass, bank) = pass_and_bank(dir.path());
+    let json = |extra: &[&str]| -> serde_json::Value {
+        let mut args = vec![
+            "estimate", &pass, "--bank", &bank, "--cutoff", "20", "--json",
+        ];
+        args.extend_from_slice(extra);
+        let out = railwim(&args);
+        assert!(out.status.success(), "{}", stderr(&out));
+        serde_json::from_slice(&out.stdout).expect("JSON")
+    };
+    let message = json(&[]);
+    let strain = json(&["--axles-from-strain"]);
+    assert_eq!(strain["estimate"]["axle_source"], "strain");
+    assert_eq!(strain["estimate"]["axles"].as_array().unwrap().len(), 12);
+    let (em, es) = (
+        message["e_max"].as_f64().unwrap(),
+        strain["e_max"].as_f64().unwrap(),
+    );
+    assert!(es <= 1.5 * em, "{es} without the message, {em} with it");
+    // The true message agrees with the strain: weighed on it, no fault.
+    let checked = json(&["--check-detector"]);
+    assert_eq!(checked["estimate"]["axle_source"], "message");
+    assert!(checked["estimate"].get("detector_faults").is_none());
+    // Without a bank either: one is built over the speeds the strain shows.
+    let out = railwim(&["estimate", &pass, "--cutoff", "20", "--axles-from-strain"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("axles: found in the strain alone"), "{text}");
+    assert!(
+        stderr(&out).contains("built a basis bank"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+#[test]
 fn estimate_names_bad_files_keys_and_values() {
     let dir = tempfile::tempdir().unwrap();
     let (pass, bank) = pass_and_bank(dir.path());

@@ -9,7 +9,8 @@ use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use railwim::estimate::basis::BasisBank;
-use railwim::estimate::estimate;
+use railwim::estimate::detector::DetectorFault;
+use railwim::estimate::{estimate, AxleSource, Flag};
 use railwim::io::recording::{read_pass, read_pass_from_bytes, read_result};
 use railwim::io::store::Store;
 use railwim::pass::{PassRecording, Side};
@@ -935,7 +936,8 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
         r.assembly_flags
     );
 
-    // A train with no axle message: opened by the strain trigger, kept and flagged.
+    // A train with no axle message: opened by the strain trigger, weighed on the axles
+    // in its strain, flagged, kept.
     let pass = fixture_pass("unbalanced-wagon");
     let (r, _) = replay_and_wait(
         &client,
@@ -948,10 +950,77 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
     )
     .await;
     assert_eq!(r.trigger, Trigger::Strain);
-    assert_eq!(r.status, PassStatus::NotWeighed);
+    assert_eq!(
+        r.status,
+        PassStatus::Flagged,
+        "{:?} {:?}",
+        r.not_weighed,
+        r.alarms
+    );
     assert!(r.assembly_flags.contains(&PassFlag::NoAxleMessage));
+    let est = r.estimate.as_ref().expect("weighed from the strain");
+    assert_eq!(est.axle_source, AxleSource::Strain);
+    assert!(est
+        .flags
+        .iter()
+        .any(|f| matches!(f, Flag::AxlesFromStrain { .. })));
+    let truth = pass.truth.as_ref().unwrap();
+    assert_eq!(est.axles.len(), truth.axles.len());
+    let worst = est
+        .axles
+        .iter()
+        .zip(&truth.axles)
+        .map(|(a, t)| (a.wheel_load_n / t.mean_wheel_load_n() - 1.0).abs())
+        .fold(0.0, f64::max);
+    println!(
+        "no message: weighed from the strain, e_max {:.3} %",
+        100.0 * worst
+    );
+    assert!(worst < 0.01, "e_max {:.3} %", 100.0 * worst);
     let bytes = station.recording(&r.pass_id).await;
     assert_eq!(read_pass_from_bytes(&bytes).unwrap().channels.len(), 4);
+    let (code, served) = station.get_json(&format!("/passes/{}", r.pass_id)).await;
+    assert_eq!(code, 200);
+    assert_eq!(served["estimate"]["axle_source"], "strain");
+    let (code, page) = station.get(&format!("/ui/passes/{}", r.pass_id)).await;
+    assert_eq!(code, 200);
+    let page = String::from_utf8(page).unwrap();
+    assert!(
+        page.contains("data-fact=\"axle-source\">the strain alone<"),
+        "{page}"
+    );
+
+    // A message that misses an axle: the detector-fault alarm names it, and the pass is
+    // weighed on the strain's twelve axles.
+    let mut pass = fixture_pass("benchmark");
+    pass.train.train_id = "missing-axle".into();
+    pass.train.axle_distances_m.remove(6);
+    if let Some(v) = &mut pass.train.axle_speeds_mps {
+        v.remove(6);
+    }
+    if let Some(t) = &mut pass.train.axle_times_ns {
+        t.remove(6);
+    }
+    let (r, _) = replay_and_wait(&client, &pass, ReplayOptions::default(), &mut clock).await;
+    let est = r.estimate.as_ref().expect("weighed on the strain's axles");
+    assert_eq!(est.axles.len(), 12);
+    assert_eq!(est.axle_source, AxleSource::Strain);
+    assert!(
+        r.alarms.iter().any(|a| matches!(
+            a,
+            Alarm::DetectorFault {
+                fault: DetectorFault::MissingAxle { axle: 7, .. }
+            }
+        )),
+        "{:?}",
+        r.alarms
+    );
+    assert!(
+        station
+            .wait_metric("railwim_alarms_total", &[("kind", "detector-fault")], 1)
+            .await
+            >= 1
+    );
 
     // One channel falls silent half-way through a pass: flagged as a sensor fault, the
     // other measure point still weighs it, and the pass is not reported as good.

@@ -5,6 +5,7 @@ use std::collections::BTreeSet;
 use std::fmt::Write;
 
 use super::html::{escape, num, page, table, time, Nav};
+use crate::estimate::AxleSource;
 use crate::io::plot::pass::train_diagram;
 use crate::io::store::{PassSummary, StoredAlarm};
 use crate::pass::Direction;
@@ -244,6 +245,7 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
          <dt>Status</dt><dd><span class=\"status {s}\">{s}</span></dd>\
          <dt>Opened by</dt><dd>{}</dd><dt>Speed</dt><dd>{}</dd>\
          <dt>Acceleration</dt><dd data-fact=\"acceleration\">{}</dd><dt>Axles</dt><dd>{}</dd>\
+         <dt>Axles from</dt><dd data-fact=\"axle-source\">{}</dd>\
          <dt>Gross</dt><dd>{}</dd><dt>Recording</dt><dd>{}</dd></dl>",
         escape(r.train_id.as_deref().unwrap_or("–")),
         time(r.first_axle_time_ns.unwrap_or(r.window_start_ns)),
@@ -254,6 +256,11 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
         est.map(|e| format!("{:+.3} m/s²", e.acceleration_mps2))
             .unwrap_or("–".into()),
         est.map(|e| e.axle_count.to_string()).unwrap_or("–".into()),
+        est.map(|e| match e.axle_source {
+            AxleSource::Message => "the wheel detector's message",
+            AxleSource::Strain => "the strain alone",
+        })
+        .unwrap_or("–"),
         est.map(|e| format!("{:.2} t", e.train_mass_t))
             .unwrap_or("–".into()),
         match &r.recording {

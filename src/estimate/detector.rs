@@ -1,0 +1,199 @@
+//! The wheel detector's axle message against the strain: what disagrees (a missing or a
+//! phantom axle, a wrong speed, a message for another train), and which axle list a pass
+//! is weighed on.
+//!
+//! Both lists are put in time at the middle of the station: the message's axles on their
+//! trajectories ([`super::trajectory`]), the strain's as [`super::axles`] found them. They
+//! are matched in running order, two axles matching when they reach the middle within
+//! `match_tolerance_m` of travel of each other. An axle of the strain that no message axle
+//! matches is missing from the message; a message axle that none of the strain's matches
+//! is a phantom. Where fewer than half of either list match, the message is for another
+//! train. The speed disagrees beyond `speed_tolerance`. The spacings are checked after
+//! weighing, by the position refinement ([`super::Flag::DetectorMismatch`]).
+//!
+//! A pass whose message disagrees is weighed on the strain's axles; one whose message
+//! agrees, on the message (refined by the strain as always).
+
+use serde::{Deserialize, Serialize};
+
+use super::axles::{detect, weigh_from_strain, DetectedAxles, StrainWeighing};
+use super::basis::BasisBank;
+use super::trajectory::{trajectories, Timing};
+use super::{estimate_with_fits, ChannelFit, EstimateError, EstimatorConfig, PassEstimate};
+use crate::pass::{PassRecording, TrainMessage};
+
+/// How closely the message must agree with the strain (`[estimator.detector]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectorCheck {
+    /// Compare every message with the strain (off: weigh on the message as it is).
+    pub enabled: bool,
+    /// Two axles match when they reach the middle of the station within this travel, m.
+    pub match_tolerance_m: f64,
+    /// The message's speed may differ from the strain's by this fraction.
+    pub speed_tolerance: f64,
+}
+
+impl Default for DetectorCheck {
+    fn default() -> Self {
+        DetectorCheck {
+            enabled: true,
+            match_tolerance_m: 0.4,
+            speed_tolerance: 0.01,
+        }
+    }
+}
+
+/// One way the axle message disagrees with the strain.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(tag = "fault", rename_all = "kebab-case")]
+pub enum DetectorFault {
+    /// The strain shows an axle the message does not have: its 1-based place in the
+    /// strain's list, and its distance behind the strain's first axle, m.
+    MissingAxle { axle: usize, distance_m: f64 },
+    /// The message has an axle the strain does not show (1-based, in the message).
+    PhantomAxle { axle: usize },
+    /// The message's speed is off the strain's.
+    WrongSpeed { message_mps: f64, strain_mps: f64 },
+    /// Too few axles match: the message is for another train.
+    OtherTrain {
+        matched: usize,
+        message_axles: usize,
+        strain_axles: usize,
+    },
+}
+
+impl std::fmt::Display for DetectorFault {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DetectorFault::MissingAxle { axle, distance_m } => write!(
+                f,
+                "the message misses an axle: the strain's axle {axle}, {distance_m:.2} m behind its first"
+            ),
+            DetectorFault::PhantomAxle { axle } => {
+                write!(f, "the message's axle {axle} is not in the strain")
+            }
+            DetectorFault::WrongSpeed {
+                message_mps,
+                strain_mps,
+            } => write!(
+                f,
+                "the message's speed {message_mps:.2} m/s is {:+.1} % off the strain's {strain_mps:.2} m/s",
+                100.0 * (message_mps / strain_mps - 1.0)
+            ),
+            DetectorFault::OtherTrain {
+                matched,
+                message_axles,
+                strain_axles,
+            } => write!(
+                f,
+                "the message is for another train: {matched} of its {message_axles} axles match the strain's {strain_axles}"
+            ),
+        }
+    }
+}
+
+/// What the message gets wrong against the axles `found` in the strain (empty: it agrees).
+pub fn compare(
+    msg: &TrainMessage,
+    found: &DetectedAxles,
+    check: &DetectorCheck,
+) -> Result<Vec<DetectorFault>, EstimateError> {
+    let x_ref = found.frame.x_ref;
+    let zero = found.frame.zero_ns;
+    let at = |ns: u64| (ns as i128 - zero as i128) as f64 * 1e-9;
+    let strain: Vec<f64> = found.axles.iter().map(|a| a.time_s).collect();
+    let traj = trajectories(msg, Timing::PerAxle)?;
+    let t_msg = at(msg.first_axle_time_ns);
+    let message: Vec<f64> = traj
+        .iter()
+        .map(|t| t.time_past(x_ref, 0.0).map_or(f64::NAN, |s| t_msg + s))
+        .collect();
+    let v = found.message.speed_mps.max(f64::MIN_POSITIVE);
+    let tol = check.match_tolerance_m / v;
+    let (mut i, mut j, mut pairs) = (0, 0, 0);
+    let (mut missing, mut phantom) = (Vec::new(), Vec::new());
+    while i < strain.len() || j < message.len() {
+        let (s, m) = (strain.get(i), message.get(j));
+        match (s, m) {
+            (Some(s), Some(m)) if (s - m).abs() <= tol => {
+                pairs += 1;
+                i += 1;
+                j += 1;
+            }
+            (Some(s), Some(m)) if s < m => {
+                missing.push(i);
+                i += 1;
+            }
+            (Some(_), None) => {
+                missing.push(i);
+                i += 1;
+            }
+            _ => {
+                phantom.push(j);
+                j += 1;
+            }
+        }
+    }
+    if 2 * pairs < strain.len().max(message.len()) {
+        return Ok(vec![DetectorFault::OtherTrain {
+            matched: pairs,
+            message_axles: message.len(),
+            strain_axles: strain.len(),
+        }]);
+    }
+    let mut faults: Vec<DetectorFault> = missing
+        .into_iter()
+        .map(|i| DetectorFault::MissingAxle {
+            axle: i + 1,
+            distance_m: found.message.axle_distances_m[i],
+        })
+        .collect();
+    faults.extend(
+        phantom
+            .into_iter()
+            .map(|j| DetectorFault::PhantomAxle { axle: j + 1 }),
+    );
+    let (vm, vs) = (msg.speed_mps, found.message.speed_mps);
+    if (vm / vs - 1.0).abs() > check.speed_tolerance {
+        faults.push(DetectorFault::WrongSpeed {
+            message_mps: vm,
+            strain_mps: vs,
+        });
+    }
+    Ok(faults)
+}
+
+/// Weighs a pass on the axle list the evidence supports: the strain's when there is no
+/// message or the message disagrees with it (the disagreements in `detector_faults`), else
+/// the message's. With the check off, a message is weighed as it is.
+pub fn weigh_checked(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
+    if pass.train.axle_distances_m.is_empty() {
+        let (est, fits, _) = weigh_from_strain(bank, pass, config)?;
+        return Ok((est, fits));
+    }
+    if !config.detector.enabled {
+        return estimate_with_fits(bank, pass, config);
+    }
+    // A strain the detection cannot read (a quiet or short window): the message stands.
+    let Ok(found) = detect(bank, pass, config.cutoff_hz, &config.detection) else {
+        return estimate_with_fits(bank, pass, config);
+    };
+    if compare(&pass.train, &found, &config.detector)?.is_empty() {
+        return estimate_with_fits(bank, pass, config);
+    }
+    // Peaks the message does not have may be side lobes of heavy axles: the fit on the
+    // strain's axles, which drops the loadless, has the last word.
+    let weighing = StrainWeighing::pruned(bank, pass, config, found)?;
+    let faults = compare(&pass.train, &weighing.found, &config.detector)?;
+    if faults.is_empty() {
+        return estimate_with_fits(bank, pass, config);
+    }
+    let (mut est, fits, _) = weighing.finish(bank, pass)?;
+    est.detector_faults = faults;
+    Ok((est, fits))
+}

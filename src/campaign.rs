@@ -6,8 +6,9 @@
 //! needs no simulation of its own, so the campaign integrates the train once per speed
 //! over the union of the layouts' points, then for every cut-off applies the measurement
 //! chain (filter, strain noise, axle-position errors with a seed of its own per cell) and
-//! weighs each layout's subset of the channels with each method. Speeds are shared out
-//! over worker threads.
+//! weighs each layout's subset of the channels with each method (with `axles_from_strain`,
+//! also without the message, on the axles its strain shows: axles found, missed and
+//! phantom, gaps, speed and e_max). Speeds are shared out over worker threads.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
@@ -15,8 +16,9 @@ use std::sync::Mutex;
 use serde::Serialize;
 use thiserror::Error;
 
+use crate::estimate::axles::weigh_from_strain;
 use crate::estimate::basis::BasisBank;
-use crate::estimate::{estimate, EstimateError, EstimatorConfig, Method};
+use crate::estimate::{estimate, EstimateError, EstimatorConfig, Method, PassEstimate};
 use crate::layout::{Layout, MeasurePoint};
 use crate::model::measurement::Disturbances;
 use crate::model::simulate::{simulate_clean, SimulationSpec};
@@ -70,6 +72,8 @@ pub struct CampaignSpec {
     /// Estimator settings other than the method and cut-off.
     pub estimator: EstimatorConfig,
     pub threads: usize,
+    /// Also weigh every draw on the axles found in its strain alone ([`StrainCell`]).
+    pub axles_from_strain: bool,
 }
 
 /// One cell of the grid for one layout and method.
@@ -89,6 +93,137 @@ pub struct Cell {
     pub e_mean: f64,
     /// Number of estimator flags raised.
     pub flags: usize,
+    /// With `axles_from_strain`: the same draws weighed without the message.
+    pub strain: Option<StrainCell>,
+}
+
+/// A cell's draws weighed on the axles found in their strain alone.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StrainCell {
+    /// Axles in the draws' trains, and of them found, missed; phantoms found.
+    pub axles: usize,
+    pub found: usize,
+    pub missed: usize,
+    pub phantoms: usize,
+    /// Draws whose axles were all found, and none more: the figures below are theirs.
+    pub weighed: usize,
+    /// Eq. 33 without the message: mean and worst over those draws.
+    pub e_max: f64,
+    pub e_max_worst: f64,
+    /// Worst error of a gap between consecutive axles, m, and of the first axle's speed
+    /// (relative), over those draws.
+    pub gap_error_m: f64,
+    pub speed_error: f64,
+}
+
+impl StrainCell {
+    /// Adds one draw: the true axles' arrivals at the reference (s after the message's
+    /// time zero) and gaps, the estimate from the strain, the true first-axle speed.
+    fn add(&mut self, truth: &DrawTruth, est: &PassEstimate, times: &[f64]) {
+        let (missed, phantoms) = unmatched(&truth.times, times, 0.4 / truth.speed);
+        self.axles += truth.times.len();
+        self.found += times.len();
+        self.missed += missed;
+        self.phantoms += phantoms;
+        if missed == 0 && phantoms == 0 {
+            let e = est
+                .axles
+                .iter()
+                .zip(&truth.loads)
+                .map(|(a, n)| ((a.wheel_load_n - n) / n).abs())
+                .fold(0.0, f64::max);
+            self.weighed += 1;
+            self.e_max += e;
+            self.e_max_worst = self.e_max_worst.max(e);
+            let gap = est
+                .axles
+                .windows(2)
+                .zip(truth.gaps.iter())
+                .map(|(a, g)| (a[1].distance_m - a[0].distance_m - g).abs())
+                .fold(0.0, f64::max);
+            self.gap_error_m = self.gap_error_m.max(gap);
+            self.speed_error = self
+                .speed_error
+                .max((est.speed_mps / truth.speed - 1.0).abs());
+        }
+    }
+}
+
+impl StrainCell {
+    /// The sums made means.
+    fn finished(mut self) -> StrainCell {
+        self.e_max /= self.weighed.max(1) as f64;
+        self
+    }
+}
+
+/// What a draw's train truly did: each axle's arrival at the station's middle (s after
+/// the message's time zero), the gaps between consecutive axles (m), the mean wheel loads
+/// (N), the first axle's speed there (m/s).
+struct DrawTruth {
+    times: Vec<f64>,
+    gaps: Vec<f64>,
+    loads: Vec<f64>,
+    speed: f64,
+}
+
+impl DrawTruth {
+    fn of(pass: &crate::pass::PassRecording, x_mid: f64) -> Option<DrawTruth> {
+        let t = pass.truth.as_ref()?;
+        let zero = (pass.train.first_axle_time_ns as i128 - t.t0_ns as i128) as f64 * 1e-9;
+        let k = |x0: f64| crate::model::integrator::Kinematics {
+            first_axle: x0,
+            speed: t.speed_mps,
+            accel: t.acceleration_mps2,
+        };
+        let times = t
+            .axles
+            .iter()
+            .map(|a| {
+                k(a.initial_position_m)
+                    .time_to_travel(x_mid - a.initial_position_m)
+                    .map_or(f64::NAN, |s| s - zero)
+            })
+            .collect::<Vec<f64>>();
+        let first = *times.first()?;
+        Some(DrawTruth {
+            gaps: t
+                .axles
+                .windows(2)
+                .map(|w| (w[0].initial_position_m - w[1].initial_position_m).abs())
+                .collect(),
+            loads: t.axles.iter().map(|a| a.mean_wheel_load_n()).collect(),
+            speed: t.speed_mps + t.acceleration_mps2 * (first + zero),
+            times,
+        })
+    }
+}
+
+/// Of `truth` and `found` (times, ascending), matched in order within `tol`: how many of
+/// the truth's none matches (missed), and how many found match none (phantoms).
+fn unmatched(truth: &[f64], found: &[f64], tol: f64) -> (usize, usize) {
+    let (mut i, mut j, mut missed, mut phantoms) = (0, 0, 0, 0);
+    while i < truth.len() || j < found.len() {
+        match (truth.get(i), found.get(j)) {
+            (Some(a), Some(b)) if (a - b).abs() <= tol => {
+                i += 1;
+                j += 1;
+            }
+            (Some(a), Some(b)) if a < b => {
+                missed += 1;
+                i += 1;
+            }
+            (Some(_), None) => {
+                missed += 1;
+                i += 1;
+            }
+            _ => {
+                phantoms += 1;
+                j += 1;
+            }
+        }
+    }
+    (missed, phantoms)
 }
 
 /// All cells, in (layout, method, speed, cut-off) order.
@@ -308,6 +443,7 @@ fn speed_row(
         let seed = cell_seed(spec.seed, i, j);
         // (sum of e_max, worst e_max, sum of e_mean, flags) per (layout, method).
         let mut acc = vec![(0.0, 0.0_f64, 0.0, 0); spec.layouts.len() * spec.methods.len()];
+        let mut strain = vec![StrainCell::default(); spec.layouts.len() * spec.methods.len()];
         for r in 0..repeats {
             let pass = clean
                 .measure(
@@ -351,6 +487,22 @@ fn speed_row(
                     a.1 = a.1.max(e_max);
                     a.2 += errors.iter().sum::<f64>() / errors.len().max(1) as f64;
                     a.3 += est.flags.len();
+                    if spec.axles_from_strain {
+                        let fail = |source| CampaignError::Estimate {
+                            layout: layout.name.clone(),
+                            method,
+                            speed,
+                            cutoff,
+                            source,
+                        };
+                        let (est, _, found) =
+                            weigh_from_strain(bank, &sub, &config).map_err(fail)?;
+                        let x_mid = found.frame.x_ref;
+                        let times: Vec<f64> = found.axles.iter().map(|a| a.time_s).collect();
+                        if let Some(t) = DrawTruth::of(&sub, x_mid) {
+                            strain[li * spec.methods.len() + mi].add(&t, &est, &times);
+                        }
+                    }
                 }
             }
         }
@@ -367,6 +519,9 @@ fn speed_row(
                     e_max_worst: a.1,
                     e_mean: a.2 / repeats as f64,
                     flags: a.3,
+                    strain: spec
+                        .axles_from_strain
+                        .then(|| strain[li * spec.methods.len() + mi].clone().finished()),
                 });
             }
         }

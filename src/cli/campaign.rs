@@ -59,6 +59,10 @@ pub struct CampaignArgs {
     /// Worker threads (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// Also weigh every draw on the axles found in its strain alone, as for a pass without
+    /// an axle message: axles found, missed and phantom, gaps, speed and e_max per cell.
+    #[arg(long)]
+    axles_from_strain: bool,
     /// Output directory (created).
     #[arg(long)]
     out: PathBuf,
@@ -135,6 +139,7 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         simulation: SimulationSpec::default(),
         estimator: config.estimator.clone(),
         threads,
+        axles_from_strain: a.axles_from_strain,
     };
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create output directory {}", a.out.display()))?;
@@ -198,6 +203,7 @@ pub fn run(a: CampaignArgs) -> Result<()> {
             });
         }
     }
+    let strain = strain_totals(&result, a.repeats.max(1));
     let total_s = started.elapsed().as_secs_f64();
     let report = serde_json::json!({
         "speeds": [v0, v1, nv],
@@ -211,6 +217,7 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         "simulate_cpu_s": result.simulate_s,
         "estimate_cpu_s": result.estimate_s,
         "summary": summaries,
+        "axles_from_strain": strain,
     });
     let summary_path = a.out.join("summary.json");
     std::fs::write(&summary_path, serde_json::to_string_pretty(&report)?)
@@ -231,6 +238,15 @@ pub fn run(a: CampaignArgs) -> Result<()> {
             s.flagged_cells
         );
     }
+    for t in &strain {
+        println!(
+            "{:<12} {:<8} from the strain: {} of {} axles found, {} missed, {} phantom; {} of {} draws weighed, \
+             e_max mean {:.3} % (with the message {:.3} %), worst {:.3} %, worst cell ratio {:.2}; worst gap {:.1} mm, speed {:.3} %",
+            t.layout, t.method, t.found - t.phantoms, t.axles, t.missed, t.phantoms, t.weighed, t.draws,
+            100.0 * t.mean_e_max, 100.0 * t.mean_e_max_message, 100.0 * t.worst_e_max, t.worst_ratio,
+            1e3 * t.worst_gap_m, 100.0 * t.worst_speed_error
+        );
+    }
     println!(
         "{nv} × {nf} grid on {threads} threads: {grid_s:.1} s wall ({:.1} s simulating, {:.1} s estimating, CPU), {total_s:.1} s in all -> {}",
         result.simulate_s,
@@ -240,20 +256,101 @@ pub fn run(a: CampaignArgs) -> Result<()> {
     Ok(())
 }
 
+/// The strain-alone figures of one layout and method over the grid.
+#[derive(Serialize)]
+struct StrainTotals {
+    layout: String,
+    method: String,
+    axles: usize,
+    found: usize,
+    missed: usize,
+    phantoms: usize,
+    draws: usize,
+    weighed: usize,
+    mean_e_max: f64,
+    mean_e_max_message: f64,
+    worst_e_max: f64,
+    /// The largest ratio of a cell's e_max without the message to its e_max with it.
+    worst_ratio: f64,
+    worst_gap_m: f64,
+    worst_speed_error: f64,
+}
+
+fn strain_totals(r: &CampaignResult, repeats: usize) -> Vec<StrainTotals> {
+    let mut out = Vec::new();
+    for layout in &r.layouts {
+        for &m in &r.methods {
+            let cells: Vec<_> = r
+                .cells
+                .iter()
+                .filter(|c| &c.layout == layout && c.method == m)
+                .filter_map(|c| Some((c, c.strain.as_ref()?)))
+                .collect();
+            if cells.is_empty() {
+                continue;
+            }
+            let n = cells.len() as f64;
+            let sum = |f: &dyn Fn(&crate::campaign::StrainCell) -> usize| {
+                cells.iter().map(|(_, s)| f(s)).sum::<usize>()
+            };
+            out.push(StrainTotals {
+                layout: layout.clone(),
+                method: m.to_string(),
+                axles: sum(&|s| s.axles),
+                found: sum(&|s| s.found),
+                missed: sum(&|s| s.missed),
+                phantoms: sum(&|s| s.phantoms),
+                draws: repeats * cells.len(),
+                weighed: sum(&|s| s.weighed),
+                mean_e_max: cells.iter().map(|(_, s)| s.e_max).sum::<f64>() / n,
+                mean_e_max_message: cells.iter().map(|(c, _)| c.e_max).sum::<f64>() / n,
+                worst_e_max: cells.iter().map(|(_, s)| s.e_max_worst).fold(0.0, f64::max),
+                worst_ratio: cells
+                    .iter()
+                    .map(|(c, s)| s.e_max / c.e_max)
+                    .fold(0.0, f64::max),
+                worst_gap_m: cells.iter().map(|(_, s)| s.gap_error_m).fold(0.0, f64::max),
+                worst_speed_error: cells.iter().map(|(_, s)| s.speed_error).fold(0.0, f64::max),
+            });
+        }
+    }
+    out
+}
+
 fn write_csv(path: &Path, r: &CampaignResult) -> Result<()> {
     let mut f = std::io::BufWriter::new(
         std::fs::File::create(path).with_context(|| format!("cannot create {}", path.display()))?,
     );
     let io = |e| anyhow::anyhow!("writing {}: {e}", path.display());
+    let strain = r.cells.iter().any(|c| c.strain.is_some());
     writeln!(
         f,
-        "layout,method,speed_mps,cutoff_hz,seed,e_max,e_mean,flags"
+        "layout,method,speed_mps,cutoff_hz,seed,e_max,e_mean,flags{}",
+        if strain {
+            ",strain_axles,strain_found,strain_missed,strain_phantoms,strain_weighed,strain_e_max,strain_e_max_worst,strain_gap_error_m,strain_speed_error"
+        } else {
+            ""
+        }
     )
     .map_err(io)?;
     for c in &r.cells {
+        let extra = c.strain.as_ref().map_or(String::new(), |s| {
+            format!(
+                ",{},{},{},{},{},{},{},{},{}",
+                s.axles,
+                s.found,
+                s.missed,
+                s.phantoms,
+                s.weighed,
+                s.e_max,
+                s.e_max_worst,
+                s.gap_error_m,
+                s.speed_error
+            )
+        });
         writeln!(
             f,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{}{extra}",
             c.layout, c.method, c.speed_mps, c.cutoff_hz, c.seed, c.e_max, c.e_mean, c.flags
         )
         .map_err(io)?;

@@ -16,8 +16,9 @@
 //!    standard deviations, from the samples' first differences) and above
 //!    `min_relative_peak` of the largest are axles, no two closer than
 //!    `min_axle_spacing_m` of travel. A heavy axle's passage also leaves small side lobes
-//!    about 3 m either side (the rail's uplift): a peak there is weighed with the rest,
-//!    carries no load, and is dropped ([`weigh_on`]).
+//!    about 3 m either side, where the rail lifts: a peak where the strain itself is not
+//!    in tension is no axle, and one that slips through is weighed with the rest, carries
+//!    no load, and is dropped ([`weigh_on`]).
 //! 4. **Arrivals**: each axle's peak at each point, near where the sum puts it, to a
 //!    fraction of a row by a parabola; across the points they give its speed (the slope of
 //!    position against time) and its arrival at the middle. The speeds over time give the
@@ -324,12 +325,20 @@ fn robust_sigma(x: &[f64]) -> f64 {
     1.4826 * median(&mut d)
 }
 
-/// Each point's zeroed mean on rows of at most 2 cm of travel at the fastest speed.
+/// Longest travel of one row of the matched filter at the fastest axle, m.
+const ROW_TRAVEL_M: f64 = 0.04;
+
+/// The part of the elementary function the matched filter keeps: above this fraction of
+/// its peak.
+const TEMPLATE_FLOOR: f64 = 0.1;
+
+/// Each point's zeroed mean on rows of at most `ROW_TRAVEL_M` of travel at the fastest
+/// speed.
 fn rows(signals: &[PointSignal], v_max: f64) -> Vec<Rows> {
     signals
         .iter()
         .map(|s| {
-            let q = ((0.02 * s.sample_rate / v_max).floor() as usize).max(1);
+            let q = ((ROW_TRAVEL_M * s.sample_rate / v_max).floor() as usize).max(1);
             let values: Vec<f64> = s
                 .mean
                 .chunks(q)
@@ -376,10 +385,10 @@ fn template(
         });
     }
     let half = full.iter().filter(|(_, y)| y.abs() >= 0.5 * peak).count() as f64 * step;
-    // The function where it matters: above 2 % of its peak.
+    // The function where it matters.
     let keep: Vec<&(i64, f64)> = full
         .iter()
-        .filter(|(_, y)| y.abs() >= 0.02 * peak)
+        .filter(|(_, y)| y.abs() >= TEMPLATE_FLOOR * peak)
         .collect();
     let (k0, k1) = (keep[0].0, keep[keep.len() - 1].0);
     let h: Vec<f64> = full
@@ -450,10 +459,16 @@ pub fn detect(
     let x_ref = 0.5 * (pts[0].position + pts[pts.len() - 1].position);
     let mut filtered = Vec::with_capacity(pts.len());
     let mut resolution = 0.0f64;
+    let mut signs = Vec::with_capacity(pts.len());
     for r in &pts {
         let (h, lead, half) = template(bank, r, v_mid, cutoff)?;
         resolution = resolution.max(half);
         filtered.push(correlate(&r.values, &h, lead));
+        // Where the chain's output peaks after the arrival (its delay), and its sign there.
+        let top = (0..h.len())
+            .max_by(|&a, &b| h[a].abs().total_cmp(&h[b].abs()))
+            .unwrap_or(lead);
+        signs.push((h[top].signum(), (top as f64 - lead as f64) / r.rate));
     }
     // When an axle at the middle at time t reaches point p.
     let lag = |p: &Rows, t: f64| dir * (p.position - x_ref) / kin.speed(t);
@@ -502,6 +517,17 @@ pub fn detect(
         let d = vertex(sum[k - 1], y, sum[k + 1]);
         peaks.push((start + (k as f64 + d) / rate, y));
     }
+    // A wheel puts the rail foot under it in tension: a peak of the filter where the
+    // strain itself is not, where the chain delivers the axle's peak (the uplift either
+    // side of a heavy axle's passage, where the filter has its side lobes), is no axle.
+    peaks.retain(|&(t, _)| {
+        let under: f64 = pts
+            .iter()
+            .zip(&signs)
+            .map(|(p, (sg, delay))| sg * at_time(&p.values, p.start, p.rate, t + lag(p, t) + delay))
+            .sum();
+        under > 0.0
+    });
     if peaks.is_empty() {
         return Err(EstimateError::AxleDetection {
             why: "no axle stands above the noise in the strain".into(),

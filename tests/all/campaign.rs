@@ -10,6 +10,43 @@ use crate::common::*;
 use crate::estimate::bank_10_40;
 
 #[test]
+fn the_campaign_weighs_every_draw_from_its_strain_too_and_counts_the_axles_found() {
+    let spec = CampaignSpec {
+        train: benchmark_train(),
+        layouts: vec![layout("nine-point"), layout("two-point")],
+        speeds: vec![15.0, 32.0],
+        cutoffs: vec![20.0],
+        methods: vec![Method::Default],
+        disturbances: Disturbances::default(),
+        seed: 11,
+        repeats: 2,
+        simulation: SimulationSpec::default(),
+        estimator: EstimatorConfig::default(),
+        threads: 2,
+        axles_from_strain: true,
+    };
+    let result = run(&spec, bank_10_40(), &|_| {}).unwrap();
+    assert_eq!(result.cells.len(), 2 * 2);
+    for c in &result.cells {
+        let s = c.strain.as_ref().expect("weighed from the strain");
+        println!(
+            "{} {} m/s: {} of {} axles found, {} missed, {} phantom; e_max {:.3} % (message {:.3} %), gap {:.1} mm, speed {:.3} %",
+            c.layout, c.speed_mps, s.found, s.axles, s.missed, s.phantoms,
+            100.0 * s.e_max, 100.0 * c.e_max, 1e3 * s.gap_error_m, 100.0 * s.speed_error
+        );
+        assert_eq!(
+            (s.axles, s.found, s.missed, s.phantoms, s.weighed),
+            (24, 24, 0, 0, 2)
+        );
+        assert!(s.e_max <= 1.5 * c.e_max, "{} {}", s.e_max, c.e_max);
+        assert!(s.speed_error < 2e-3);
+        if c.layout == "nine-point" {
+            assert!(s.gap_error_m < 0.01, "{}", s.gap_error_m);
+        }
+    }
+}
+
+#[test]
 fn a_layout_weighed_as_a_subset_matches_its_own_simulation() {
     // Strain noise off, so that only the mesh (refined at 9 points or at 2) differs.
     let quiet = Disturbances {
@@ -29,6 +66,7 @@ fn a_layout_weighed_as_a_subset_matches_its_own_simulation() {
         simulation: SimulationSpec::default(),
         estimator: EstimatorConfig::default(),
         threads: 2,
+        axles_from_strain: false,
     };
     let result = run(&spec, bank_10_40(), &|_| {}).unwrap();
     assert_eq!(result.cells.len(), 2 * 2 * 2);

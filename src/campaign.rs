@@ -495,12 +495,22 @@ fn speed_row(
                             cutoff,
                             source,
                         };
-                        let (est, _, found) =
-                            weigh_from_strain(bank, &sub, &config).map_err(fail)?;
-                        let x_mid = found.frame.x_ref;
-                        let times: Vec<f64> = found.axles.iter().map(|a| a.time_s).collect();
-                        if let Some(t) = DrawTruth::of(&sub, x_mid) {
-                            strain[li * spec.methods.len() + mi].add(&t, &est, &times);
+                        let cell = &mut strain[li * spec.methods.len() + mi];
+                        match weigh_from_strain(bank, &sub, &config) {
+                            Ok((est, _, found)) => {
+                                let times: Vec<f64> =
+                                    found.axles.iter().map(|a| a.time_s).collect();
+                                if let Some(t) = DrawTruth::of(&sub, found.frame.x_ref) {
+                                    cell.add(&t, &est, &times);
+                                }
+                            }
+                            // No axle found, or none weighed: every axle of the draw missed.
+                            Err(EstimateError::AxleDetection { .. }) => {
+                                let n = sub.truth.as_ref().map_or(0, |t| t.axles.len());
+                                cell.axles += n;
+                                cell.missed += n;
+                            }
+                            Err(e) => return Err(fail(e)),
                         }
                     }
                 }

@@ -286,10 +286,12 @@ fn strain_totals(r: &CampaignResult, repeats: usize) -> Vec<StrainTotals> {
                 .filter(|c| &c.layout == layout && c.method == m)
                 .filter_map(|c| Some((c, c.strain.as_ref()?)))
                 .collect();
+            // The figures of the cells with a draw weighed (the others count as missed).
+            let weighed: Vec<_> = cells.iter().filter(|(_, s)| s.weighed > 0).collect();
             if cells.is_empty() {
                 continue;
             }
-            let n = cells.len() as f64;
+            let n = weighed.len().max(1) as f64;
             let sum = |f: &dyn Fn(&crate::campaign::StrainCell) -> usize| {
                 cells.iter().map(|(_, s)| f(s)).sum::<usize>()
             };
@@ -302,15 +304,24 @@ fn strain_totals(r: &CampaignResult, repeats: usize) -> Vec<StrainTotals> {
                 phantoms: sum(&|s| s.phantoms),
                 draws: repeats * cells.len(),
                 weighed: sum(&|s| s.weighed),
-                mean_e_max: cells.iter().map(|(_, s)| s.e_max).sum::<f64>() / n,
-                mean_e_max_message: cells.iter().map(|(c, _)| c.e_max).sum::<f64>() / n,
-                worst_e_max: cells.iter().map(|(_, s)| s.e_max_worst).fold(0.0, f64::max),
-                worst_ratio: cells
+                mean_e_max: weighed.iter().map(|(_, s)| s.e_max).sum::<f64>() / n,
+                mean_e_max_message: weighed.iter().map(|(c, _)| c.e_max).sum::<f64>() / n,
+                worst_e_max: weighed
                     .iter()
-                    .map(|(c, s)| s.e_max / c.e_max)
+                    .map(|(_, s)| s.e_max_worst)
                     .fold(0.0, f64::max),
-                worst_gap_m: cells.iter().map(|(_, s)| s.gap_error_m).fold(0.0, f64::max),
-                worst_speed_error: cells.iter().map(|(_, s)| s.speed_error).fold(0.0, f64::max),
+                worst_ratio: weighed
+                    .iter()
+                    .map(|(c, s)| s.e_max / c.e_max.max(f64::MIN_POSITIVE))
+                    .fold(0.0, f64::max),
+                worst_gap_m: weighed
+                    .iter()
+                    .map(|(_, s)| s.gap_error_m)
+                    .fold(0.0, f64::max),
+                worst_speed_error: weighed
+                    .iter()
+                    .map(|(_, s)| s.speed_error)
+                    .fold(0.0, f64::max),
             });
         }
     }

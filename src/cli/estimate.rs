@@ -143,7 +143,14 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             .with_context(|| format!("cannot draw {} into {}", a.pass.display(), path.display()))?;
     }
     if let Some(t) = &pass.truth {
-        if t.axles.len() != est.axles.len() {
+        if t.axles.len() != est.axles.len() && est.axle_source == AxleSource::Strain {
+            eprintln!(
+                "warning: {}: the ground truth has {} axles, the strain showed {}; no errors against the truth",
+                a.pass.display(),
+                t.axles.len(),
+                est.axles.len()
+            );
+        } else if t.axles.len() != est.axles.len() {
             bail!(
                 "{}: the ground truth has {} axles but the weighed list {}",
                 a.pass.display(),
@@ -152,13 +159,17 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             );
         }
     }
-    let truth_errors = pass.truth.as_ref().map(|t| {
-        est.axles
-            .iter()
-            .zip(&t.axles)
-            .map(|(e, t)| (e.wheel_load_n - t.mean_wheel_load_n()) / t.mean_wheel_load_n())
-            .collect::<Vec<f64>>()
-    });
+    let truth_errors = pass
+        .truth
+        .as_ref()
+        .filter(|t| t.axles.len() == est.axles.len())
+        .map(|t| {
+            est.axles
+                .iter()
+                .zip(&t.axles)
+                .map(|(e, t)| (e.wheel_load_n - t.mean_wheel_load_n()) / t.mean_wheel_load_n())
+                .collect::<Vec<f64>>()
+        });
     let e_max = truth_errors
         .as_ref()
         .map(|e| e.iter().fold(0.0_f64, |m, v| m.max(v.abs())));

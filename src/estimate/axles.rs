@@ -9,7 +9,7 @@
 //!    the speed at the train's front and back.
 //! 2. **Matched filter**: each point's signal (both rails' mean, zeroed on the quiet ends
 //!    of the window) is correlated with the point's elementary function through the
-//!    measurement chain at the train's speed ([`super::chain`]), on rows of at most 2 cm
+//!    measurement chain at the train's speed ([`super::chain`]), on rows of at most 4 cm
 //!    of travel, so that an axle arriving at the point at time t gives a peak at t.
 //! 3. **Delay and sum**: the points' filter outputs, each delayed by its travel time to
 //!    the middle of the station, are summed. Its peaks above the noise (`min_snr`
@@ -138,7 +138,27 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
     for id in ids {
         let chans: Vec<_> = pass.channels.iter().filter(|c| c.point == id).collect();
         let c0 = chans[0];
-        if chans.iter().any(|c| c.samples.len() != c0.samples.len()) || c0.samples.len() < 8 {
+        if !(c0.sample_rate_hz.is_finite() && c0.sample_rate_hz > 0.0) {
+            return Err(EstimateError::AxleMessage {
+                field: "sample_rate_hz",
+                why: format!("channel {id} has rate {}", c0.sample_rate_hz),
+            });
+        }
+        for c in &chans {
+            if let Some(index) = c.samples.iter().position(|v| !v.is_finite()) {
+                return Err(EstimateError::NonFinite {
+                    point: c.point.clone(),
+                    side: c.side,
+                    index,
+                });
+            }
+        }
+        if chans.iter().any(|c| c.samples.len() != c0.samples.len()) {
+            return Err(EstimateError::MisalignedChannels {
+                point: id.to_string(),
+            });
+        }
+        if c0.samples.len() < 8 {
             continue;
         }
         let mean: Vec<f64> = (0..c0.samples.len())
@@ -225,7 +245,7 @@ const MIN_SPREAD_M: f64 = 2e-4;
 
 /// The train's speed at time 0 and its acceleration from speeds `vw` (value, weight) at
 /// times `t`: weighted least squares, with the acceleration kept only where it stands out
-/// of its own uncertainty by more than two standard errors (else the weighted mean, at
+/// of its own uncertainty by more than three standard errors (else the weighted mean, at
 /// constant speed). (0, 0) without speeds.
 fn train_speed(t: &[f64], vw: &[(f64, f64)]) -> (f64, f64) {
     let sw: f64 = vw.iter().map(|p| p.1).sum();
@@ -497,8 +517,8 @@ pub fn detect(
         .max(1e-12);
     let largest = sum.iter().fold(0.0f64, |m, v| m.max(*v));
     let level = (config.min_snr * sigma).max(config.min_relative_peak * largest);
-    // Peaks: the largest within ± half the minimum spacing, above the level.
-    let reach = |t: f64| ((0.5 * config.min_axle_spacing_m / kin.speed(t)) * rate).ceil() as usize;
+    // Peaks: the largest within ± the minimum spacing, above the level.
+    let reach = |t: f64| ((config.min_axle_spacing_m / kin.speed(t)) * rate).ceil() as usize;
     let mut peaks: Vec<(f64, f64)> = Vec::new(); // (time, height)
     for k in 1..len.saturating_sub(1) {
         let y = sum[k];
@@ -586,6 +606,11 @@ fn assemble(
                 * (snr / (4.0 * config.min_snr)).min(1.0),
         });
     }
+    if axles.iter().all(|a| a.speed_mps.is_none()) {
+        return Err(EstimateError::AxleDetection {
+            why: "no axle was seen at two measure points or more: no speed".into(),
+        });
+    }
     let frame = Frame {
         direction: kin.direction,
         x_ref,
@@ -594,7 +619,21 @@ fn assemble(
         resolution_m: resolution,
         points: pts.len(),
     };
-    Ok(DetectedAxles::from_axles(axles, frame))
+    let found = DetectedAxles::from_axles(axles, frame);
+    let slowest = found
+        .message
+        .axle_speeds_mps
+        .iter()
+        .flatten()
+        .fold(f64::INFINITY, |m, v| m.min(*v));
+    if not_above(slowest, 0.0) {
+        return Err(EstimateError::AxleDetection {
+            why: format!(
+                "the train stops or reverses on the site (its speed falls to {slowest:.2} m/s)"
+            ),
+        });
+    }
+    Ok(found)
 }
 
 /// An axle's arrival at `x_ref` (s) and speed from its arrivals `ts` at positions `xs`
@@ -616,8 +655,8 @@ pub struct Frame {
     /// The recording's time zero, ns since the Unix epoch.
     pub zero_ns: u64,
     pub train_id: String,
-    /// The chain's resolution at the train's speed: the travel over which an axle's
-    /// filtered passage stays above half its peak, m.
+    /// The chain's resolution at the train's speed: the travel over which the elementary
+    /// function through the chain stays above half its peak, m.
     pub resolution_m: f64,
     /// Measure points looked at.
     pub points: usize,
@@ -775,6 +814,7 @@ pub fn weigh_from_strain(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>, DetectedAxles), EstimateError> {
+    super::fit::validate(config)?;
     let found = detect(bank, pass, config.cutoff_hz, &config.detection)?;
     weigh_on(bank, pass, config, found)
 }
@@ -812,6 +852,7 @@ impl StrainWeighing {
     ) -> Result<StrainWeighing, EstimateError> {
         let cfg = EstimatorConfig {
             position_uncertainty_m: config.detection.position_uncertainty_m,
+            refine_positions: true,
             ..config.clone()
         };
         let mut rec = PassRecording {

@@ -53,7 +53,8 @@ pub enum DetectorFault {
     MissingAxle { axle: usize, distance_m: f64 },
     /// The message has an axle the strain does not show (1-based, in the message).
     PhantomAxle { axle: usize },
-    /// The message's speed is off the strain's.
+    /// The message's speed is off the strain's (both the first axle's, at the middle of the
+    /// station).
     WrongSpeed { message_mps: f64, strain_mps: f64 },
     /// Too few axles match: the message is for another train.
     OtherTrain {
@@ -154,7 +155,12 @@ pub fn compare(
             .into_iter()
             .map(|j| DetectorFault::PhantomAxle { axle: j + 1 }),
     );
-    let (vm, vs) = (msg.speed_mps, found.message.speed_mps);
+    // Both speeds of the first axle at the middle of the station (a braking train's
+    // message speed, at the detector, is not its speed there).
+    let vm = traj[0]
+        .time_past(x_ref, 0.0)
+        .map_or(msg.speed_mps, |t| traj[0].speed(t));
+    let vs = found.message.speed_mps;
     if (vm / vs - 1.0).abs() > check.speed_tolerance {
         faults.push(DetectorFault::WrongSpeed {
             message_mps: vm,
@@ -172,6 +178,7 @@ pub fn weigh_checked(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
+    super::fit::validate(config)?;
     if pass.train.axle_distances_m.is_empty() {
         let (est, fits, _) = weigh_from_strain(bank, pass, config)?;
         return Ok((est, fits));

@@ -1084,7 +1084,8 @@ fn local_misfit(
     })
 }
 
-fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
+/// The estimator settings checked, the first bad one named.
+pub(super) fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
     let bad = |field, value, why| Err(EstimateError::Setting { field, value, why });
     if let Some(fc) = c.cutoff_hz {
         if !(fc.is_finite() && fc > 0.0) {
@@ -1103,6 +1104,18 @@ fn validate(c: &EstimatorConfig) -> Result<(), EstimateError> {
         ("max_position_mismatch_m", c.max_position_mismatch_m),
         ("position_uncertainty_m", c.position_uncertainty_m),
         ("vehicle_spacing_tolerance_m", c.vehicle_spacing_tolerance_m),
+        (
+            "detection.min_axle_spacing_m",
+            c.detection.min_axle_spacing_m,
+        ),
+        ("detection.min_snr", c.detection.min_snr),
+        ("detection.min_relative_peak", c.detection.min_relative_peak),
+        (
+            "detection.position_uncertainty_m",
+            c.detection.position_uncertainty_m,
+        ),
+        ("detector.match_tolerance_m", c.detector.match_tolerance_m),
+        ("detector.speed_tolerance", c.detector.speed_tolerance),
     ] {
         if !(v.is_finite() && v > 0.0) {
             return bad(field, v, "must be positive");

@@ -10,12 +10,14 @@
 //!   match consecutive axles within `tolerance_m`;
 //! - **pattern**: two or more running gears of one kind whose layout is symmetric: two or
 //!   three free axles, or two or more bogies of the same wheelbase with equal gaps between
-//!   them. That covers two-axle wagons, bogie wagons, Bo-Bo-Bo and Co-Co locomotives and
-//!   articulated units (Jacobs bogies), and it rejects a group of two coupled vehicles,
-//!   whose gap across the coupler is not the gap between the bogies of one.
+//!   them; two gears must be further apart than the axles either side of them (the gap
+//!   inside a wagon is longer than those across its couplers). That covers two-axle
+//!   wagons, bogie wagons, Bo-Bo-Bo and Co-Co locomotives and articulated units (Jacobs
+//!   bogies), and it rejects a group of two coupled vehicles, whose gap across the coupler
+//!   is not the gap between the bogies of one, and a pair that straddles a coupler.
 //!
 //! The untagged axles are split by dynamic programming into the fewest unrecognised gears,
-//! then the fewest vehicles, known types first. A gear no vehicle explains keeps its bogie
+//! then the least cost of vehicles (a known type costs 1, a pattern 2). A gear no vehicle explains keeps its bogie
 //! and gets no vehicle, rather than a wrong one.
 
 use serde::{Deserialize, Serialize};
@@ -159,7 +161,7 @@ fn bogies(d: &[f64], vehicles: &[VehicleGroup], bogie_max_gap_m: f64) -> Vec<usi
 const UNEXPLAINED: u32 = 1000;
 
 /// The vehicles of axles `lo..hi` by type and pattern: the split into whole gears with
-/// the fewest unexplained gears, then the fewest vehicles (a type before a pattern); of
+/// the fewest unexplained gears, then the least cost of vehicles (a type 1, a pattern 2); of
 /// two splits that tie, the one that explains the front.
 fn by_pattern(d: &[f64], lo: usize, hi: usize, rules: &GroupingRules) -> Vec<VehicleGroup> {
     let gs = gears(d, lo, hi, rules.bogie_max_gap_m);
@@ -237,7 +239,8 @@ fn of_type(d: &[f64], first: usize, axles: usize, rules: &GroupingRules) -> Opti
 
 /// Whether gears `gs` (two or more, consecutive) make one symmetric vehicle: two or three
 /// free axles equally spaced, or bogies of one axle count and wheelbase with equal gaps
-/// between them.
+/// between them; a vehicle of two gears has them further apart than the axles either side
+/// of it are from them.
 fn symmetric(d: &[f64], gs: &[(usize, usize)], tol: f64) -> bool {
     let k = gs[0].1;
     if gs.len() < 2 || gs.iter().any(|g| g.1 != k) || (k == 1 && gs.len() > 3) {
@@ -250,6 +253,16 @@ fn symmetric(d: &[f64], gs: &[(usize, usize)], tol: f64) -> bool {
     };
     let wheelbase = inside(&gs[0]);
     let gap = |j: usize| d[gs[j + 1].0] - d[gs[j].0 + gs[j].1 - 1];
+    // Two gears: the gap between them is the vehicle's own, longer than those across its
+    // couplers (else the pair may straddle a coupler).
+    let (first, last) = (gs[0].0, gs[gs.len() - 1].0 + gs[gs.len() - 1].1 - 1);
+    let outside = [
+        first.checked_sub(1).map(|i| d[first] - d[i]),
+        d.get(last + 1).map(|x| x - d[last]),
+    ];
+    if gs.len() == 2 && outside.iter().flatten().any(|&g| g >= gap(0)) {
+        return false;
+    }
     gs.iter()
         .all(|g| inside(g).iter().zip(&wheelbase).all(|(a, b)| near(*a, *b)))
         && wheelbase
@@ -390,6 +403,18 @@ mod tests {
     }
 
     #[test]
+    fn a_pair_across_a_coupler_is_no_vehicle() {
+        // A lone bogie at the front, then a bogie wagon (14 m inside, 4.6 m across).
+        let g = group(&[0.0, 1.8, 6.4, 8.2, 22.2, 24.0], &[], &PLAIN);
+        assert_eq!(shape(&g), vec![(3, 4, VehicleSource::Pattern)]);
+        // Two-axle wagons (9 m wheelbase, 4 m across couplers), the first axle missing.
+        let g = group(&[0.0, 4.0, 13.0, 17.0, 26.0], &[], &PLAIN);
+        let p = VehicleSource::Pattern;
+        assert_eq!(shape(&g), vec![(2, 2, p), (4, 2, p)]);
+        assert_eq!(g.vehicle_of()[0], None);
+    }
+
+    #[test]
     fn a_configured_type_names_its_vehicles() {
         let types = bo_bo_bo();
         let rules = GroupingRules {
@@ -403,12 +428,13 @@ mod tests {
             (g.vehicles[1].class.clone(), g.vehicles[2].axles),
             (None, 4)
         );
-        // Off by more than the tolerance: the pattern still groups it, unnamed.
+        // A first wheelbase off by more than the tolerance: not the class, nor a pattern
+        // (its bogies differ); the locomotive's axles get no vehicle rather than a wrong one.
         let mut d = BENCHMARK;
         d[1] += 0.08;
         let g = group(&d, &[], &rules);
-        assert_eq!(g.vehicles[0].source, VehicleSource::Pattern);
-        assert_eq!(g.vehicles.len(), 3);
+        let p = VehicleSource::Pattern;
+        assert_eq!(shape(&g), vec![(7, 2, p), (9, 4, p)]);
     }
 
     #[test]

@@ -126,7 +126,8 @@ pub enum Alarm {
         sensitivity: f64,
         limit: f64,
     },
-    /// A train passed but could not be weighed (no axle message, no usable channel, or
+    /// A train passed but could not be weighed (no usable channel, a message with no
+    /// train in the strain, no axle found in the strain of a pass without a message, or
     /// the estimator refused the pass, e.g. on a damaged basis): `reason` says why.
     NotWeighed { reason: String },
     /// The wheel detector's axle message disagrees with the strain (a missing or phantom

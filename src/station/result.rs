@@ -21,8 +21,8 @@ pub enum PassStatus {
     /// poor fit, a missing channel). Following the metrological rule that a scale which
     /// detects a malfunction does not report a weight, its loads are diagnostic only.
     Flagged,
-    /// Not weighed: no axle message came, or the estimator could not run. The raw pass
-    /// is kept in its recording.
+    /// Not weighed: no usable channel or train in the strain, or the estimator could not
+    /// run. The raw pass is kept in its recording.
     NotWeighed,
 }
 

@@ -227,6 +227,12 @@ fn a_message_that_disagrees_with_the_strain_raises_its_detector_fault_and_the_st
     assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
     assert_eq!(est.axle_source, AxleSource::Message);
     assert_eq!(est, clean);
+    // A braking train's true message agrees too: its detector speed is not its speed at
+    // the station, and the check compares the two at the station.
+    let braking = case(&benchmark_train(), "nine-point", 16.0, -0.6, 8);
+    let (est, _) = weigh_checked(bank_10_40(), &braking.recording, &config).unwrap();
+    assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
+    assert_eq!(est.axle_source, AxleSource::Message);
     let mut faster = rec.train.clone();
     faster.speed_mps *= 1.03;
     faster.axle_speeds_mps = faster

@@ -35,7 +35,8 @@ use super::assembly::{point_signals, PointSignal};
 use super::basis::BasisBank;
 use super::chain::{blend_at, Chain};
 use super::{
-    estimate_with_fits, AxleSource, ChannelFit, EstimateError, EstimatorConfig, Flag, PassEstimate,
+    estimate, estimate_with_fits, AxleSource, ChannelFit, EstimateError, EstimatorConfig, Flag,
+    PassEstimate,
 };
 use crate::pass::{Direction, PassRecording, TrainMessage};
 
@@ -324,17 +325,18 @@ fn zeroed(x: &[f64]) -> Vec<f64> {
     x.iter().map(|v| v - zero).collect()
 }
 
+/// The median, by selection (the order of `v` is lost).
 fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return 0.0;
     }
-    v.sort_by(f64::total_cmp);
     let n = v.len();
+    let (_, &mut upper, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
     if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
+        return upper;
     }
+    let lower = v[..n / 2].iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    0.5 * (lower + upper)
 }
 
 /// Robust standard deviation: 1.4826 · median |x − median|.
@@ -794,10 +796,6 @@ fn point_positions(pass: &PassRecording) -> Vec<(String, f64)> {
     out
 }
 
-/// Times the axles again on the refined arrivals this often (once settles them: a second
-/// time moves the train's speed by under 10⁻⁵ of itself).
-const RETIMES: usize = 1;
-
 /// Re-weighs after dropping the peaks that carried no load, at most this often.
 const PRUNE_ROUNDS: usize = 3;
 
@@ -836,7 +834,6 @@ pub struct StrainWeighing {
     pub found: DetectedAxles,
     rec: PassRecording,
     est: PassEstimate,
-    fits: Vec<ChannelFit>,
     cfg: EstimatorConfig,
 }
 
@@ -859,7 +856,7 @@ impl StrainWeighing {
             train: found.message.clone(),
             ..pass.clone()
         };
-        let (mut est, mut fits) = estimate_with_fits(bank, &rec, &cfg)?;
+        let mut est = estimate(bank, &rec, &cfg)?;
         for _ in 0..PRUNE_ROUNDS {
             let keep: Vec<usize> = (0..est.axles.len())
                 .filter(|&i| est.axles[i].wheel_load_n >= config.min_wheel_load_n)
@@ -869,13 +866,12 @@ impl StrainWeighing {
             }
             found = found.keep(&keep);
             rec.train = found.message.clone();
-            (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
+            est = estimate(bank, &rec, &cfg)?;
         }
         Ok(StrainWeighing {
             found,
             rec,
             est,
-            fits,
             cfg,
         })
     }
@@ -891,19 +887,15 @@ impl StrainWeighing {
         let StrainWeighing {
             mut found,
             mut rec,
-            mut est,
-            mut fits,
+            est,
             cfg,
         } = self;
-        let positions = point_positions(pass);
-        for _ in 0..RETIMES {
-            if !est.axles.iter().all(|a| !a.arrivals.is_empty()) {
-                break;
-            }
-            found = found.with_arrivals(&est, &positions);
+        // Once settles them: a second time moves the train's speed by under 10⁻⁵.
+        if est.axles.iter().all(|a| !a.arrivals.is_empty()) {
+            found = found.with_arrivals(&est, &point_positions(pass));
             rec.train = found.message.clone();
-            (est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
         }
+        let (mut est, fits) = estimate_with_fits(bank, &rec, &cfg)?;
         est.axle_source = AxleSource::Strain;
         est.flags
             .retain(|f| !matches!(f, Flag::DetectorMismatch { .. }));
@@ -932,6 +924,7 @@ mod tests {
         let y = |x: f64| -(x - 0.3) * (x - 0.3);
         assert!((vertex(y(-1.0), y(0.0), y(1.0)) - 0.3).abs() < 1e-12);
         assert!((median(&mut [3.0, 1.0, 2.0]) - 2.0).abs() < 1e-15);
+        assert!((median(&mut [4.0, 1.0, 3.0, 2.0]) - 2.5).abs() < 1e-15);
         assert_eq!(moving_mean(&[0.0, 3.0, 0.0], 3), vec![1.5, 1.0, 1.5]);
     }
 }

@@ -11,7 +11,10 @@
 //! train. The speed disagrees beyond `speed_tolerance`. The spacings are checked after
 //! weighing, by the position refinement ([`super::Flag::DetectorMismatch`]).
 //!
-//! A pass whose message disagrees is weighed on the strain's axles; one whose message
+//! The fits settle what the peaks alone cannot: a strain peak the message lacks must carry
+//! load on the strain's axle list (else it is a side lobe), and a message axle the peaks
+//! lack must carry none on the message's (else the filter missed a light axle). A pass
+//! whose message still disagrees is weighed on the strain's axles; one whose message
 //! agrees, on the message (refined by the strain as always).
 
 use serde::{Deserialize, Serialize};
@@ -196,9 +199,29 @@ pub fn weigh_checked(
     // Peaks the message does not have may be side lobes of heavy axles: the fit on the
     // strain's axles, which drops the loadless, has the last word.
     let weighing = StrainWeighing::pruned(bank, pass, config, found)?;
-    let faults = compare(&pass.train, &weighing.found, &config.detector)?;
+    let mut faults = compare(&pass.train, &weighing.found, &config.detector)?;
+    // A message axle the strain's peaks lack may be a light axle the filter missed: the
+    // fit on the message has the last word, and an axle that carries load is no phantom.
+    let mut on_message = None;
+    if faults
+        .iter()
+        .any(|f| matches!(f, DetectorFault::PhantomAxle { .. }))
+    {
+        let (est, fits) = estimate_with_fits(bank, pass, config)?;
+        faults.retain(|f| match f {
+            DetectorFault::PhantomAxle { axle } => est
+                .axles
+                .get(axle - 1)
+                .is_none_or(|a| a.wheel_load_n < config.min_wheel_load_n),
+            _ => true,
+        });
+        on_message = Some((est, fits));
+    }
     if faults.is_empty() {
-        return estimate_with_fits(bank, pass, config);
+        return match on_message {
+            Some(weighed) => Ok(weighed),
+            None => estimate_with_fits(bank, pass, config),
+        };
     }
     let (mut est, fits, _) = weighing.finish(bank, pass)?;
     est.detector_faults = faults;

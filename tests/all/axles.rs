@@ -227,6 +227,19 @@ fn a_message_that_disagrees_with_the_strain_raises_its_detector_fault_and_the_st
     assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
     assert_eq!(est.axle_source, AxleSource::Message);
     assert_eq!(est, clean);
+    // A filter set too coarse to see the light wagons' axles (half the largest peak) does
+    // not make phantoms of them: on the message they carry load, so the message stands.
+    let blunt = EstimatorConfig {
+        detection: railwim::estimate::axles::DetectionConfig {
+            min_relative_peak: 0.5,
+            ..config.detection.clone()
+        },
+        ..config.clone()
+    };
+    let (est, _) = weigh_checked(bank_10_40(), rec, &blunt).unwrap();
+    assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
+    assert_eq!(est.axle_source, AxleSource::Message);
+    assert_eq!(est, estimate(bank_10_40(), rec, &blunt).unwrap());
     // A braking train's true message agrees too: its detector speed is not its speed at
     // the station, and the check compares the two at the station.
     let braking = case(&benchmark_train(), "nine-point", 16.0, -0.6, 8);

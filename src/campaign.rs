@@ -18,6 +18,7 @@ use thiserror::Error;
 
 use crate::estimate::axles::weigh_from_strain;
 use crate::estimate::basis::BasisBank;
+use crate::estimate::detector::match_in_order;
 use crate::estimate::{estimate, EstimateError, EstimatorConfig, Method, PassEstimate};
 use crate::layout::{Layout, MeasurePoint};
 use crate::model::measurement::Disturbances;
@@ -120,7 +121,8 @@ impl StrainCell {
     /// Adds one draw: the true axles' arrivals at the reference (s after the message's
     /// time zero) and gaps, the estimate from the strain, the true first-axle speed.
     fn add(&mut self, truth: &DrawTruth, est: &PassEstimate, times: &[f64]) {
-        let (missed, phantoms) = unmatched(&truth.times, times, 0.4 / truth.speed);
+        let m = match_in_order(&truth.times, times, 0.4 / truth.speed);
+        let (missed, phantoms) = (m.only_first.len(), m.only_second.len());
         self.axles += truth.times.len();
         self.found += times.len();
         self.missed += missed;
@@ -197,33 +199,6 @@ impl DrawTruth {
             times,
         })
     }
-}
-
-/// Of `truth` and `found` (times, ascending), matched in order within `tol`: how many of
-/// the truth's none matches (missed), and how many found match none (phantoms).
-fn unmatched(truth: &[f64], found: &[f64], tol: f64) -> (usize, usize) {
-    let (mut i, mut j, mut missed, mut phantoms) = (0, 0, 0, 0);
-    while i < truth.len() || j < found.len() {
-        match (truth.get(i), found.get(j)) {
-            (Some(a), Some(b)) if (a - b).abs() <= tol => {
-                i += 1;
-                j += 1;
-            }
-            (Some(a), Some(b)) if a < b => {
-                missed += 1;
-                i += 1;
-            }
-            (Some(_), None) => {
-                missed += 1;
-                i += 1;
-            }
-            _ => {
-                phantoms += 1;
-                j += 1;
-            }
-        }
-    }
-    (missed, phantoms)
 }
 
 /// All cells, in (layout, method, speed, cut-off) order.

@@ -277,7 +277,7 @@ fn not_above(x: f64, limit: f64) -> bool {
 }
 
 /// Least squares y = c + s·x: (c, s, rms residual); None for fewer than two distinct x.
-fn line_fit(x: &[f64], y: &[f64]) -> Option<(f64, f64, f64)> {
+pub(super) fn line_fit(x: &[f64], y: &[f64]) -> Option<(f64, f64, f64)> {
     let n = x.len() as f64;
     if x.len() < 2 {
         return None;

@@ -432,14 +432,7 @@ pub fn arrivals(
 
 /// Least-squares slope of position against time, None with fewer than two points.
 fn speed_through(t: &[f64], x: &[f64]) -> Option<f64> {
-    let n = t.len() as f64;
-    if t.len() < 2 {
-        return None;
-    }
-    let (mt, mx) = (t.iter().sum::<f64>() / n, x.iter().sum::<f64>() / n);
-    let stt: f64 = t.iter().map(|v| (v - mt).powi(2)).sum();
-    let stx: f64 = t.iter().zip(x).map(|(a, b)| (a - mt) * (b - mx)).sum();
-    (stt > 0.0).then(|| stx / stt)
+    super::axles::line_fit(t, x).map(|(_, s, _)| s)
 }
 
 /// Adds `scale · seg` to `r`.

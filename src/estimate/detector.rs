@@ -97,6 +97,48 @@ impl std::fmt::Display for DetectorFault {
     }
 }
 
+/// Two axle lists matched in running order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Matching {
+    pub pairs: usize,
+    /// Indices in the first list, and in the second, that match nothing in the other.
+    pub only_first: Vec<usize>,
+    pub only_second: Vec<usize>,
+}
+
+/// Matches `first` and `second` (times, ascending) in order: two entries match when they
+/// are within `tol` of each other; of two that do not, the earlier is unmatched.
+pub fn match_in_order(first: &[f64], second: &[f64], tol: f64) -> Matching {
+    let (mut i, mut j) = (0, 0);
+    let mut out = Matching {
+        pairs: 0,
+        only_first: Vec::new(),
+        only_second: Vec::new(),
+    };
+    while i < first.len() || j < second.len() {
+        match (first.get(i), second.get(j)) {
+            (Some(a), Some(b)) if (a - b).abs() <= tol => {
+                out.pairs += 1;
+                i += 1;
+                j += 1;
+            }
+            (Some(a), Some(b)) if a < b => {
+                out.only_first.push(i);
+                i += 1;
+            }
+            (Some(_), None) => {
+                out.only_first.push(i);
+                i += 1;
+            }
+            _ => {
+                out.only_second.push(j);
+                j += 1;
+            }
+        }
+    }
+    out
+}
+
 /// What the message gets wrong against the axles `found` in the strain (empty: it agrees).
 pub fn compare(
     msg: &TrainMessage,
@@ -115,30 +157,11 @@ pub fn compare(
         .collect();
     let v = found.message.speed_mps.max(f64::MIN_POSITIVE);
     let tol = check.match_tolerance_m / v;
-    let (mut i, mut j, mut pairs) = (0, 0, 0);
-    let (mut missing, mut phantom) = (Vec::new(), Vec::new());
-    while i < strain.len() || j < message.len() {
-        let (s, m) = (strain.get(i), message.get(j));
-        match (s, m) {
-            (Some(s), Some(m)) if (s - m).abs() <= tol => {
-                pairs += 1;
-                i += 1;
-                j += 1;
-            }
-            (Some(s), Some(m)) if s < m => {
-                missing.push(i);
-                i += 1;
-            }
-            (Some(_), None) => {
-                missing.push(i);
-                i += 1;
-            }
-            _ => {
-                phantom.push(j);
-                j += 1;
-            }
-        }
-    }
+    let Matching {
+        pairs,
+        only_first: missing,
+        only_second: phantom,
+    } = match_in_order(&strain, &message, tol);
     if 2 * pairs < strain.len().max(message.len()) {
         return Ok(vec![DetectorFault::OtherTrain {
             matched: pairs,

@@ -325,21 +325,21 @@ async fn record(
     let (written, drawn) = outputs.unwrap_or_else(|e| (Err(e.to_string()), None));
     // Both outputs' health first (the recording's, then the plot's), so that whoever hears
     // of the recording finds the health as this pass left it.
-    match &written {
-        Ok(_) => shared.output("recording", Ok(())),
-        Err(e) => output_failed(shared, "recording", &id, e),
-    }
+    shared.output(
+        "recording",
+        written.as_ref().map(|_| ()).map_err(Clone::clone),
+    );
     match drawn {
         Some(Ok(())) => shared.output("plot", Ok(())),
         Some(Err(e)) => output_failed(shared, "plot", &id, &e),
         None => {}
     }
     let pid = id.clone();
-    let named = match written {
+    let named = match &written {
         Ok(bytes) => {
             Event::RecordingWritten {
                 pass_id: &id,
-                bytes,
+                bytes: *bytes,
             }
             .emit(&shared.metrics);
             shared
@@ -352,6 +352,10 @@ async fn record(
                 .await
         }
     };
+    // The failed recording is told of once the store no longer names it.
+    if let Err(e) = &written {
+        failure_event(shared, "recording", &id, e);
+    }
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());
     }
@@ -372,6 +376,11 @@ fn write_whole(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
 /// An output that failed: logged, counted, and kept for `/health`.
 fn output_failed(shared: &Shared, what: &'static str, pass_id: &str, error: &str) {
     shared.output(what, Err(error.to_string()));
+    failure_event(shared, what, pass_id, error);
+}
+
+/// A failed output logged and counted.
+fn failure_event(shared: &Shared, what: &'static str, pass_id: &str, error: &str) {
     Event::OutputFailed {
         what,
         pass_id,

@@ -115,6 +115,9 @@ pub struct StrainCell {
     /// (relative), over those draws.
     pub gap_error_m: f64,
     pub speed_error: f64,
+    /// Gaps between consecutive axles in those draws, and of them those within 1 cm.
+    pub gaps: usize,
+    pub gaps_within_1cm: usize,
 }
 
 impl StrainCell {
@@ -137,12 +140,15 @@ impl StrainCell {
             self.weighed += 1;
             self.e_max += e;
             self.e_max_worst = self.e_max_worst.max(e);
-            let gap = est
+            let gaps: Vec<f64> = est
                 .axles
                 .windows(2)
                 .zip(truth.gaps.iter())
                 .map(|(a, g)| (a[1].distance_m - a[0].distance_m - g).abs())
-                .fold(0.0, f64::max);
+                .collect();
+            self.gaps += gaps.len();
+            self.gaps_within_1cm += gaps.iter().filter(|g| **g <= 0.01).count();
+            let gap = gaps.iter().copied().fold(0.0, f64::max);
             self.gap_error_m = self.gap_error_m.max(gap);
             self.speed_error = self
                 .speed_error
@@ -463,13 +469,6 @@ fn speed_row(
                     a.2 += errors.iter().sum::<f64>() / errors.len().max(1) as f64;
                     a.3 += est.flags.len();
                     if spec.axles_from_strain {
-                        let fail = |source| CampaignError::Estimate {
-                            layout: layout.name.clone(),
-                            method,
-                            speed,
-                            cutoff,
-                            source,
-                        };
                         let cell = &mut strain[li * spec.methods.len() + mi];
                         match weigh_from_strain(bank, &sub, &config) {
                             Ok((est, _, found)) => {
@@ -479,13 +478,14 @@ fn speed_row(
                                     cell.add(&t, &est, &times);
                                 }
                             }
-                            // No axle found, or none weighed: every axle of the draw missed.
-                            Err(EstimateError::AxleDetection { .. }) => {
+                            // No axle found, or none weighed (a speed the strain got wrong,
+                            // outside the bank): every axle of the draw missed, the draw
+                            // not weighed.
+                            Err(_) => {
                                 let n = sub.truth.as_ref().map_or(0, |t| t.axles.len());
                                 cell.axles += n;
                                 cell.missed += n;
                             }
-                            Err(e) => return Err(fail(e)),
                         }
                     }
                 }

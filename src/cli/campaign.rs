@@ -63,6 +63,10 @@ pub struct CampaignArgs {
     /// an axle message: axles found, missed and phantom, gaps, speed and e_max per cell.
     #[arg(long)]
     axles_from_strain: bool,
+    /// Constant acceleration of every simulated train, m/s² (negative: braking); the
+    /// grid's speeds are the speeds at the start of each run.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    accel: f64,
     /// Output directory (created).
     #[arg(long)]
     out: PathBuf,
@@ -113,9 +117,14 @@ pub fn run(a: CampaignArgs) -> Result<()> {
     };
     let config = super::estimation_config(a.config.as_deref())?;
     let union = union_layout(&layouts)?;
+    let simulation = SimulationSpec {
+        accel: a.accel,
+        ..SimulationSpec::default()
+    };
+    let (lo, hi) = speeds_on_site(&simulation, &train, &union, v0, v1)?;
     let bank = match &a.bank {
         Some(p) => BasisBank::load(p)?,
-        None => super::bank_covering(&config.basis, v0, v1, &union.positions())?,
+        None => super::bank_covering(&config.basis, lo, hi, &union.positions())?,
     };
     let mut disturbances = Disturbances::default();
     if a.no_strain_noise {
@@ -136,7 +145,7 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         disturbances,
         seed: a.seed,
         repeats: a.repeats.max(1),
-        simulation: SimulationSpec::default(),
+        simulation,
         estimator: config.estimator.clone(),
         threads,
         axles_from_strain: a.axles_from_strain,
@@ -211,6 +220,8 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         "seed": a.seed,
         "repeats": a.repeats.max(1),
         "strain_noise": !a.no_strain_noise,
+        "accel_mps2": a.accel,
+        "train": spec.train.name,
         "threads": threads,
         "grid_wall_s": grid_s,
         "total_wall_s": total_s,
@@ -241,10 +252,11 @@ pub fn run(a: CampaignArgs) -> Result<()> {
     for t in &strain {
         println!(
             "{:<12} {:<8} from the strain: {} of {} axles found, {} missed, {} phantom; {} of {} draws weighed, \
-             e_max mean {:.3} % (with the message {:.3} %), worst {:.3} %, worst cell ratio {:.2}; worst gap {:.1} mm, speed {:.3} %",
+             e_max mean {:.3} % (with the message {:.3} %), worst {:.3} %, worst cell ratio {:.2}; \
+             gaps within 1 cm {} of {}, worst gap {:.1} mm, speed {:.3} %",
             t.layout, t.method, t.found - t.phantoms, t.axles, t.missed, t.phantoms, t.weighed, t.draws,
             100.0 * t.mean_e_max, 100.0 * t.mean_e_max_message, 100.0 * t.worst_e_max, t.worst_ratio,
-            1e3 * t.worst_gap_m, 100.0 * t.worst_speed_error
+            t.gaps_within_1cm, t.gaps, 1e3 * t.worst_gap_m, 100.0 * t.worst_speed_error
         );
     }
     println!(
@@ -254,6 +266,33 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// The slowest and fastest speeds of the grid's runs from `v0` to `v1` (the start speeds)
+/// while a train is on the site, m/s: the bank must cover them. A braked run that stops
+/// before its last axle has left the points is refused.
+fn speeds_on_site(
+    sim: &SimulationSpec,
+    train: &TrainSpec,
+    site: &Layout,
+    v0: f64,
+    v1: f64,
+) -> Result<(f64, f64)> {
+    let span = site.points.last().map_or(0.0, |p| p.position)
+        - site.points.first().map_or(0.0, |p| p.position);
+    let run = sim.lead + span + train.length() + sim.tail;
+    let after = |v: f64| v * v + 2.0 * sim.accel * run;
+    if after(v0) <= 1.0 {
+        bail!(
+            "--accel {}: a train starting at {v0} m/s stops within the {run:.0} m it runs over the site",
+            sim.accel
+        );
+    }
+    let ends = [v0, v1, after(v0).sqrt(), after(v1).sqrt()];
+    Ok((
+        ends.iter().copied().fold(f64::INFINITY, f64::min),
+        ends.iter().copied().fold(0.0, f64::max),
+    ))
 }
 
 /// The strain-alone figures of one layout and method over the grid.
@@ -273,6 +312,9 @@ struct StrainTotals {
     /// The largest ratio of a cell's e_max without the message to its e_max with it.
     worst_ratio: f64,
     worst_gap_m: f64,
+    /// Gaps between consecutive axles in the weighed draws, and of them within 1 cm.
+    gaps: usize,
+    gaps_within_1cm: usize,
     worst_speed_error: f64,
 }
 
@@ -318,6 +360,8 @@ fn strain_totals(r: &CampaignResult, repeats: usize) -> Vec<StrainTotals> {
                     .iter()
                     .map(|(_, s)| s.gap_error_m)
                     .fold(0.0, f64::max),
+                gaps: sum(&|s| s.gaps),
+                gaps_within_1cm: sum(&|s| s.gaps_within_1cm),
                 worst_speed_error: weighed
                     .iter()
                     .map(|(_, s)| s.speed_error)
@@ -338,7 +382,7 @@ fn write_csv(path: &Path, r: &CampaignResult) -> Result<()> {
         f,
         "layout,method,speed_mps,cutoff_hz,seed,e_max,e_mean,flags{}",
         if strain {
-            ",strain_axles,strain_found,strain_missed,strain_phantoms,strain_weighed,strain_e_max,strain_e_max_worst,strain_gap_error_m,strain_speed_error"
+            ",strain_axles,strain_found,strain_missed,strain_phantoms,strain_weighed,strain_e_max,strain_e_max_worst,strain_gap_error_m,strain_speed_error,strain_gaps,strain_gaps_within_1cm"
         } else {
             ""
         }
@@ -347,7 +391,7 @@ fn write_csv(path: &Path, r: &CampaignResult) -> Result<()> {
     for c in &r.cells {
         let extra = c.strain.as_ref().map_or(String::new(), |s| {
             format!(
-                ",{},{},{},{},{},{},{},{},{}",
+                ",{},{},{},{},{},{},{},{},{},{},{}",
                 s.axles,
                 s.found,
                 s.missed,
@@ -356,7 +400,9 @@ fn write_csv(path: &Path, r: &CampaignResult) -> Result<()> {
                 s.e_max,
                 s.e_max_worst,
                 s.gap_error_m,
-                s.speed_error
+                s.speed_error,
+                s.gaps,
+                s.gaps_within_1cm
             )
         });
         writeln!(

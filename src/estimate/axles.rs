@@ -101,6 +101,12 @@ pub struct DetectedAxle {
     pub points_seen: usize,
     /// RMS of its arrivals about its straight line through the points, m of travel.
     pub spread_m: f64,
+    /// Its speed's weight in the train's motion, proportional to the information on it:
+    /// (signal)² · Σ(t_p − t̄)² over the arrivals that timed it, the signal being its
+    /// filter peak over the noise, or its wheel load once weighed. (Each arrival's
+    /// timing error goes as the noise over the axle's signal; an axle's own spread, on
+    /// a few points, is too noisy a measure of it.)
+    pub speed_weight: f64,
     /// In [0, 1]: `points_seen / points · min(1, snr / (4·min_snr))`.
     pub confidence: f64,
 }
@@ -130,7 +136,9 @@ struct Rows {
 }
 
 /// The train's direction and its speed at the front and back, from each point's first
-/// and last rise above a quarter of its own peak.
+/// and last rise of its strain in tension above a quarter of its own peak (and at least [`RISE_SIGMAS`] of its
+/// noise, which a narrow chain at speed can bring near a quarter of the peak), the
+/// speeds by the median of the points' pairwise slopes (one point off does not move it).
 pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, EstimateError> {
     let mut points: Vec<(f64, f64, f64)> = Vec::new(); // (position, first, last)
     let mut ids: Vec<&str> = pass.channels.iter().map(|c| c.point.as_str()).collect();
@@ -165,21 +173,19 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         let mean: Vec<f64> = (0..c0.samples.len())
             .map(|k| chans.iter().map(|c| c.samples[k]).sum::<f64>() / chans.len() as f64)
             .collect();
-        let smooth = zeroed(&moving_mean(
-            &mean,
-            (0.005 * c0.sample_rate_hz).round() as usize,
-        ));
-        let peak = smooth.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let w = (0.005 * c0.sample_rate_hz).round().max(1.0);
+        let smooth = zeroed(&moving_mean(&mean, w as usize));
+        let diffs: Vec<f64> = mean.windows(2).map(|p| p[1] - p[0]).collect();
+        let noise = robust_sigma(&diffs) / (2.0 * w).sqrt();
+        let peak = smooth.iter().fold(0.0f64, |m, v| m.max(*v));
         if not_above(peak, 0.0) {
             continue;
         }
-        let sign = if smooth.iter().fold(0.0f64, |m, v| m.max(*v)) >= peak {
-            1.0
-        } else {
-            -1.0
-        };
-        let level = 0.25 * peak;
-        let above = |k: usize| sign * smooth[k] > level;
+        // Tension only: the rail's uplift ahead of a heavy locomotive reaches a quarter of
+        // its peak in compression, and a narrow chain at speed rings, its swings below
+        // zero as large as those above.
+        let level = (0.25 * peak).max(RISE_SIGMAS * noise);
+        let above = |k: usize| smooth[k] > level;
         let (Some(a), Some(b)) = (
             (0..smooth.len()).find(|&k| above(k)),
             (0..smooth.len()).rev().find(|&k| above(k)),
@@ -190,7 +196,7 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         let dt = 1.0 / c0.sample_rate_hz;
         // Linear interpolation of the crossing between the samples either side.
         let cross = |k0: usize, k1: usize| {
-            let (y0, y1) = (sign * smooth[k0] - level, sign * smooth[k1] - level);
+            let (y0, y1) = (smooth[k0] - level, smooth[k1] - level);
             let f = if y1 != y0 { -y0 / (y1 - y0) } else { 0.0 };
             t0 + (k0 as f64 + f * (k1 as f64 - k0 as f64)) * dt
         };
@@ -210,7 +216,7 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         });
     }
     let xs: Vec<f64> = points.iter().map(|p| p.0).collect();
-    let slope_of = |ts: &[f64]| line_fit(&xs, ts).map(|(_, s, _)| s);
+    let slope_of = |ts: &[f64]| median_slope(&xs, ts);
     let (Some(s_front), Some(s_back)) = (
         slope_of(&points.iter().map(|p| p.1).collect::<Vec<_>>()),
         slope_of(&points.iter().map(|p| p.2).collect::<Vec<_>>()),
@@ -231,23 +237,34 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         Direction::Down
     };
     let mid = 0.5 * (xs[0] + xs[xs.len() - 1]);
-    let at_mid = |ts: Vec<f64>| line_fit(&xs, &ts).map_or(0.0, |(c, s, _)| c + s * mid);
+    // The median of the points' times moved to the middle along the slope.
+    let at_mid = |ts: Vec<f64>, slope: f64| {
+        let mut at: Vec<f64> = xs
+            .iter()
+            .zip(&ts)
+            .map(|(x, t)| t + slope * (mid - x))
+            .collect();
+        median(&mut at)
+    };
     Ok(CoarseKinematics {
         direction,
         front_mps: 1.0 / s_front.abs(),
         back_mps: 1.0 / s_back.abs(),
-        front_s: at_mid(points.iter().map(|p| p.1).collect()),
-        back_s: at_mid(points.iter().map(|p| p.2).collect()),
+        front_s: at_mid(points.iter().map(|p| p.1).collect(), s_front),
+        back_s: at_mid(points.iter().map(|p| p.2).collect(), s_back),
     })
 }
 
-/// Floor on an axle's spread in the speed fit's weights, m.
-const MIN_SPREAD_M: f64 = 2e-4;
-
 /// The train's speed at time 0 and its acceleration from speeds `vw` (value, weight) at
 /// times `t`: weighted least squares, with the acceleration kept only where it stands out
-/// of its own uncertainty by more than three standard errors (else the weighted mean, at
-/// constant speed). (0, 0) without speeds.
+/// of its own standard error by more than Student's t at [`ACCEL_FALSE_ALARM`] (else the
+/// weighted mean, at constant speed). (0, 0) without speeds.
+///
+/// Each axle's speed through a 4.8 m station is known to 0.03–0.2 % with the paper's
+/// noise, so a train at constant speed shows a slope now and then. A slope kept wrongly
+/// moves the rear of the train by a·t²/2: 0.1 m/s² over 1.2 s is 7 cm. Three standard
+/// errors, on the 10 degrees of freedom of a 12-axle train, let 1.3 % of the passes at
+/// constant speed through.
 fn train_speed(t: &[f64], vw: &[(f64, f64)]) -> (f64, f64) {
     let sw: f64 = vw.iter().map(|p| p.1).sum();
     if vw.is_empty() || not_above(sw, 0.0) {
@@ -264,11 +281,82 @@ fn train_speed(t: &[f64], vw: &[(f64, f64)]) -> (f64, f64) {
     let n = vw.len() as f64;
     let chi = mean(&|k| (vw[k].0 - mv - a * (t[k] - mt)).powi(2)) * n / (n - 2.0);
     let se = (chi / (n * stt)).sqrt();
-    if a.abs() > 3.0 * se {
+    if a.abs() > slope_threshold(vw.len() - 2) * se {
         (mv - a * mt, a)
     } else {
         (mv, 0.0)
     }
+}
+
+/// How often a train at constant speed may be given an acceleration: the two-sided
+/// probability of the slope test.
+const ACCEL_FALSE_ALARM: f64 = 1e-3;
+
+/// How many standard errors a slope on `dof` degrees of freedom must stand out by:
+/// Student's t at [`ACCEL_FALSE_ALARM`], from the tables below 5 degrees of freedom
+/// (where the expansion falls short of them), by [`student_t`] from there on.
+fn slope_threshold(dof: usize) -> f64 {
+    // A&S Table 26.10, two-sided 0.1 %: 1 to 4 degrees of freedom.
+    const TABLE: [f64; 4] = [636.619, 31.599, 12.924, 8.610];
+    match dof {
+        0 => f64::INFINITY,
+        1..=4 => TABLE[dof - 1],
+        _ => student_t(ACCEL_FALSE_ALARM, dof as f64),
+    }
+}
+
+/// Student's t quantile: the |t| exceeded with two-sided probability `p` on `dof`
+/// degrees of freedom, by the Cornish–Fisher expansion about the normal quantile to
+/// its fourth term (Abramowitz & Stegun 26.7.5; at p = 0.1 %, within 1 % of the tables
+/// from 5 degrees of freedom on).
+fn student_t(p: f64, dof: f64) -> f64 {
+    let z = normal_quantile(1.0 - 0.5 * p);
+    let (z2, n) = (z * z, dof.max(1.0));
+    let g1 = (z2 + 1.0) * z / 4.0;
+    let g2 = ((5.0 * z2 + 16.0) * z2 + 3.0) * z / 96.0;
+    let g3 = (((3.0 * z2 + 19.0) * z2 + 17.0) * z2 - 15.0) * z / 384.0;
+    let g4 = ((((79.0 * z2 + 776.0) * z2 + 1482.0) * z2 - 1920.0) * z2 - 945.0) * z / 92160.0;
+    z + g1 / n + g2 / n.powi(2) + g3 / n.powi(3) + g4 / n.powi(4)
+}
+
+/// The standard normal quantile at `q` in its upper tail (q > 0.97575), by Acklam's
+/// rational approximation (relative error under 1.2·10⁻⁹).
+fn normal_quantile(q: f64) -> f64 {
+    const C: [f64; 6] = [
+        -7.784_894_002_430_293e-3,
+        -3.223_964_580_411_365e-1,
+        -2.400_758_277_161_838,
+        -2.549_732_539_343_734,
+        4.374_664_141_464_968,
+        2.938_163_982_698_783,
+    ];
+    const D: [f64; 4] = [
+        7.784_695_709_041_462e-3,
+        3.224_671_290_700_398e-1,
+        2.445_134_137_142_996,
+        3.754_408_661_907_416,
+    ];
+    let r = (-2.0 * (1.0 - q).ln()).sqrt();
+    let num = ((((C[0] * r + C[1]) * r + C[2]) * r + C[3]) * r + C[4]) * r + C[5];
+    let den = (((D[0] * r + D[1]) * r + D[2]) * r + D[3]) * r + 1.0;
+    -num / den
+}
+
+/// A point's first and last rise must stand this many noise standard deviations out.
+const RISE_SIGMAS: f64 = 5.0;
+
+/// The median of the slopes of `y` against `x` over all pairs of distinct x (Theil–Sen);
+/// None without such a pair.
+fn median_slope(x: &[f64], y: &[f64]) -> Option<f64> {
+    let mut s = Vec::new();
+    for i in 0..x.len() {
+        for j in i + 1..x.len() {
+            if (x[j] - x[i]).abs() > 1e-9 {
+                s.push((y[j] - y[i]) / (x[j] - x[i]));
+            }
+        }
+    }
+    (!s.is_empty()).then(|| median(&mut s))
 }
 
 /// Whether `x` is not above `limit`: true also for NaN.
@@ -595,15 +683,15 @@ fn assemble(
             xs.push(dir * p.position);
             ts.push(p.start + (k as f64 + d) / p.rate);
         }
-        let (time_s, speed_mps, spread_m) =
-            through_points(&xs, &ts, dir * x_ref).unwrap_or((t, None, 0.0));
+        let line = through_points(&xs, &ts, dir * x_ref);
         let snr = height / sigma;
         axles.push(DetectedAxle {
-            time_s,
-            speed_mps,
+            time_s: line.map_or(t, |l| l.time_s),
+            speed_mps: line.map(|l| l.speed_mps),
             snr,
             points_seen: xs.len(),
-            spread_m,
+            spread_m: line.map_or(0.0, |l| l.spread_m),
+            speed_weight: line.map_or(0.0, |l| snr * snr * l.stt),
             confidence: xs.len() as f64 / pts.len() as f64
                 * (snr / (4.0 * config.min_snr)).min(1.0),
         });
@@ -638,12 +726,31 @@ fn assemble(
     Ok(found)
 }
 
-/// An axle's arrival at `x_ref` (s) and speed from its arrivals `ts` at positions `xs`
-/// (along its travel: position against time, the slope is the speed), with the RMS
-/// spread about that line (m); None unless two or more points give a forward speed.
-fn through_points(xs: &[f64], ts: &[f64], x_ref: f64) -> Option<(f64, Option<f64>, f64)> {
+/// An axle's straight line through the points: position against time along its travel.
+#[derive(Debug, Clone, Copy)]
+struct PointsLine {
+    /// Arrival at the reference position, s.
+    time_s: f64,
+    speed_mps: f64,
+    /// RMS of the arrivals about the line, m.
+    spread_m: f64,
+    /// Σ(t_p − t̄)² of the arrivals, s²: the speed's variance is the arrivals' over it.
+    stt: f64,
+}
+
+/// The line through an axle's arrivals `ts` at positions `xs` (along its travel), timed
+/// at `x_ref`; None unless two or more points give a forward speed.
+fn through_points(xs: &[f64], ts: &[f64], x_ref: f64) -> Option<PointsLine> {
     match line_fit(ts, xs)? {
-        (c, s, rms) if s > 0.0 => Some(((x_ref - c) / s, Some(s), rms)),
+        (c, s, rms) if s > 0.0 => {
+            let mt = ts.iter().sum::<f64>() / ts.len() as f64;
+            Some(PointsLine {
+                time_s: (x_ref - c) / s,
+                speed_mps: s,
+                spread_m: rms,
+                stt: ts.iter().map(|t| (t - mt).powi(2)).sum(),
+            })
+        }
         _ => None,
     }
 }
@@ -669,14 +776,10 @@ impl DetectedAxles {
     /// through the points), the spacings from it, the message, and the flags.
     pub fn from_axles(axles: Vec<DetectedAxle>, frame: Frame) -> DetectedAxles {
         let t0 = axles.first().map_or(0.0, |a| a.time_s);
-        // Each axle's speed weighs by the inverse square of its arrivals' spread (its
-        // speed's variance goes with it).
         let (tv, vw): (Vec<f64>, Vec<(f64, f64)>) = axles
             .iter()
-            .filter_map(|a| {
-                let w = 1.0 / a.spread_m.max(MIN_SPREAD_M).powi(2);
-                Some((a.time_s - t0, (a.speed_mps?, w)))
-            })
+            .filter(|a| a.speed_weight > 0.0)
+            .filter_map(|a| Some((a.time_s - t0, (a.speed_mps?, a.speed_weight))))
             .unzip();
         let (v0, acc) = train_speed(&tv, &vw);
         let speed = |t: f64| v0 + acc * (t - t0);
@@ -713,6 +816,23 @@ impl DetectedAxles {
         found
     }
 
+    /// Axle `i` as two, `gap` m apart about where it was (half its signal each, the
+    /// confidence halved), the train's motion fitted again.
+    pub fn split(&self, i: usize, gap: f64) -> DetectedAxles {
+        let mut axles = self.axles.clone();
+        let a = axles[i].clone();
+        let v = a.speed_mps.unwrap_or(self.message.speed_mps).max(1e-3);
+        let half = |dt: f64| DetectedAxle {
+            time_s: a.time_s + dt,
+            snr: 0.5 * a.snr,
+            speed_weight: 0.25 * a.speed_weight,
+            confidence: 0.5 * a.confidence,
+            ..a.clone()
+        };
+        axles.splice(i..=i, [half(-0.5 * gap / v), half(0.5 * gap / v)]);
+        DetectedAxles::from_axles(axles, self.frame.clone())
+    }
+
     /// Only axles `keep` (indices, ascending), the train's motion fitted again on them.
     pub fn keep(&self, keep: &[usize]) -> DetectedAxles {
         let axles = keep.iter().map(|&i| self.axles[i].clone()).collect();
@@ -731,6 +851,8 @@ impl DetectedAxles {
             .iter()
             .zip(&est.axles)
             .map(|(d, a)| {
+                // Its signal is now its load: both rails' mean, as the filter saw it.
+                let load = a.wheel_load_n;
                 let (xs, ts): (Vec<f64>, Vec<f64>) = a
                     .arrivals
                     .iter()
@@ -741,13 +863,18 @@ impl DetectedAxles {
                     })
                     .unzip();
                 match through_points(&xs, &ts, dir * self.frame.x_ref) {
-                    Some((time_s, speed_mps, spread_m)) => DetectedAxle {
-                        time_s,
-                        speed_mps,
-                        spread_m,
+                    Some(l) => DetectedAxle {
+                        time_s: l.time_s,
+                        speed_mps: Some(l.speed_mps),
+                        spread_m: l.spread_m,
+                        speed_weight: load * load * l.stt,
                         ..d.clone()
                     },
-                    None => d.clone(),
+                    // Its detection's line, on the same scale as the others.
+                    None => DetectedAxle {
+                        speed_weight: load * load * d.speed_weight / (d.snr * d.snr).max(1e-30),
+                        ..d.clone()
+                    },
                 }
             })
             .collect();
@@ -798,6 +925,33 @@ fn point_positions(pass: &PassRecording) -> Vec<(String, f64)> {
 
 /// Re-weighs after dropping the peaks that carried no load, at most this often.
 const PRUNE_ROUNDS: usize = 3;
+
+/// Gaps an axle that may be two is split at, times the chain's resolution.
+const SPLIT_GAPS: [f64; 3] = [0.6, 0.9, 1.2];
+
+/// A split is kept when the residual's sum of squares falls by more than this many times
+/// the residual's variance per row (a chance gain from two more unknowns is a few).
+const SPLIT_GAIN: f64 = 25.0;
+
+/// Axles split in one pass at most.
+const MAX_SPLITS: usize = 8;
+
+/// The axle of `est` nearest its worst local misfit, at the misfit's point; None without
+/// a misfit. `zero_ns`: the time the estimate's times count from (its message's first axle).
+fn misfit_axle(est: &PassEstimate, zero_ns: u64) -> Option<usize> {
+    let (point, at) = est.flags.iter().find_map(|f| match f {
+        Flag::LocalMisfit { point, time_s, .. } => Some((point, *time_s)),
+        _ => None,
+    })?;
+    let at_ns = zero_ns as i128 + (at * 1e9).round() as i128;
+    (0..est.axles.len()).min_by_key(|&i| {
+        est.axles[i]
+            .arrivals
+            .iter()
+            .find(|p| p.point == *point)
+            .map_or(i128::MAX, |p| (p.time_ns as i128 - at_ns).abs())
+    })
+}
 
 /// A train slower than this on the site is stopping, m/s.
 const STOPPING_MPS: f64 = 0.5;
@@ -868,12 +1022,61 @@ impl StrainWeighing {
             rec.train = found.message.clone();
             est = estimate(bank, &rec, &cfg)?;
         }
-        Ok(StrainWeighing {
+        let mut weighing = StrainWeighing {
             found,
             rec,
             est,
             cfg,
-        })
+        };
+        weighing.split_merged(bank, config.min_wheel_load_n)?;
+        Ok(weighing)
+    }
+
+    /// Two axles closer than the chain resolves give one peak, and the fit weighs them as
+    /// one axle that cannot follow their passage: a local misfit where it passes. Such an
+    /// axle is tried as two, at gaps of [`SPLIT_GAPS`] times the resolution either side
+    /// of it (the refinement then places them), and kept as two where that explains the
+    /// misfit: the residual falls by more than [`SPLIT_GAIN`] times its variance, both
+    /// carry load, and the worst misfit left is at neither. Anything else (an impact, a
+    /// faulty gauge) leaves the axle as it was. At most [`MAX_SPLITS`] per pass.
+    fn split_merged(&mut self, bank: &BasisBank, min_load_n: f64) -> Result<(), EstimateError> {
+        for _ in 0..MAX_SPLITS {
+            let Some(i) = misfit_axle(&self.est, self.rec.train.first_axle_time_ns) else {
+                return Ok(());
+            };
+            let rss = |e: &PassEstimate| e.fit.residual_rms_ue.powi(2) * e.fit.samples as f64;
+            let before = rss(&self.est);
+            let res = self.found.frame.resolution_m;
+            let mut best: Option<(DetectedAxles, PassEstimate)> = None;
+            for k in SPLIT_GAPS {
+                let trial = self.found.split(i, k * res);
+                let rec = PassRecording {
+                    train: trial.message.clone(),
+                    ..self.rec.clone()
+                };
+                let est = estimate(bank, &rec, &self.cfg)?;
+                let loaded = est.axles[i..=i + 1]
+                    .iter()
+                    .all(|a| a.wheel_load_n >= min_load_n);
+                if loaded && best.as_ref().is_none_or(|(_, b)| rss(&est) < rss(b)) {
+                    best = Some((trial, est));
+                }
+            }
+            let Some((trial, est)) = best else {
+                return Ok(());
+            };
+            let variance = rss(&est) / est.fit.samples.max(1) as f64;
+            let left = misfit_axle(&est, trial.message.first_axle_time_ns);
+            let explained = before - rss(&est) > SPLIT_GAIN * variance
+                && !matches!(left, Some(j) if j == i || j == i + 1);
+            if !explained {
+                return Ok(());
+            }
+            self.rec.train = trial.message.clone();
+            self.found = trial;
+            self.est = est;
+        }
+        Ok(())
     }
 
     /// The refined arrivals at the points time the axles better than the filter's peaks
@@ -926,5 +1129,90 @@ mod tests {
         assert!((median(&mut [3.0, 1.0, 2.0]) - 2.0).abs() < 1e-15);
         assert!((median(&mut [4.0, 1.0, 3.0, 2.0]) - 2.5).abs() < 1e-15);
         assert_eq!(moving_mean(&[0.0, 3.0, 0.0], 3), vec![1.5, 1.0, 1.5]);
+    }
+
+    fn frame(resolution_m: f64) -> Frame {
+        Frame {
+            direction: Direction::Up,
+            x_ref: 62.7,
+            zero_ns: 1_000_000_000,
+            train_id: "t".into(),
+            resolution_m,
+            points: 9,
+        }
+    }
+
+    /// An axle at `time_s` through the middle at `speed`, seen by every point.
+    fn axle(time_s: f64, speed: f64) -> DetectedAxle {
+        DetectedAxle {
+            time_s,
+            speed_mps: Some(speed),
+            snr: 100.0,
+            points_seen: 9,
+            spread_m: 1e-3,
+            speed_weight: 1.0,
+            confidence: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_train_slowing_to_a_stop_and_axles_closer_than_the_resolution_are_flagged() {
+        // Braking at 1 m/s² from 3 m/s: axles 1.8 m, then 2.6 m apart, at the speeds they had.
+        let (a, v0) = (-1.0, 3.0);
+        let at = |d: f64| (v0 - (v0 * v0 + 2.0 * a * d).sqrt()) / -a;
+        let axles: Vec<DetectedAxle> = [0.0, 1.8, 4.4]
+            .iter()
+            .map(|&d| axle(at(d), v0 + a * at(d)))
+            .collect();
+        let found = DetectedAxles::from_axles(axles.clone(), frame(1.0));
+        assert!((found.acceleration_mps2 - a).abs() < 1e-9);
+        let slowest = v0 + a * at(4.4);
+        assert!(slowest < STOPPING_MPS);
+        assert!(
+            found.flags.contains(&Flag::Stopping { speed_mps: slowest }),
+            "{:?}",
+            found.flags
+        );
+        assert!(!found
+            .flags
+            .iter()
+            .any(|f| matches!(f, Flag::CloseAxles { .. })));
+        // The same axles, the chain resolving only 2 m: the first two are too close.
+        let found = DetectedAxles::from_axles(axles, frame(2.0));
+        let close: Vec<&Flag> = found
+            .flags
+            .iter()
+            .filter(|f| matches!(f, Flag::CloseAxles { .. }))
+            .collect();
+        assert!(
+            matches!(close[..], [Flag::CloseAxles { axle: 1, gap_m, resolution_m }] if (gap_m - 1.8).abs() < 1e-6 && *resolution_m == 2.0),
+            "{close:?}"
+        );
+        // At a steady 20 m/s neither.
+        let steady: Vec<DetectedAxle> = [0.0, 1.8, 4.2]
+            .iter()
+            .map(|d| axle(d / 20.0, 20.0))
+            .collect();
+        assert!(DetectedAxles::from_axles(steady, frame(1.0))
+            .flags
+            .is_empty());
+    }
+
+    #[test]
+    fn the_slope_test_uses_students_t_from_the_tables() {
+        // Normal quantiles (A&S Table 26.1) and two-sided 0.1 % points of t (Table 26.10).
+        for (q, z) in [
+            (0.98, 2.053_749),
+            (0.9995, 3.290_527),
+            (0.999_95, 3.890_592),
+        ] {
+            assert!((normal_quantile(q) - z).abs() < 1e-5, "{q}");
+        }
+        for (dof, t) in [(5, 6.869), (10, 4.587), (20, 3.850), (60, 3.460)] {
+            let got = slope_threshold(dof);
+            assert!((got / t - 1.0).abs() < 0.01, "{dof}: {got}");
+        }
+        assert!((slope_threshold(3) - 12.924).abs() < 1e-9);
+        assert!((student_t(1e-3, 1e9) - 3.290_527).abs() < 1e-5);
     }
 }

@@ -332,6 +332,19 @@ impl TrainSpec {
         Ok(())
     }
 
+    /// The train's length over its vehicles' ends, m: each vehicle's overhangs and the
+    /// span of its axles.
+    pub fn length(&self) -> f64 {
+        self.expanded()
+            .iter()
+            .map(|(_, t, _)| {
+                let x = axle_offsets(t);
+                let span = x.first().map_or(0.0, |a| a.0) - x.last().map_or(0.0, |a| a.0);
+                t.front_overhang + span + t.rear_overhang
+            })
+            .sum()
+    }
+
     /// The consist, expanded (one entry per vehicle).
     pub fn expanded(&self) -> Vec<(String, &VehicleType, &ConsistEntry)> {
         let mut out = Vec::new();

@@ -5,7 +5,7 @@ use railwim::estimate::axles::weigh_from_strain;
 use railwim::estimate::detector::{weigh_checked, DetectorFault};
 use railwim::estimate::{estimate, AxleSource, EstimatorConfig, Flag, PassEstimate};
 use railwim::model::measurement::Disturbances;
-use railwim::model::simulate::{simulate, SimulatedPass, SimulationSpec};
+use railwim::model::simulate::{simulate, simulate_clean, SimulatedPass, SimulationSpec};
 use railwim::model::vehicle::TrainSpec;
 use railwim::pass::{PassRecording, TrainMessage};
 
@@ -344,5 +344,152 @@ fn a_message_that_disagrees_with_the_strain_raises_its_detector_fault_and_the_st
         assert_eq!(est.axle_source, AxleSource::Strain);
         assert_eq!(est.axles.len(), 12);
         assert!(e_max(&est, rec) <= 1.5 * e_clean, "{what}");
+    }
+}
+
+/// The Cramér–Rao bound on the train's speed from the strain, at constant speed: each
+/// axle's arrival at a point can be timed no better than σ_ε over the slope of its passage
+/// there, ‖∂ε/∂t‖ (white noise, both rails' mean), so its speed through the points no
+/// better than the line through those arrivals; the train's speed combines the axles'.
+/// The slopes are the noise-free pass's, shared out over the axles by their loads squared
+/// (the passages of a bogie's two axles overlap; this counts them as apart).
+fn speed_bound(clean: &PassRecording) -> f64 {
+    let t = clean.truth.as_ref().unwrap();
+    let d = Disturbances::default();
+    let var = (d.strain_amplitude * 1e6).powi(2) / 12.0 / 2.0; // µε², the rails' mean
+    let loads: Vec<f64> = t.axles.iter().map(|a| a.mean_wheel_load_n()).collect();
+    let sum_sq: f64 = loads.iter().map(|n| n * n).sum();
+    // Per point: Σ_k (dε/dt)² over the pass, one rail.
+    let slopes: Vec<(f64, f64)> = clean
+        .channels
+        .iter()
+        .filter(|c| c.side == railwim::pass::Side::Left)
+        .map(|c| {
+            let r = c.sample_rate_hz;
+            let s: f64 = c
+                .samples
+                .windows(3)
+                .map(|w| ((w[2] - w[0]) * 0.5 * r).powi(2))
+                .sum();
+            (c.position_m, s)
+        })
+        .collect();
+    let v = t.speed_mps;
+    let info: f64 = loads
+        .iter()
+        .map(|n| {
+            // Each point's arrival time (on the travel t = x / v) and its weight, 1 / its
+            // variance (s⁻²).
+            let w: Vec<(f64, f64)> = slopes
+                .iter()
+                .map(|(x, s)| (x / v, s * n * n / sum_sq / var))
+                .collect();
+            let sw: f64 = w.iter().map(|p| p.1).sum();
+            let mt = w.iter().map(|p| p.0 * p.1).sum::<f64>() / sw;
+            // The line t = x / v: var(1/v) = 1 / Σ w (x − x̄)², so the relative variance
+            // of v is v² over that, 1 / Σ w (t − t̄)².
+            w.iter().map(|(t, wk)| wk * (t - mt).powi(2)).sum::<f64>()
+        })
+        .sum();
+    1.0 / info.sqrt()
+}
+
+#[test]
+fn the_strain_times_the_train_as_precisely_as_its_noise_allows() {
+    let train = benchmark_train();
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    for speed in [12.0, 30.0] {
+        let sim = SimulationSpec {
+            speed,
+            ..SimulationSpec::default()
+        };
+        let clean = simulate_clean(&train, &layout("nine-point"), &sim, &|_| {}).unwrap();
+        let bound = speed_bound(&clean.measure(Some(20.0), None, 0).unwrap().recording);
+        let draws = 24;
+        let sq: f64 = (0..draws)
+            .map(|seed| {
+                let rec = clean
+                    .measure(Some(20.0), Some(Disturbances::default()), 100 + seed)
+                    .unwrap()
+                    .recording;
+                let (est, _, _) = weigh_from_strain(bank_10_40(), &rec, &config).unwrap();
+                (est.speed_mps / speed - 1.0).powi(2)
+            })
+            .sum();
+        let rms = (sq / draws as f64).sqrt();
+        println!(
+            "{speed} m/s: speed RMS {:.4} % over {draws} draws, bound {:.4} %, ratio {:.2}",
+            100.0 * rms,
+            100.0 * bound,
+            rms / bound
+        );
+        // At the bound, within its approximations and the draws' spread (±15 %); the
+        // axles' speeds weighed alike would stand 1.4× above it.
+        assert!(
+            rms / bound > 0.6 && rms / bound < 1.3,
+            "{speed} m/s: {rms} against {bound}"
+        );
+    }
+}
+
+#[test]
+fn axles_closer_than_the_chain_resolves_are_split_weighed_and_flagged() {
+    // The benchmark's bogie wagon on bogies of 1.15 m wheelbase, at 39 m/s through a 10 Hz
+    // chain (near the corner of the paper's grid): the chain resolves 1.2 m, so each bogie's
+    // two axles make one peak.
+    let mut train = benchmark_train();
+    let wagon = train.vehicle_types.get_mut("bogie_wagon").unwrap();
+    wagon.bogies.as_mut().unwrap().wheelbase = 1.15;
+    let config = EstimatorConfig {
+        cutoff_hz: Some(10.0),
+        ..EstimatorConfig::default()
+    };
+    for seed in [2, 3] {
+        let sim = simulate(
+            &train,
+            &layout("nine-point"),
+            &SimulationSpec {
+                speed: 39.0,
+                cutoff: Some(10.0),
+                noise: Some(Disturbances::default()),
+                seed,
+                ..SimulationSpec::default()
+            },
+            &|_| {},
+        )
+        .unwrap();
+        let rec = &sim.recording;
+        let (est, _, found) = weigh_from_strain(bank_10_40(), rec, &config).unwrap();
+        assert_eq!(est.axles.len(), 12, "seed {seed}: {:?}", est.flags);
+        let close: Vec<(usize, f64)> = est
+            .flags
+            .iter()
+            .filter_map(|f| match f {
+                Flag::CloseAxles { axle, gap_m, .. } => Some((*axle, *gap_m)),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            close.iter().map(|c| c.0).collect::<Vec<_>>(),
+            vec![9, 11],
+            "seed {seed}: {close:?}"
+        );
+        for (_, gap) in &close {
+            assert!((gap - 1.15).abs() < 0.03, "seed {seed}: gap {gap} m");
+        }
+        assert!(found.frame.resolution_m > 1.15);
+        let with_msg = estimate(bank_10_40(), rec, &config).unwrap();
+        let (e_strain, e_msg) = (e_max(&est, rec), e_max(&with_msg, rec));
+        println!(
+            "seed {seed}: e_max {:.3} % from the strain, {:.3} % on the message; gaps {close:?}",
+            100.0 * e_strain,
+            100.0 * e_msg
+        );
+        // Two axles the chain cannot tell apart are weighed less well than on the message,
+        // but each within a few per cent, not as one axle of half the bogie's load.
+        assert!(e_strain < 0.08, "seed {seed}: {:.3} %", 100.0 * e_strain);
     }
 }

@@ -480,11 +480,24 @@ fn speed_row(
                             }
                             // No axle found, or none weighed (a speed the strain got wrong,
                             // outside the bank): every axle of the draw missed, the draw
-                            // not weighed.
-                            Err(_) => {
+                            // not weighed. Anything else is the campaign's own fault.
+                            Err(
+                                EstimateError::AxleDetection { .. }
+                                | EstimateError::NoAxles
+                                | EstimateError::SpeedOutsideBank { .. },
+                            ) => {
                                 let n = sub.truth.as_ref().map_or(0, |t| t.axles.len());
                                 cell.axles += n;
                                 cell.missed += n;
+                            }
+                            Err(source) => {
+                                return Err(CampaignError::Estimate {
+                                    layout: layout.name.clone(),
+                                    method,
+                                    speed,
+                                    cutoff,
+                                    source,
+                                })
                             }
                         }
                     }

@@ -269,8 +269,8 @@ pub fn run(a: CampaignArgs) -> Result<()> {
 }
 
 /// The slowest and fastest speeds of the grid's runs from `v0` to `v1` (the start speeds)
-/// while a train is on the site, m/s: the bank must cover them. A braked run that stops
-/// before its last axle has left the points is refused.
+/// over the run, from the start to the last axle's tail past the points, m/s: the bank
+/// must cover them. A braked run that falls under 1 m/s by its end is refused.
 fn speeds_on_site(
     sim: &SimulationSpec,
     train: &TrainSpec,
@@ -280,11 +280,14 @@ fn speeds_on_site(
 ) -> Result<(f64, f64)> {
     let span = site.points.last().map_or(0.0, |p| p.position)
         - site.points.first().map_or(0.0, |p| p.position);
+    if !sim.accel.is_finite() {
+        bail!("--accel {}: must be a number of m/s²", sim.accel);
+    }
     let run = sim.lead + span + train.length() + sim.tail;
     let after = |v: f64| v * v + 2.0 * sim.accel * run;
     if after(v0) <= 1.0 {
         bail!(
-            "--accel {}: a train starting at {v0} m/s stops within the {run:.0} m it runs over the site",
+            "--accel {}: a train starting at {v0} m/s falls under 1 m/s within the {run:.0} m of its run",
             sim.accel
         );
     }

@@ -101,11 +101,14 @@ pub struct DetectedAxle {
     pub points_seen: usize,
     /// RMS of its arrivals about its straight line through the points, m of travel.
     pub spread_m: f64,
+    /// Σ(t_p − t̄)² of the arrivals that timed it, s²: its speed's variance is its
+    /// arrivals' over this.
+    pub arrivals_stt_s2: f64,
     /// Its speed's weight in the train's motion, proportional to the information on it:
-    /// (signal)² · Σ(t_p − t̄)² over the arrivals that timed it, the signal being its
-    /// filter peak over the noise, or its wheel load once weighed. (Each arrival's
-    /// timing error goes as the noise over the axle's signal; an axle's own spread, on
-    /// a few points, is too noisy a measure of it.)
+    /// (signal)² · `arrivals_stt_s2`, the signal being its filter peak over the noise, or
+    /// its wheel load once weighed. (Each arrival's timing error goes as the noise over
+    /// the axle's signal; an axle's own spread, on a few points, is too noisy a measure
+    /// of it.)
     pub speed_weight: f64,
     /// In [0, 1]: `points_seen / points · min(1, snr / (4·min_snr))`.
     pub confidence: f64,
@@ -136,9 +139,10 @@ struct Rows {
 }
 
 /// The train's direction and its speed at the front and back, from each point's first
-/// and last rise of its strain in tension above a quarter of its own peak (and at least [`RISE_SIGMAS`] of its
-/// noise, which a narrow chain at speed can bring near a quarter of the peak), the
-/// speeds by the median of the points' pairwise slopes (one point off does not move it).
+/// and last rise of its strain in tension above a quarter of its own peak (and at least
+/// [`RISE_SIGMAS`] of its noise, which a narrow chain at speed can bring near a quarter
+/// of the peak), the speeds by the median of the points' pairwise slopes (one point off
+/// does not move it).
 pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, EstimateError> {
     let mut points: Vec<(f64, f64, f64)> = Vec::new(); // (position, first, last)
     let mut ids: Vec<&str> = pass.channels.iter().map(|c| c.point.as_str()).collect();
@@ -691,6 +695,7 @@ fn assemble(
             snr,
             points_seen: xs.len(),
             spread_m: line.map_or(0.0, |l| l.spread_m),
+            arrivals_stt_s2: line.map_or(0.0, |l| l.stt),
             speed_weight: line.map_or(0.0, |l| snr * snr * l.stt),
             confidence: xs.len() as f64 / pts.len() as f64
                 * (snr / (4.0 * config.min_snr)).min(1.0),
@@ -817,11 +822,20 @@ impl DetectedAxles {
     }
 
     /// Axle `i` as two, `gap` m apart about where it was (half its signal each, the
-    /// confidence halved), the train's motion fitted again.
-    pub fn split(&self, i: usize, gap: f64) -> DetectedAxles {
+    /// confidence halved), the train's motion fitted again; None where the two would not
+    /// stay between its neighbours.
+    pub fn split(&self, i: usize, gap: f64) -> Option<DetectedAxles> {
         let mut axles = self.axles.clone();
-        let a = axles[i].clone();
+        let a = axles.get(i)?.clone();
         let v = a.speed_mps.unwrap_or(self.message.speed_mps).max(1e-3);
+        let before = i
+            .checked_sub(1)
+            .map_or(f64::NEG_INFINITY, |j| axles[j].time_s);
+        let after = axles.get(i + 1).map_or(f64::INFINITY, |b| b.time_s);
+        let dt = 0.5 * gap / v;
+        if !(a.time_s - dt > before && a.time_s + dt < after) {
+            return None;
+        }
         let half = |dt: f64| DetectedAxle {
             time_s: a.time_s + dt,
             snr: 0.5 * a.snr,
@@ -829,8 +843,8 @@ impl DetectedAxles {
             confidence: 0.5 * a.confidence,
             ..a.clone()
         };
-        axles.splice(i..=i, [half(-0.5 * gap / v), half(0.5 * gap / v)]);
-        DetectedAxles::from_axles(axles, self.frame.clone())
+        axles.splice(i..=i, [half(-dt), half(dt)]);
+        Some(DetectedAxles::from_axles(axles, self.frame.clone()))
     }
 
     /// Only axles `keep` (indices, ascending), the train's motion fitted again on them.
@@ -867,12 +881,13 @@ impl DetectedAxles {
                         time_s: l.time_s,
                         speed_mps: Some(l.speed_mps),
                         spread_m: l.spread_m,
+                        arrivals_stt_s2: l.stt,
                         speed_weight: load * load * l.stt,
                         ..d.clone()
                     },
                     // Its detection's line, on the same scale as the others.
                     None => DetectedAxle {
-                        speed_weight: load * load * d.speed_weight / (d.snr * d.snr).max(1e-30),
+                        speed_weight: load * load * d.arrivals_stt_s2,
                         ..d.clone()
                     },
                 }
@@ -937,20 +952,22 @@ const SPLIT_GAIN: f64 = 25.0;
 const MAX_SPLITS: usize = 8;
 
 /// The axle of `est` nearest its worst local misfit, at the misfit's point; None without
-/// a misfit. `zero_ns`: the time the estimate's times count from (its message's first axle).
+/// a misfit, or without arrivals at its point. `zero_ns`: the time the estimate's times count from (its message's first axle).
 fn misfit_axle(est: &PassEstimate, zero_ns: u64) -> Option<usize> {
     let (point, at) = est.flags.iter().find_map(|f| match f {
         Flag::LocalMisfit { point, time_s, .. } => Some((point, *time_s)),
         _ => None,
     })?;
     let at_ns = zero_ns as i128 + (at * 1e9).round() as i128;
-    (0..est.axles.len()).min_by_key(|&i| {
-        est.axles[i]
-            .arrivals
-            .iter()
-            .find(|p| p.point == *point)
-            .map_or(i128::MAX, |p| (p.time_ns as i128 - at_ns).abs())
-    })
+    est.axles
+        .iter()
+        .enumerate()
+        .filter_map(|(i, a)| {
+            let p = a.arrivals.iter().find(|p| p.point == *point)?;
+            Some((i, (p.time_ns as i128 - at_ns).abs()))
+        })
+        .min_by_key(|&(_, d)| d)
+        .map(|(i, _)| i)
 }
 
 /// A train slower than this on the site is stopping, m/s.
@@ -1034,8 +1051,8 @@ impl StrainWeighing {
 
     /// Two axles closer than the chain resolves give one peak, and the fit weighs them as
     /// one axle that cannot follow their passage: a local misfit where it passes. Such an
-    /// axle is tried as two, at gaps of [`SPLIT_GAPS`] times the resolution either side
-    /// of it (the refinement then places them), and kept as two where that explains the
+    /// axle is tried as two, [`SPLIT_GAPS`] times the resolution apart about where it was
+    /// (the refinement then places them), and kept as two where that explains the
     /// misfit: the residual falls by more than [`SPLIT_GAIN`] times its variance, both
     /// carry load, and the worst misfit left is at neither. Anything else (an impact, a
     /// faulty gauge) leaves the axle as it was. At most [`MAX_SPLITS`] per pass.
@@ -1049,12 +1066,17 @@ impl StrainWeighing {
             let res = self.found.frame.resolution_m;
             let mut best: Option<(DetectedAxles, PassEstimate)> = None;
             for k in SPLIT_GAPS {
-                let trial = self.found.split(i, k * res);
+                let Some(trial) = self.found.split(i, k * res) else {
+                    continue;
+                };
                 let rec = PassRecording {
                     train: trial.message.clone(),
                     ..self.rec.clone()
                 };
-                let est = estimate(bank, &rec, &self.cfg)?;
+                // A trial that cannot be weighed is no better than the axle as it was.
+                let Ok(est) = estimate(bank, &rec, &self.cfg) else {
+                    continue;
+                };
                 let loaded = est.axles[i..=i + 1]
                     .iter()
                     .all(|a| a.wheel_load_n >= min_load_n);
@@ -1150,6 +1172,7 @@ mod tests {
             snr: 100.0,
             points_seen: 9,
             spread_m: 1e-3,
+            arrivals_stt_s2: 1.0,
             speed_weight: 1.0,
             confidence: 1.0,
         }

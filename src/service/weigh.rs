@@ -329,19 +329,12 @@ async fn record(
         "recording",
         written.as_ref().map(|_| ()).map_err(Clone::clone),
     );
-    match drawn {
-        Some(Ok(())) => shared.output("plot", Ok(())),
-        Some(Err(e)) => output_failed(shared, "plot", &id, &e),
-        None => {}
+    if let Some(d) = &drawn {
+        shared.output("plot", d.clone());
     }
     let pid = id.clone();
     let named = match &written {
-        Ok(bytes) => {
-            Event::RecordingWritten {
-                pass_id: &id,
-                bytes: *bytes,
-            }
-            .emit(&shared.metrics);
+        Ok(_) => {
             shared
                 .with_store(move |s| s.recording_written(&pid, &file))
                 .await
@@ -352,9 +345,17 @@ async fn record(
                 .await
         }
     };
-    // The failed recording is told of once the store no longer names it.
-    if let Err(e) = &written {
-        failure_event(shared, "recording", &id, e);
+    // Told of once the store says so: the recording's outcome, then the plot's.
+    match &written {
+        Ok(bytes) => Event::RecordingWritten {
+            pass_id: &id,
+            bytes: *bytes,
+        }
+        .emit(&shared.metrics),
+        Err(e) => failure_event(shared, "recording", &id, e),
+    }
+    if let Some(Err(e)) = &drawn {
+        failure_event(shared, "plot", &id, e);
     }
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());

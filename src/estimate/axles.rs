@@ -1077,9 +1077,10 @@ impl StrainWeighing {
                 let Ok(est) = estimate(bank, &rec, &self.cfg) else {
                     continue;
                 };
-                let loaded = est.axles[i..=i + 1]
-                    .iter()
-                    .all(|a| a.wheel_load_n >= min_load_n);
+                let loaded = est
+                    .axles
+                    .get(i..=i + 1)
+                    .is_some_and(|pair| pair.iter().all(|a| a.wheel_load_n >= min_load_n));
                 if loaded && best.as_ref().is_none_or(|(_, b)| rss(&est) < rss(b)) {
                     best = Some((trial, est));
                 }

@@ -67,16 +67,16 @@ pub struct ReplayReport {
 }
 
 impl ReplayReport {
-    /// Whether `r` is the station's result of this replay: the same train, or, without
-    /// an axle message, a pass without one over the replayed samples.
+    /// Whether `r` is the station's result of this replay: the same train, or a pass
+    /// named after no train over the replayed samples.
     pub fn is_result(&self, r: &PassResult, sent_train: bool) -> bool {
-        if sent_train {
-            r.train_id.as_deref() == Some(self.train.train_id.as_str())
-        } else {
-            r.train_id.is_none()
-                && r.window_start_ns < self.end_ns
-                && r.window_end_ns > self.start_ns
-        }
+        // A pass without a train's name is ours where it overlaps the replay: one sent
+        // without its message, or one whose message the strain showed to be another
+        // train's.
+        let unnamed_here = r.train_id.is_none()
+            && r.window_start_ns < self.end_ns
+            && r.window_end_ns > self.start_ns;
+        unnamed_here || (sent_train && r.train_id.as_deref() == Some(self.train.train_id.as_str()))
     }
 }
 

@@ -10,7 +10,7 @@ use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
 use crate::estimate::basis::BasisBank;
-use crate::estimate::detector::weigh_checked;
+use crate::estimate::detector::{weigh_checked, DetectorFault};
 use crate::estimate::{ChannelFit, EstimatorConfig};
 use crate::layout::LayoutSection;
 use crate::pass::PassRecording;
@@ -139,7 +139,15 @@ pub fn weigh_pass(
         }
         Some(_) => PassStatus::Flagged,
     };
+    // A message for another train names that train, not this one.
+    let other_train = estimate.as_ref().is_some_and(|e| {
+        e.detector_faults
+            .iter()
+            .any(|f| matches!(f, DetectorFault::OtherTrain { .. }))
+    });
+    let unnamed = unweighed(config, p, closed_ns, String::new());
     let result = PassResult {
+        train_id: unnamed.train_id.clone().filter(|_| !other_train),
         status,
         excluded_points: excluded,
         estimate,
@@ -147,7 +155,7 @@ pub fn weigh_pass(
         alarms,
         references,
         drift: updates,
-        ..unweighed(config, p, closed_ns, String::new())
+        ..unnamed
     };
     (result, estimate_s, fits)
 }

@@ -1022,6 +1022,43 @@ async fn bad_input_is_rejected_or_flagged_counted_and_never_loses_a_pass() {
             >= 1
     );
 
+    // Another train's message, as long but its vehicles the other way round: weighed on
+    // the strain, alarmed, and not named after the other train.
+    let mut pass = fixture_pass("benchmark");
+    pass.train.train_id = "another-train".into();
+    let length = *pass.train.axle_distances_m.last().unwrap();
+    let reversed: Vec<f64> = pass
+        .train
+        .axle_distances_m
+        .iter()
+        .rev()
+        .map(|d| length - d)
+        .collect();
+    pass.train.axle_distances_m = reversed;
+    let (v, t0) = (pass.train.speed_mps, pass.train.first_axle_time_ns);
+    if let Some(t) = &mut pass.train.axle_times_ns {
+        for (t, d) in t.iter_mut().zip(&pass.train.axle_distances_m) {
+            *t = t0 + (d / v * 1e9) as u64;
+        }
+    }
+    let (r, _) = replay_and_wait(&client, &pass, ReplayOptions::default(), &mut clock).await;
+    let est = r
+        .estimate
+        .as_ref()
+        .unwrap_or_else(|| panic!("{:?}", r.not_weighed));
+    assert_eq!((est.axles.len(), est.axle_source), (12, AxleSource::Strain));
+    assert!(
+        r.alarms.iter().any(|a| matches!(
+            a,
+            Alarm::DetectorFault {
+                fault: DetectorFault::OtherTrain { .. }
+            }
+        )),
+        "{:?}",
+        r.alarms
+    );
+    assert_eq!(r.train_id, None, "named after the other train's message");
+
     // One channel falls silent half-way through a pass: flagged as a sensor fault, the
     // other measure point still weighs it, and the pass is not reported as good.
     let mut pass = fixture_pass("benchmark");

@@ -145,10 +145,7 @@ struct Rows {
 /// does not move it).
 pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, EstimateError> {
     let mut points: Vec<(f64, f64, f64)> = Vec::new(); // (position, first, last)
-    let mut ids: Vec<&str> = pass.channels.iter().map(|c| c.point.as_str()).collect();
-    ids.sort_unstable();
-    ids.dedup();
-    for id in ids {
+    for (id, _) in point_positions(pass) {
         let chans: Vec<_> = pass.channels.iter().filter(|c| c.point == id).collect();
         let c0 = chans[0];
         if !(c0.sample_rate_hz.is_finite() && c0.sample_rate_hz > 0.0) {

@@ -168,15 +168,26 @@ fn by_pattern(d: &[f64], lo: usize, hi: usize, rules: &GroupingRules) -> Vec<Veh
     let m = gs.len();
     // best[g]: (cost, choice) of gears g.. ; choice = (gears taken, vehicle if any).
     let mut best: Vec<(u32, usize, Option<VehicleGroup>)> = vec![(0, 0, None); m + 1];
+    let longest_type = rules
+        .types
+        .iter()
+        .map(|t| t.axle_spacings_m.len() + 1)
+        .max();
     for g in (0..m).rev() {
         best[g] = (UNEXPLAINED + best[g + 1].0, 1, None);
         for end in g + 2..=m {
             let first = gs[g].0;
             let axles = gs[end - 1].0 + gs[end - 1].1 - first;
+            // Gears that are not alike stay so with more gears: past the longest type,
+            // no longer span can be a vehicle (the DP is then linear in the gears).
+            let alike = alike(d, &gs[g..end], rules.tolerance_m);
+            if !alike && longest_type.is_none_or(|l| axles > l) {
+                break;
+            }
             let found = of_type(d, first, axles, rules)
                 .map(|class| (1, Some(class), VehicleSource::Type))
                 .or_else(|| {
-                    symmetric(d, &gs[g..end], rules.tolerance_m).then_some((
+                    (alike && symmetric(d, &gs[g..end], rules.tolerance_m)).then_some((
                         2,
                         None,
                         VehicleSource::Pattern,
@@ -237,39 +248,49 @@ fn of_type(d: &[f64], first: usize, axles: usize, rules: &GroupingRules) -> Opti
         .map(|t| t.class.clone())
 }
 
-/// Whether gears `gs` (two or more, consecutive) make one symmetric vehicle: two or three
-/// free axles equally spaced, or bogies of one axle count and wheelbase with equal gaps
-/// between them; a vehicle of two gears has them further apart than the axles either side
-/// of it are from them.
-fn symmetric(d: &[f64], gs: &[(usize, usize)], tol: f64) -> bool {
-    let k = gs[0].1;
-    if gs.len() < 2 || gs.iter().any(|g| g.1 != k) || (k == 1 && gs.len() > 3) {
+/// The gap from gear `j` of `gs` to gear `j + 1`, m.
+fn gear_gap(d: &[f64], gs: &[(usize, usize)], j: usize) -> f64 {
+    d[gs[j + 1].0] - d[gs[j].0 + gs[j].1 - 1]
+}
+
+/// Whether gears `gs` (consecutive) are alike: of one axle count and the first one's
+/// spacings, at most three if free axles, with equal gaps between them. Gears that are
+/// not alike stay so however many gears follow.
+fn alike(d: &[f64], gs: &[(usize, usize)], tol: f64) -> bool {
+    let (first, k) = gs[0];
+    if gs.iter().any(|g| g.1 != k) || (k == 1 && gs.len() > 3) {
         return false;
     }
     let near = |a: f64, b: f64| (a - b).abs() <= tol;
-    // Inside each bogie: its spacings, the same for every bogie.
-    let inside = |g: &(usize, usize)| -> Vec<f64> {
-        (g.0..g.0 + g.1 - 1).map(|i| d[i + 1] - d[i]).collect()
+    let same_spacings = |g: &(usize, usize)| {
+        (0..k - 1).all(|i| near(d[g.0 + i + 1] - d[g.0 + i], d[first + i + 1] - d[first + i]))
     };
-    let wheelbase = inside(&gs[0]);
-    let gap = |j: usize| d[gs[j + 1].0] - d[gs[j].0 + gs[j].1 - 1];
+    gs.iter().all(same_spacings)
+        && (1..gs.len().saturating_sub(1)).all(|j| near(gear_gap(d, gs, j), gear_gap(d, gs, 0)))
+}
+
+/// Whether gears `gs` (two or more, consecutive, [`alike`]) make one symmetric vehicle:
+/// two or three free axles equally spaced, or bogies of one axle count and wheelbase with
+/// equal gaps between them; a vehicle of two gears has them further apart than the axles
+/// either side of it are from them.
+fn symmetric(d: &[f64], gs: &[(usize, usize)], tol: f64) -> bool {
+    let (first, k) = gs[0];
+    if gs.len() < 2 {
+        return false;
+    }
     // Two gears: the gap between them is the vehicle's own, longer than those across its
     // couplers (else the pair may straddle a coupler).
-    let (first, last) = (gs[0].0, gs[gs.len() - 1].0 + gs[gs.len() - 1].1 - 1);
+    let last = gs[gs.len() - 1].0 + gs[gs.len() - 1].1 - 1;
     let outside = [
         first.checked_sub(1).map(|i| d[first] - d[i]),
         d.get(last + 1).map(|x| x - d[last]),
     ];
-    if gs.len() == 2 && outside.iter().flatten().any(|&g| g >= gap(0)) {
+    if gs.len() == 2 && outside.iter().flatten().any(|&g| g >= gear_gap(d, gs, 0)) {
         return false;
     }
-    gs.iter()
-        .all(|g| inside(g).iter().zip(&wheelbase).all(|(a, b)| near(*a, *b)))
-        && wheelbase
-            .iter()
-            .zip(wheelbase.iter().rev())
-            .all(|(a, b)| near(*a, *b))
-        && (1..gs.len() - 1).all(|j| near(gap(j), gap(0)))
+    // The bogie's own spacings read the same from either end.
+    let spacing = |i: usize| d[first + i + 1] - d[first + i];
+    (0..k.saturating_sub(1)).all(|i| (spacing(i) - spacing(k - 2 - i)).abs() <= tol)
 }
 
 impl Groups {

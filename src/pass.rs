@@ -175,6 +175,13 @@ pub struct AxleTruth {
     pub right_n: f64,
     /// Position of the axle along the track at simulation time zero, m.
     pub initial_position_m: f64,
+    /// Rolling radius of its wheels, m (recorded since tread defects came in).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wheel_radius_m: Option<f64>,
+    /// The tread defects of its wheels, as the train file gives them (`axle` counts
+    /// within the vehicle, `side` is the train's); none for round wheels.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub defects: Vec<WheelDefects>,
 }
 
 impl AxleTruth {
@@ -182,6 +189,76 @@ impl AxleTruth {
     pub fn mean_wheel_load_n(&self) -> f64 {
         0.5 * (self.left_n + self.right_n)
     }
+}
+
+// Tread defects: what a simulated wheel carries (the train file's `[[vehicles.defects]]`,
+// the truth's `defects`); their profile is `model::tread`'s.
+
+/// A flat's shape.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum FlatShape {
+    /// A chord of the tread circle, as a locked wheel grinds it.
+    #[default]
+    Fresh,
+    /// The worn cosine dip of a flat rolled on.
+    Rounded,
+}
+
+/// A wheel flat.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Flat {
+    /// Length of the flat (its chord), m.
+    pub length_m: f64,
+    /// Depth at its middle, m. Default: the chord's sagitta R − √(R² − L²/4).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_m: Option<f64>,
+    #[serde(default)]
+    pub shape: FlatShape,
+    /// Length of a rounded flat's dip, m (default: `length_m`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rounded_length_m: Option<f64>,
+    /// Angle from the contact point to the flat's middle at the start of the run, in the
+    /// direction of rolling, degrees: the flat first meets the rail after R·angle of
+    /// travel. Default 180 (the flat on top).
+    #[serde(default = "half_turn")]
+    pub angle_deg: f64,
+}
+
+fn half_turn() -> f64 {
+    180.0
+}
+
+/// One harmonic of an out-of-round wheel's radius.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Harmonic {
+    /// Order n: lobes around the wheel (1 eccentric, 2 oval, more: polygonal).
+    pub order: u32,
+    /// Amplitude A_n of the radius deviation, m.
+    pub amplitude_m: f64,
+    /// Phase φ_n, degrees: the radius deviates by A_n·cos(nθ + φ_n), θ the rotation from
+    /// the start of the run.
+    #[serde(default)]
+    pub phase_deg: f64,
+}
+
+/// The defects on one wheel of a train description (`[[vehicles.defects]]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WheelDefects {
+    /// Axle within its vehicle, from 1 at the front.
+    pub axle: usize,
+    /// The wheel's side, facing the direction of travel.
+    pub side: Side,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flats: Vec<Flat>,
+    /// Out-of-roundness, one entry per harmonic.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub polygon: Vec<Harmonic>,
 }
 
 /// Ground truth of a simulated pass.
@@ -198,6 +275,33 @@ pub struct GroundTruth {
     /// Everything the model was run with (track, train, layout, settings, disturbances),
     /// free-form JSON, kept exactly.
     pub model: serde_json::Value,
+    /// Every wheel's contact force over the pass, when simulated with them (by default
+    /// when the train has tread defects).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wheel_forces: Option<WheelForces>,
+}
+
+/// The true contact force of every wheel, sampled as the strain is (sample 0 at the
+/// truth's `t0_ns`), before any measurement chain.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct WheelForces {
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// One per wheel: axle by axle in running order, left then right.
+    pub wheels: Vec<WheelForce>,
+}
+
+/// One wheel's true contact force Q(t).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct WheelForce {
+    /// Axle, from 1 at the front of the train.
+    pub axle: usize,
+    /// The train's side.
+    pub side: Side,
+    /// Static wheel load, N.
+    pub static_n: f64,
+    /// Contact force, N, compression positive (0 while the wheel flies).
+    pub samples_n: Vec<f64>,
 }
 
 /// A complete pass, as recorded.

@@ -225,6 +225,7 @@ impl BasisBank {
                     max_step_travel: params.max_step_travel,
                     points,
                     record_contact: false,
+                    side: crate::pass::Side::Left,
                 };
                 let out = run(&req, &mut |_| {}).map_err(|e| model(v, e))?;
                 let mut strain = Vec::with_capacity(points.len() * len);

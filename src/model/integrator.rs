@@ -27,8 +27,10 @@ use super::banded::{BandCholesky, FullBand, SymBand};
 use super::contact::ContactSystem;
 use super::statics::static_equilibrium;
 use super::track::{hermite, SparseVec, Track};
+use super::tread::Tread;
 use super::vehicle::{Axle, HalfVehicle};
 use super::ModelError;
+use crate::pass::Side;
 
 /// Longitudinal motion of the train: first-axle position x(t) = x₀ + V₀t + ½at².
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -79,8 +81,10 @@ pub struct RunRequest<'a> {
     pub max_step_travel: f64,
     /// Rail-foot strain is recorded at these track positions.
     pub points: &'a [f64],
-    /// Also record every wheel's contact force.
+    /// Also record every wheel's contact force, its lift and its suspension force.
     pub record_contact: bool,
+    /// The rail: which side of the train's wheels run on it (their treads differ).
+    pub side: Side,
 }
 
 /// What a run produced.
@@ -88,8 +92,15 @@ pub struct RunRequest<'a> {
 pub struct RunOutput {
     /// Rail-foot strain (dimensionless) per point, per output sample from t = 0.
     pub strain: Vec<Vec<f64>>,
-    /// Contact force per axle per output sample (N), when requested.
+    /// Contact force per wheel (train order) per output sample (N), when requested.
     pub contact: Vec<Vec<f64>>,
+    /// Vertical displacement of each wheelset from the start, per output sample (m, up),
+    /// when the contact forces are requested.
+    pub wheel_lift: Vec<Vec<f64>>,
+    /// The force of each wheelset's own vehicle on it (gravity and suspension, N, up), per
+    /// output sample, when the contact forces are requested: in flight, its mass times
+    /// its acceleration.
+    pub wheel_spring: Vec<Vec<f64>>,
     /// Contact forces in the initial static equilibrium, N.
     pub static_contact: Vec<f64>,
     /// Integration step used, s.
@@ -229,7 +240,10 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
     let period = 1.0 / req.output_rate;
     let kin = req.kinematics;
     let top_speed = kin.speed.max(kin.speed_at(req.duration)).max(1e-9);
-    let dt_cap = req.dt_max.min(req.max_step_travel / top_speed);
+    let dt_cap = req
+        .dt_max
+        .min(req.max_step_travel / top_speed)
+        .min(defect_step(req, top_speed));
     let substeps = (period / dt_cap - 1e-9).ceil().max(1.0) as usize;
     let dt = period / substeps as f64;
     let samples_f = (req.duration * req.output_rate).floor() + 1.0;
@@ -260,6 +274,11 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
     }
     let nw = wheels.len();
+    // The treads of the wheels on this rail; round ones take no part in the contact gap.
+    let treads: Vec<Option<&Tread>> = wheels
+        .iter()
+        .map(|&(_, _, a)| Some(req.axles[a].tread(req.side)).filter(|t| !t.is_round()))
+        .collect();
     let x0: Vec<f64> = req
         .axles
         .iter()
@@ -337,13 +356,18 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
     let mut cache = ColumnCache::new(n);
     let mass_full = FullBand::from_sym(&track.mass);
     let damping_full = FullBand::from_sym(&track.damping);
-    let mut out = RunOutput {
-        strain: vec![Vec::with_capacity(samples); req.points.len()],
-        contact: if req.record_contact {
+    let per_wheel = || {
+        if req.record_contact {
             vec![Vec::with_capacity(samples); nw]
         } else {
             Vec::new()
-        },
+        }
+    };
+    let mut out = RunOutput {
+        strain: vec![Vec::with_capacity(samples); req.points.len()],
+        contact: per_wheel(),
+        wheel_lift: per_wheel(),
+        wheel_spring: per_wheel(),
         static_contact: st.contact_forces.clone(),
         dt,
         steps,
@@ -355,6 +379,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         for (k, &(_, _, a)) in wheels.iter().enumerate() {
             out.contact[k].push(st.contact_forces[a]);
         }
+        record_wheels(&mut out, req.vehicles, &wheels, (&q, &qd), &st.vehicles);
     }
 
     let mut vhat = vec![0.0; n];
@@ -450,6 +475,12 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             }
             y0[k] = q0[vi][d];
             rhs0[k] = hk.dot(&z) - s_w[k] * y0[k] + c.damping * (g.dot(&vhat) - vhat_v[vi][d]);
+            if let Some(tread) = treads[k] {
+                // Eq. 8 with r = R − Δ(θ): the tread's depth opens the gap, and its rate
+                // (dΔ/ds·V) the damper's.
+                let (depth, rate) = tread.depth(travel);
+                rhs0[k] -= c.stiffness * depth + c.damping * speed * rate;
+            }
         }
         // Z_v = B⁻¹g_v (dense over the columns' window), then W = HᵀZ (+ S·Y within a
         // vehicle).
@@ -549,6 +580,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
                 for (c, &pk) in out.contact.iter_mut().zip(&p) {
                     c.push(pk);
                 }
+                record_wheels(&mut out, req.vehicles, &wheels, (&q, &qd), &st.vehicles);
             }
         }
         if step % 64 == 0 {
@@ -566,6 +598,49 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
     }
     progress(1.0);
     Ok(out)
+}
+
+/// Integration steps over the shortest defect on the treads of a run's wheels.
+pub const STEPS_PER_DEFECT: f64 = 20.0;
+
+/// The largest step that resolves the run's tread defects: [`STEPS_PER_DEFECT`] steps over
+/// the shortest (a flat's length, a harmonic's wavelength) at `top_speed`, and as many
+/// over the contact's own period 2π·√(m/K_c) of a defective wheel, which rings when it
+/// lands. Infinite when every wheel is round.
+fn defect_step(req: &RunRequest, top_speed: f64) -> f64 {
+    let mut step = f64::INFINITY;
+    for veh in req.vehicles {
+        for (&d, &a) in veh.wheel_dofs.iter().zip(&veh.axles) {
+            let axle = &req.axles[a];
+            let Some(feature) = axle.tread(req.side).shortest_feature() else {
+                continue;
+            };
+            let period = std::f64::consts::TAU * (veh.mass[(d, d)] / axle.contact.stiffness).sqrt();
+            step = step
+                .min(feature / top_speed / STEPS_PER_DEFECT)
+                .min(period / STEPS_PER_DEFECT);
+        }
+    }
+    step
+}
+
+/// Appends each wheel's lift (from its static position) and the force of its vehicle on
+/// it (gravity and suspension: f − K·q − C·q̇ at its DOF).
+fn record_wheels(
+    out: &mut RunOutput,
+    vehicles: &[HalfVehicle],
+    wheels: &[(usize, usize, usize)],
+    (q, qd): (&[DVector<f64>], &[DVector<f64>]),
+    q_static: &[DVector<f64>],
+) {
+    for (k, &(vi, d, _)) in wheels.iter().enumerate() {
+        let veh = &vehicles[vi];
+        let spring = veh.load[d]
+            - veh.stiffness.row(d).dot(&q[vi].transpose())
+            - veh.damping.row(d).dot(&qd[vi].transpose());
+        out.wheel_lift[k].push(q[vi][d] - q_static[vi][d]);
+        out.wheel_spring[k].push(spring);
+    }
 }
 
 /// Sets every vector to zero outside `lo..hi` (the clamped far field).

@@ -1,7 +1,8 @@
 //! The physical model of paper section 3: the rail on discrete sleepers ([`track`]), the
 //! train description file ([`train_file`]) and the multibody train built from it
 //! ([`vehicle`]), their coupled static equilibrium ([`statics`]), the time integration
-//! with moving wheel–rail contact ([`integrator`]), the measurement chain
+//! with moving wheel–rail contact ([`integrator`]) and the wheels' tread defects
+//! ([`tread`]), the measurement chain
 //! ([`measurement`]) and the whole simulated pass ([`simulate`]).
 
 pub mod banded;
@@ -12,6 +13,7 @@ pub mod simulate;
 pub mod statics;
 pub mod track;
 pub mod train_file;
+pub mod tread;
 pub mod vehicle;
 
 use thiserror::Error;

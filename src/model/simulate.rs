@@ -18,6 +18,7 @@ use super::ModelError;
 use crate::layout::Layout;
 use crate::pass::{
     AxleTruth, Direction, GroundTruth, PassRecording, Side, StrainChannel, TrainMessage,
+    WheelDefects, WheelForce, WheelForces,
 };
 
 /// 2026-01-01T00:00:00Z, the default time origin of simulated passes, ns.
@@ -66,6 +67,10 @@ pub struct SimulationSpec {
     /// frame; the wheel detector must be on the high side of the points.
     #[serde(default = "up")]
     pub direction: Direction,
+    /// Record every wheel's contact force in the ground truth. Default: when the train has
+    /// tread defects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wheel_forces: Option<bool>,
 }
 
 fn up() -> Direction {
@@ -93,6 +98,7 @@ impl Default for SimulationSpec {
             t0_ns: DEFAULT_T0_NS,
             parallel: true,
             direction: Direction::Up,
+            wheel_forces: None,
         }
     }
 }
@@ -201,6 +207,10 @@ pub fn simulate_clean(
     let track = Track::assemble(&track_params, mesh)?;
     let n_dofs = track.n_dofs();
 
+    let has_defects = train
+        .axles
+        .iter()
+        .any(|a| a.treads.iter().any(|t| !t.is_round()));
     let request = |side: Side| RunRequest {
         track: &track,
         vehicles: train.half_vehicles(side),
@@ -211,14 +221,16 @@ pub fn simulate_clean(
         dt_max: spec.dt_max,
         max_step_travel: spec.max_step_travel,
         points: &points,
-        record_contact: false,
+        record_contact: spec.wheel_forces.unwrap_or(has_defects),
+        side,
     };
     // A symmetric train loads both rails alike: one run serves both.
     let symmetric = train
         .half_vehicles(Side::Left)
         .iter()
         .zip(train.half_vehicles(Side::Right))
-        .all(|(l, r)| l.load == r.load);
+        .all(|(l, r)| l.load == r.load)
+        && train.axles.iter().all(|a| a.treads[0] == a.treads[1]);
     let runs: Vec<RunOutput> = if symmetric {
         let left = run(&request(Side::Left), &mut |f| progress(f))?;
         vec![left.clone(), left]
@@ -374,17 +386,33 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
 
     let left = train.static_wheel_loads(Side::Left);
     let right = train.static_wheel_loads(Side::Right);
+    let defects = wheel_defects(&c.train_spec, train.axles.len());
     let axles = train
         .axles
         .iter()
+        .zip(defects)
         .enumerate()
-        .map(|(k, a)| AxleTruth {
+        .map(|(k, (a, defects))| AxleTruth {
             vehicle: a.vehicle,
             left_n: left[k],
             right_n: right[k],
             initial_position_m: x0 - a.behind_first,
+            wheel_radius_m: Some(a.treads[0].radius),
+            defects,
         })
         .collect();
+    let wheel_forces = (!runs[0].contact.is_empty()).then(|| WheelForces {
+        sample_rate_hz: spec.rate,
+        wheels: (0..n_axles)
+            .flat_map(|k| Side::BOTH.map(|side| (k, side)))
+            .map(|(k, side)| WheelForce {
+                axle: k + 1,
+                side,
+                static_n: runs[side as usize].static_contact[k],
+                samples_n: runs[side as usize].contact[k].clone(),
+            })
+            .collect(),
+    });
     let (mut channels, mut clean, mut message, mut axles): (_, _, _, Vec<AxleTruth>) =
         (channels, clean, message, axles);
     if spec.direction == Direction::Down {
@@ -427,6 +455,7 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
                 speed_mps: spec.speed,
                 acceleration_mps2: spec.accel,
                 model,
+                wheel_forces,
             }),
         },
         clean,
@@ -434,4 +463,22 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
         track: c.track.clone(),
         n_dofs: c.n_dofs,
     })
+}
+
+/// The tread defects of each of the train's `n` axles, in running order, as the train
+/// file gives them.
+fn wheel_defects(spec: &TrainSpec, n: usize) -> Vec<Vec<WheelDefects>> {
+    let mut out = Vec::with_capacity(n);
+    for (_, t, entry) in spec.expanded() {
+        let axles = super::train_file::axle_offsets(t).len();
+        out.extend((1..=axles).map(|k| {
+            entry
+                .defects
+                .iter()
+                .filter(|d| d.axle == k)
+                .cloned()
+                .collect::<Vec<_>>()
+        }));
+    }
+    out
 }

@@ -15,6 +15,8 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::tread::WheelDefects;
+
 #[derive(Debug, Error)]
 pub enum TrainError {
     #[error("cannot read train file {path}")]
@@ -151,6 +153,25 @@ pub struct ConsistEntry {
     /// Overrides the type's maximum mass, kg.
     #[serde(default)]
     pub max_mass: Option<f64>,
+    /// Each wheelset's rolling radius, front first, m (default: the type's
+    /// `wheel_radius`); the rotation angle of a defect depends on it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wheel_radii: Option<Vec<f64>>,
+    /// Tread defects (flats, out-of-roundness), wheel by wheel; with `count` > 1, on every
+    /// one of the vehicles.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub defects: Vec<WheelDefects>,
+}
+
+impl ConsistEntry {
+    /// Rolling radius of axle `k` (0-based, front first) of this entry's vehicles, of
+    /// type `t`.
+    pub fn wheel_radius(&self, t: &VehicleType, k: usize) -> f64 {
+        self.wheel_radii
+            .as_ref()
+            .and_then(|r| r.get(k).copied())
+            .unwrap_or(t.wheel_radius)
+    }
 }
 
 fn one() -> usize {
@@ -303,6 +324,7 @@ impl TrainSpec {
                 }
             }
             let n_axles = axle_offsets(t).len();
+            self.check_wheels(k, v, t, n_axles)?;
             match &v.left_share {
                 Some(LeftShare::All(s)) if !(s.is_finite() && *s >= 0.0 && *s <= 1.0) => {
                     return Err(
@@ -327,6 +349,43 @@ impl TrainSpec {
                     }
                 }
                 _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks consist entry `k`'s wheel radii and defects against its type `t`.
+    fn check_wheels(
+        &self,
+        k: usize,
+        v: &ConsistEntry,
+        t: &VehicleType,
+        n_axles: usize,
+    ) -> Result<(), TrainError> {
+        if let Some(r) = &v.wheel_radii {
+            if r.len() != n_axles {
+                return Err(self.invalid(format!(
+                    "vehicles[{k}].wheel_radii has {} entries but type `{}` has {n_axles} axles",
+                    r.len(),
+                    v.kind
+                )));
+            }
+            if let Some(bad) = r.iter().find(|r| !(r.is_finite() && **r > 0.0)) {
+                return Err(self.invalid(format!(
+                    "vehicles[{k}].wheel_radii entry {bad} must be positive"
+                )));
+            }
+        }
+        for (j, d) in v.defects.iter().enumerate() {
+            let at = format!("vehicles[{k}].defects[{j}]");
+            if !(1..=n_axles).contains(&d.axle) {
+                return Err(self.invalid(format!(
+                    "{at}.axle = {} is not an axle of type `{}` (axles 1 to {n_axles})",
+                    d.axle, v.kind
+                )));
+            }
+            if let Err(f) = d.check(v.wheel_radius(t, d.axle - 1)) {
+                return Err(self.invalid(format!("{at}.{} = {}", f.field, f.why)));
             }
         }
         Ok(())

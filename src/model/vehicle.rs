@@ -21,6 +21,7 @@ pub use super::train_file::{
     BogieType, ConsistEntry, ContactParams, LeftShare, Payload, Suspension, TrainError, TrainSpec,
     VehicleType,
 };
+use super::tread::Tread;
 use crate::pass::Side;
 
 /// Gravitational acceleration used throughout, m/s² (gives the paper's 86655 N exactly).
@@ -33,6 +34,15 @@ pub struct Axle {
     /// Distance behind the train's first axle, m.
     pub behind_first: f64,
     pub contact: ContactParams,
+    /// The treads of its left and right wheel (the train's sides), with their radius.
+    pub treads: [Tread; 2],
+}
+
+impl Axle {
+    /// The tread of the wheel on `side` (the train's).
+    pub fn tread(&self, side: Side) -> &Tread {
+        &self.treads[side as usize]
+    }
 }
 
 /// A vehicle's planar half model for one rail: y_c, φ_c, then (y_b, φ_b) per bogie, then
@@ -146,11 +156,21 @@ impl Train {
             let front_offset = offsets[0].0;
             let contact = t.contact.unwrap_or(spec.contact);
             let first_axle = axles.len();
-            for &(off, _) in &offsets {
+            for (k, &(off, _)) in offsets.iter().enumerate() {
+                let radius = entry.wheel_radius(t, k);
+                let tread = |side: Side| {
+                    let on: Vec<_> = entry
+                        .defects
+                        .iter()
+                        .filter(|d| d.axle == k + 1 && d.side == side)
+                        .collect();
+                    Tread::new(radius, &on)
+                };
                 axles.push(Axle {
                     vehicle: vi,
                     behind_first: front_of_vehicle + (front_offset - off),
                     contact,
+                    treads: [tread(Side::Left), tread(Side::Right)],
                 });
             }
             let rear_offset = offsets[offsets.len() - 1].0;
@@ -232,6 +252,7 @@ impl Train {
                     damping: f.damping,
                     segment: f.segment,
                 },
+                treads: [Tread::round(1.0), Tread::round(1.0)],
             }],
             vehicle_ids: vec![hv.id.clone()],
             vehicle_masses: vec![f.load / GRAVITY],

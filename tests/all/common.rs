@@ -72,6 +72,7 @@ pub fn fictitious_strain(
         max_step_travel: 1.0,
         points: &[point],
         record_contact: false,
+        side: railwim::pass::Side::Left,
     };
     run(&req, &mut |_| {}).expect("run").strain.swap_remove(0)
 }

@@ -19,3 +19,4 @@ mod simulate;
 mod statics;
 mod station;
 mod structure;
+mod tread;

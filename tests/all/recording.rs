@@ -10,7 +10,8 @@ use railwim::io::recording::{
     RecordingError, TrainPayload, WriteOptions, FORMAT_VERSION, STRAIN_UNIT,
 };
 use railwim::pass::{
-    AxleTruth, Direction, GroundTruth, PassRecording, Side, StrainChannel, TrainMessage,
+    AxleTruth, Direction, Flat, FlatShape, GroundTruth, Harmonic, PassRecording, Side,
+    StrainChannel, TrainMessage, WheelDefects, WheelForce, WheelForces,
 };
 use serde_json::{json, Value};
 
@@ -117,8 +118,41 @@ fn synthetic_pass(with_truth: bool) -> PassRecording {
                 left_n: g.any_finite(),
                 right_n: 85_000.0 + g.strain(),
                 initial_position_m: -(i as f64) * 2.5 - 0.1,
+                wheel_radius_m: (i != 1).then_some(0.46 - 1e-3 * i as f64),
+                defects: if i == 2 {
+                    vec![WheelDefects {
+                        axle: 3,
+                        side: Side::Right,
+                        flats: vec![Flat {
+                            length_m: 0.06,
+                            depth_m: Some(g.any_finite().abs() * 1e-3),
+                            shape: FlatShape::Rounded,
+                            rounded_length_m: Some(0.1),
+                            angle_deg: -0.0,
+                        }],
+                        polygon: vec![Harmonic {
+                            order: 7,
+                            amplitude_m: 3e-5,
+                            phase_deg: 1.0 / 3.0,
+                        }],
+                    }]
+                } else {
+                    Vec::new()
+                },
             })
             .collect(),
+        wheel_forces: Some(WheelForces {
+            sample_rate_hz: 10_000.0,
+            wheels: (0..5)
+                .flat_map(|i| Side::BOTH.map(|side| (i, side)))
+                .map(|(i, side)| WheelForce {
+                    axle: i + 1,
+                    side,
+                    static_n: 85_000.0 + g.strain(),
+                    samples_n: (0..7).map(|_| g.any_finite()).collect(),
+                })
+                .collect(),
+        }),
         t0_ns: T0 - 5_000_000_000,
         speed_mps: 27.8,
         acceleration_mps2: -0.0,

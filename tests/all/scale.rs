@@ -92,6 +92,7 @@ fn freight_train_static_equilibrium_and_a_short_run_on_a_long_track() {
         max_step_travel: 0.01,
         points: &[60.3],
         record_contact: true,
+        side: railwim::pass::Side::Left,
     };
     let out = run(&req, &mut |_| {}).unwrap();
     for (k, forces) in out.contact.iter().enumerate() {

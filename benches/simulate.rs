@@ -7,14 +7,20 @@
 //!   layout, on one core (target: under 1 s);
 //! - the same train at 40 m/s over the nine-point layout, on one core;
 //! - the same train with an unbalanced wagon (both rails integrated), on two threads;
-//! - with `--freight`: the 204-axle freight train at 25 m/s, two rails on two threads.
+//! - the benchmark train at 20 m/s over the wheel-condition layout (9 points, 10 kHz
+//!   behind 1.5 kHz), round and with one 60 mm flat (#16);
+//! - with `--freight`: the 204-axle freight train at 25 m/s, two rails on two threads;
+//! - with `--flats`: the flat-impact table, peak contact force and dynamic ratio of flats
+//!   of 20–100 mm at 10–40 m/s on the two-axle wagon.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use railwim::layout::Layout;
 use railwim::model::simulate::{simulate, SimulationSpec};
+use railwim::model::tread::{Flat, FlatShape, WheelDefects};
 use railwim::model::vehicle::{LeftShare, TrainSpec};
+use railwim::pass::Side;
 
 fn fixture(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -63,9 +69,71 @@ fn case(name: &str, train: &TrainSpec, layout: &Layout, spec: &SimulationSpec, r
     );
 }
 
+/// `train` with a fresh flat of `length_m` on the left wheel of axle `axle` of vehicle
+/// `vehicle`, meeting the rail after a quarter turn.
+fn with_flat(train: &TrainSpec, vehicle: usize, axle: usize, length_m: f64) -> TrainSpec {
+    let mut t = train.clone();
+    t.vehicles[vehicle].defects.push(WheelDefects {
+        axle,
+        side: Side::Left,
+        flats: vec![Flat {
+            length_m,
+            depth_m: None,
+            shape: FlatShape::Fresh,
+            rounded_length_m: None,
+            angle_deg: 90.0,
+        }],
+        polygon: Vec::new(),
+    });
+    t
+}
+
+/// The flat-impact table: peak contact force of the flat wheel and its ratio to the
+/// static load, flat length × speed, on the two-axle wagon at 10 kHz, automatic step.
+fn flat_table() {
+    let wagon = TrainSpec::load(&fixture("trains/two-axle-wagon.toml")).expect("wagon");
+    let one = Layout::load(&fixture("layouts/two-point.toml")).expect("layout");
+    let speeds = [10.0, 20.0, 30.0, 40.0];
+    print!("| flat |");
+    for v in speeds {
+        print!(" {v} m/s |");
+    }
+    println!("\n|---|{}", "---|".repeat(speeds.len()));
+    for mm in [20.0, 40.0, 60.0, 100.0] {
+        let train = with_flat(&wagon, 0, 1, mm * 1e-3);
+        print!("| {mm} mm |");
+        for v in speeds {
+            let spec = SimulationSpec {
+                speed: v,
+                rate: 10_000.0,
+                first_axle: Some(58.0),
+                wheel_forces: Some(true),
+                ..SimulationSpec::default()
+            };
+            match simulate(&train, &one, &spec, &|_| {}) {
+                Ok(sim) => {
+                    let r = &sim.runs[0];
+                    let peak = r.contact[0].iter().cloned().fold(0.0, f64::max);
+                    print!(
+                        " {:.0} kN ({:.2}) |",
+                        peak / 1e3,
+                        peak / r.static_contact[0]
+                    );
+                }
+                Err(e) => print!(" failed: {e} |"),
+            }
+        }
+        println!();
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let freight = args.iter().any(|a| a == "--freight");
+    if args.iter().any(|a| a == "--flats") {
+        flat_table();
+        return;
+    }
     let benchmark = TrainSpec::load(&fixture("trains/benchmark.toml")).expect("benchmark train");
     let two = Layout::load(&fixture("layouts/two-point.toml")).expect("layout");
     let nine = Layout::load(&fixture("layouts/nine-point.toml")).expect("layout");
@@ -104,6 +172,27 @@ fn main() {
             speed: 15.4 / 3.6,
             ..SimulationSpec::default()
         },
+        3,
+    );
+    let site = Layout::load(&fixture("layouts/wheel-condition.toml")).expect("layout");
+    let wide_band = SimulationSpec {
+        speed: 20.0,
+        rate: 10_000.0,
+        cutoff: Some(1500.0),
+        ..SimulationSpec::default()
+    };
+    case(
+        "benchmark train, 20 m/s, 9 points at 10 kHz, round wheels",
+        &benchmark,
+        &site,
+        &wide_band,
+        3,
+    );
+    case(
+        "benchmark train with a 60 mm flat, 20 m/s, 9 points at 10 kHz, 2 rails on 2 threads",
+        &with_flat(&benchmark, 2, 2, 0.06),
+        &site,
+        &wide_band,
         3,
     );
     if freight {

@@ -298,6 +298,7 @@ pub fn union_layout(layouts: &[Layout]) -> Result<Layout, CampaignError> {
             .collect::<Vec<_>>()
             .join("+"),
         description: "union of the campaign's layouts".into(),
+        chain: None,
         detector_position: first.detector_position,
         points,
     })

@@ -47,6 +47,24 @@ pub struct Layout {
     /// Track position of the wheel detector that anchors the axle message, m.
     pub detector_position: f64,
     pub points: Vec<MeasurePoint>,
+    /// The measurement chain the layout is built for, if it names one: what `railwim
+    /// simulate` samples and filters at unless told otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chain: Option<ChainSpec>,
+}
+
+/// A site's measurement chain: its sample rate and its low-pass (a wheel-condition site
+/// samples at 10–20 kHz behind a 1–2 kHz filter, where the paper's weighing chain has
+/// 1 kHz and 20 Hz).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChainSpec {
+    /// Hz.
+    pub sample_rate_hz: f64,
+    /// Cut-off of the chain's second-order Butterworth low-pass (Eq. 11), Hz; none: no
+    /// filter.
+    #[serde(default)]
+    pub cutoff_hz: Option<f64>,
 }
 
 impl Layout {
@@ -80,6 +98,22 @@ impl Layout {
                 "detector_position = {} must be finite",
                 self.detector_position
             )));
+        }
+        if let Some(c) = &self.chain {
+            if !(c.sample_rate_hz.is_finite() && c.sample_rate_hz > 0.0) {
+                return Err(invalid(format!(
+                    "chain.sample_rate_hz = {} must be positive",
+                    c.sample_rate_hz
+                )));
+            }
+            if let Some(fc) = c
+                .cutoff_hz
+                .filter(|&f| !(f > 0.0 && f < 0.5 * c.sample_rate_hz))
+            {
+                return Err(invalid(format!(
+                    "chain.cutoff_hz = {fc} must lie between 0 and half the sample rate"
+                )));
+            }
         }
         for (k, p) in self.points.iter().enumerate() {
             if !p.position.is_finite() {
@@ -233,6 +267,7 @@ impl LayoutSection {
                     position: p.position,
                 })
                 .collect(),
+            chain: None,
         };
         layout.validate()?;
         Ok(layout)

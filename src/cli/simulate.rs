@@ -27,18 +27,22 @@ pub struct SimulateArgs {
     /// Constant acceleration, m/s² (negative: braking).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     accel: f64,
-    /// Butterworth cut-off of the measurement chain, Hz (paper Eq. 11). Default: no filter.
+    /// Butterworth cut-off of the measurement chain, Hz (paper Eq. 11). Default: the
+    /// layout's `[chain]`, else no filter.
     #[arg(long)]
     cutoff: Option<f64>,
+    /// No measurement-chain filter, even where the layout names one.
+    #[arg(long, conflicts_with = "cutoff")]
+    unfiltered: bool,
     /// Add the Table 6 disturbances: axle-position errors (Eq. 10) and strain noise (Eq. 12).
     #[arg(long)]
     noise: bool,
     /// Seed of the disturbances.
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Output sample rate, Hz.
-    #[arg(long, default_value_t = 1000.0)]
-    rate: f64,
+    /// Output sample rate, Hz. Default: the layout's `[chain]`, else 1000.
+    #[arg(long)]
+    rate: Option<f64>,
     /// Largest integration step, s.
     #[arg(long, default_value_t = SimulationSpec::default().dt_max)]
     dt_max: f64,
@@ -79,7 +83,12 @@ pub struct SimulateArgs {
 }
 
 pub fn run(a: SimulateArgs) -> Result<()> {
-    let train = TrainSpec::load(&a.train)?;
+    let train = TrainSpec::load(&a.train).map_err(|e| match e {
+        e @ crate::model::vehicle::TrainError::Invalid { .. } => {
+            anyhow::Error::new(e).context(format!("train file {}", a.train.display()))
+        }
+        e => e.into(),
+    })?;
     let layout = Layout::load(&a.layout)?;
     let track = match &a.track {
         Some(p) => {
@@ -93,6 +102,13 @@ pub fn run(a: SimulateArgs) -> Result<()> {
         }
         None => TrackParams::default(),
     };
+    let chain = layout.chain;
+    let rate = a.rate.or(chain.map(|c| c.sample_rate_hz)).unwrap_or(1000.0);
+    let cutoff = match (a.unfiltered, a.cutoff) {
+        (true, _) => None,
+        (false, Some(fc)) => Some(fc),
+        (false, None) => chain.and_then(|c| c.cutoff_hz),
+    };
     let spec = SimulationSpec {
         station: a.station,
         pass_id: a.pass_id,
@@ -105,10 +121,10 @@ pub fn run(a: SimulateArgs) -> Result<()> {
         speed: a.speed,
         accel: a.accel,
         first_axle: a.first_axle,
-        rate: a.rate,
+        rate,
         dt_max: a.dt_max,
         max_step_travel: a.max_step_travel,
-        cutoff: a.cutoff,
+        cutoff,
         noise: a.noise.then(Disturbances::default),
         seed: a.seed,
         parallel: !a.sequential,
@@ -133,15 +149,20 @@ pub fn run(a: SimulateArgs) -> Result<()> {
     let rec = &sim.recording;
     let samples = rec.channels.first().map_or(0, |c| c.samples.len());
     eprintln!(
-        "{}: {} axles, {} channels × {} samples at {} Hz ({:.2} s simulated, {} DOFs, dt {:.2e} s) in {:.2} s -> {}",
+        "{}: {} axles, {} channels × {} samples at {rate} Hz{} ({:.2} s simulated, {} DOFs, dt {:.2e} s{}) in {:.2} s -> {}",
         train.name,
         rec.train.axle_count(),
         rec.channels.len(),
         samples,
-        a.rate,
-        (samples.max(1) - 1) as f64 / a.rate,
+        cutoff.map_or(String::new(), |fc| format!(" behind a {fc} Hz low-pass")),
+        (samples.max(1) - 1) as f64 / rate,
         sim.n_dofs,
         sim.runs[0].dt,
+        if sim.runs[0].defect_step.is_some() {
+            ", set by the tread defects"
+        } else {
+            ""
+        },
         elapsed,
         a.out.display()
     );

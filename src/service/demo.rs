@@ -3,10 +3,10 @@
 //! amplifiers and the wheel detector would (strain batches on every channel, quiet
 //! noise between trains, the axle message as the first axle passes the detector).
 //!
-//! The trains are the benchmark train at the paper's validation speed and two freight
-//! trains with a problem wagon (one unbalanced left/right, one overloaded), simulated
-//! once at start on a blocking thread, with the Table 6 disturbances and the station's
-//! measurement-chain cut-off.
+//! The trains are the benchmark train at the paper's validation speed and three freight
+//! trains with a problem wagon (one unbalanced left/right, one overloaded, one with a
+//! 60 mm wheel flat), simulated once at start on a blocking thread, with the Table 6
+//! disturbances and the station's measurement-chain cut-off.
 
 use std::time::Duration;
 
@@ -22,7 +22,7 @@ use crate::model::vehicle::TrainSpec;
 use crate::pass::{PassRecording, Side};
 
 /// The demo trains: (name, train TOML, speed m/s).
-const TRAINS: [(&str, &str, f64); 3] = [
+const TRAINS: [(&str, &str, f64); 4] = [
     (
         "benchmark",
         include_str!("../../fixtures/trains/benchmark.toml"),
@@ -37,6 +37,11 @@ const TRAINS: [(&str, &str, f64); 3] = [
         "overloaded-wagon",
         include_str!("../../fixtures/trains/overloaded-wagon.toml"),
         20.0,
+    ),
+    (
+        "flat-wagon",
+        include_str!("../../fixtures/trains/flat-wagon.toml"),
+        16.0,
     ),
 ];
 

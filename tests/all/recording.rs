@@ -387,6 +387,16 @@ pub fn validate(root: &Value, schema: &Value, v: &Value, at: &str) -> Result<(),
                     }
                 }
             }
+            "additionalProperties" => {
+                let known = obj.get("properties").and_then(Value::as_object);
+                if let (Value::Object(o), Some(false)) = (v, s.as_bool()) {
+                    if let Some(extra) =
+                        o.keys().find(|k| known.is_none_or(|p| !p.contains_key(*k)))
+                    {
+                        return fail(format!("has the unknown property {extra:?}"));
+                    }
+                }
+            }
             "required" => {
                 if let Value::Object(o) = v {
                     for r in s.as_array().unwrap() {

@@ -2,8 +2,9 @@
 //! a zero defect changes nothing, the kinematic limit, flight and landing, convergence of
 //! the impact with the step and the mesh, and the out-of-round wheel's spectral line.
 //!
-//! The vehicle is one two-axle wagon (9 m wheelbase, R = 0.46 m, 1000 kg wheelsets,
-//! loaded to 87 kN per wheel), run past a single measure point: the contact force does not
+//! The vehicle is one two-axle wagon (`fixtures/trains/two-axle-wagon.toml`: 9 m
+//! wheelbase, R = 0.46 m, 1000 kg wheelsets, loaded to 87 kN per wheel), run past a single
+//! measure point: the contact force does not
 //! depend on the layout, and a short run keeps the fine steps cheap.
 
 use railwim::layout::{Layout, MeasurePoint};
@@ -12,30 +13,14 @@ use railwim::model::tread::{sagitta, Tread};
 use railwim::model::vehicle::TrainSpec;
 use railwim::pass::Side;
 
-const WAGON: &str = r#"
-name = "wagon"
-[contact]
-stiffness = 1.0e8
-damping = 4.5e4
-segment = 0.01
-[vehicle_types.wagon]
-body_mass = 12000.0
-body_inertia = 9.0e4
-wheelset_mass = 1000.0
-wheel_radius = 0.46
-primary = { stiffness = 1.2e6, damping = 2.0e4 }
-axle_positions = [4.5, -4.5]
-front_overhang = 2.0
-rear_overhang = 2.0
-[[vehicles]]
-type = "wagon"
-id = "w1"
-payload = { mass = 20000.0 }
-"#;
+/// The wagon (`fixtures/trains/two-axle-wagon.toml`) as TOML.
+fn wagon_toml() -> String {
+    std::fs::read_to_string(crate::common::fixture("trains/two-axle-wagon.toml")).unwrap()
+}
 
 /// The wagon with `defects` (TOML of `[[vehicles.defects]]` entries) on it.
 fn wagon(defects: &str) -> TrainSpec {
-    TrainSpec::from_toml_str(&format!("{WAGON}{defects}"), "wagon").expect("train")
+    TrainSpec::from_toml_str(&format!("{}{defects}", wagon_toml()), "wagon").expect("train")
 }
 
 /// One flat of `length_mm` on the front axle's left wheel, meeting the rail after
@@ -57,6 +42,7 @@ fn one_point() -> Layout {
             id: "m1".into(),
             position: 60.3,
         }],
+        chain: None,
     }
 }
 
@@ -308,7 +294,7 @@ fn an_out_of_round_wheel_hammers_at_its_order_times_the_rotation_rate() {
 #[test]
 fn bad_defects_are_refused_naming_the_field() {
     let refused = |defects: &str| {
-        TrainSpec::from_toml_str(&format!("{WAGON}{defects}"), "wagon")
+        TrainSpec::from_toml_str(&format!("{}{defects}", wagon_toml()), "wagon")
             .unwrap_err()
             .to_string()
     };
@@ -383,4 +369,71 @@ fn the_truth_holds_every_wheels_force_and_its_defects_and_survives_the_recording
     railwim::io::recording::write_pass(&path, &sim.recording, &Default::default()).unwrap();
     let back = railwim::io::recording::read_pass(&path).unwrap();
     assert_eq!(back.truth, sim.recording.truth);
+}
+
+#[test]
+fn the_fixtures_take_their_chain_and_the_demo_runs_a_wagon_with_a_flat() {
+    let site = crate::common::layout("wheel-condition");
+    let chain = site
+        .chain
+        .expect("the wheel-condition layout names its chain");
+    assert_eq!(
+        (chain.sample_rate_hz, chain.cutoff_hz),
+        (10_000.0, Some(1500.0))
+    );
+    for name in ["flats", "out-of-round", "flat-wagon"] {
+        let t = TrainSpec::load(&crate::common::fixture(&format!("trains/{name}.toml"))).unwrap();
+        assert!(t.vehicles.iter().any(|v| !v.defects.is_empty()), "{name}");
+    }
+    let config = railwim::service::config::StationConfig::default();
+    let passes = railwim::service::demo::demo_passes(&config).expect("demo passes");
+    let flat = passes
+        .iter()
+        .find(|p| p.pass_id == "demo-flat-wagon")
+        .expect("the flat wagon's pass");
+    let truth = flat.truth.as_ref().unwrap();
+    let forces = truth.wheel_forces.as_ref().expect("its wheel forces");
+    // Axle 11 (the flat wagon's third), left: the only wheel that hammers.
+    let hammering: Vec<(usize, Side)> = forces
+        .wheels
+        .iter()
+        .filter(|w| w.samples_n.iter().any(|&q| q > 1.5 * w.static_n))
+        .map(|w| (w.axle, w.side))
+        .collect();
+    assert_eq!(hammering, [(11, Side::Left)]);
+}
+
+#[test]
+fn simulate_refuses_a_bad_defect_naming_the_file_and_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        format!(
+            "{}[[vehicles.defects]]\naxle = 1\nside = \"left\"\nflats = [{{ length_m = 0.05, depth_m = -0.002 }}]\n",
+            wagon_toml()
+        ),
+    )
+    .unwrap();
+    let layout = crate::common::fixture("layouts/wheel-condition.toml");
+    let out = crate::cli::railwim(&[
+        "simulate",
+        "--train",
+        bad.to_str().unwrap(),
+        "--layout",
+        layout.to_str().unwrap(),
+        "--speed",
+        "20",
+        "--out",
+        dir.path().join("x.mcap").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("bad.toml")
+            && err.contains("vehicles[0].defects[0].flats[0].depth_m")
+            && err.contains("-0.002"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
 }

@@ -281,8 +281,8 @@ pub struct GroundTruth {
     pub wheel_forces: Option<WheelForces>,
 }
 
-/// The true contact force of every wheel, sampled as the strain is (sample 0 at the
-/// truth's `t0_ns`), before any measurement chain.
+/// The true contact force of every wheel while it is near the measure points, sampled as
+/// the strain is (sample 0 at the truth's `t0_ns`), before any measurement chain.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WheelForces {
     /// Hz.
@@ -300,6 +300,9 @@ pub struct WheelForce {
     pub side: Side,
     /// Static wheel load, N.
     pub static_n: f64,
+    /// Index (at the truth's `sample_rate_hz` from `t0_ns`) of the first sample: the
+    /// force is kept while the wheel is within 4 m of the measure points.
+    pub first_sample: usize,
     /// Contact force, N, compression positive (0 while the wheel flies).
     pub samples_n: Vec<f64>,
 }

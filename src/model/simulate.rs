@@ -405,11 +405,16 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
         sample_rate_hz: spec.rate,
         wheels: (0..n_axles)
             .flat_map(|k| Side::BOTH.map(|side| (k, side)))
-            .map(|(k, side)| WheelForce {
-                axle: k + 1,
-                side,
-                static_n: runs[side as usize].static_contact[k],
-                samples_n: runs[side as usize].contact[k].clone(),
+            .map(|(k, side)| {
+                let all = &runs[side as usize].contact[k];
+                let near = near_points(c, x0 - train.axles[k].behind_first, all.len());
+                WheelForce {
+                    axle: k + 1,
+                    side,
+                    static_n: runs[side as usize].static_contact[k],
+                    first_sample: near.start,
+                    samples_n: all[near].to_vec(),
+                }
             })
             .collect(),
     });
@@ -481,4 +486,23 @@ fn wheel_defects(spec: &TrainSpec, n: usize) -> Vec<Vec<WheelDefects>> {
         }));
     }
     out
+}
+
+/// How far either side of the measure points the truth keeps a wheel's contact force, m:
+/// more than one circumference of a 0.625 m wheel, so that the force of every turn of
+/// the wheel that can touch the points is there.
+pub const WHEEL_FORCE_MARGIN_M: f64 = 4.0;
+
+/// The output samples (of `len`) during which an axle that starts at `x0` is within
+/// [`WHEEL_FORCE_MARGIN_M`] of the measure points.
+fn near_points(c: &CleanPass, x0: f64, len: usize) -> std::ops::Range<usize> {
+    let (first, last) = c.layout.extent();
+    let at = |x: f64| {
+        c.kinematics
+            .time_to_travel(x - x0)
+            .map_or(len as f64, |t| t * c.spec.rate)
+    };
+    let lo = at(first - WHEEL_FORCE_MARGIN_M).ceil().max(0.0) as usize;
+    let hi = (at(last + WHEEL_FORCE_MARGIN_M).floor() + 1.0).clamp(0.0, len as f64) as usize;
+    lo.min(hi)..hi
 }

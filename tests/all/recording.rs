@@ -149,6 +149,7 @@ fn synthetic_pass(with_truth: bool) -> PassRecording {
                     axle: i + 1,
                     side,
                     static_n: 85_000.0 + g.strain(),
+                    first_sample: 3 * i,
                     samples_n: (0..7).map(|_| g.any_finite()).collect(),
                 })
                 .collect(),

@@ -355,8 +355,20 @@ fn the_truth_holds_every_wheels_force_and_its_defects_and_survives_the_recording
             .fold(0.0, f64::max)
     };
     for (w, wheel) in forces.wheels.iter().enumerate() {
-        assert_eq!(wheel.samples_n.len(), n);
-        assert_eq!(wheel.samples_n[0], wheel.static_n);
+        // Kept while the wheel is within 4 m of the point at 60.3 m, at 20 m/s and
+        // 10 kHz: the front axle starts at 58 m (inside), the rear 9 m behind.
+        let x0 = 58.0 - 9.0 * (w / 2) as f64;
+        let sample = |x: f64| (x - x0) / 20.0 * 1e4;
+        let first = sample(56.3).ceil().max(0.0) as usize;
+        let last = (sample(64.3).floor() as usize).min(n - 1);
+        assert_eq!(wheel.first_sample, first, "wheel {w}");
+        assert_eq!(
+            wheel.first_sample + wheel.samples_n.len(),
+            last + 1,
+            "wheel {w}"
+        );
+        let full = &sim.runs[w % 2].contact[w / 2];
+        assert_eq!(wheel.samples_n[..], full[wheel.first_sample..=last]);
         // Only the flat wheel hammers: the others stay within a few % of static.
         let ratio = peak(w) / wheel.static_n;
         assert_eq!(w == 0, ratio > 1.3, "wheel {w}: peak / static {ratio}");

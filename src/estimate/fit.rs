@@ -19,6 +19,7 @@ use super::crosscheck::SETTLED_M;
 use super::grouping::{group, GroupingRules};
 use super::normal::NormalMatrix;
 use super::trajectory::{trajectories, Timing};
+use super::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::{
     AxleEstimate, Drift, EstimateError, EstimatorConfig, FitQuality, Flag, Method, PassEstimate,
@@ -465,7 +466,7 @@ pub fn estimate(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<PassEstimate, EstimateError> {
-    weigh_pass(bank, pass, config, false).map(|(e, _)| e)
+    weigh_pass(bank, pass, config, false, None).map(|(e, _, _)| e)
 }
 
 /// One channel's rows (block means, or the samples for the paper's method) and the model
@@ -487,7 +488,77 @@ pub fn estimate_with_fits(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
-    weigh_pass(bank, pass, config, true)
+    weigh_pass(bank, pass, config, true, None).map(|(e, f, _)| (e, f))
+}
+
+/// [`estimate`], with every wheel's dynamic force while it is over the points
+/// ([`super::wheel_force`]).
+pub fn estimate_wheel_forces(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    spec: &WheelForceSpec,
+) -> Result<(PassEstimate, Vec<WheelForceEstimate>), EstimateError> {
+    weigh_pass(bank, pass, config, false, Some(spec)).map(|(e, _, w)| (e, w))
+}
+
+/// What a weighing gives: the estimate, the channels' fits when asked for, the wheels'
+/// force histories when asked for.
+type Weighed = (PassEstimate, Vec<ChannelFit>, Vec<WheelForceEstimate>);
+
+/// What a weighing is asked for: the bank, the pass and the settings, each channel's fit
+/// (`series`), every wheel's force history (`dynamic`).
+#[derive(Clone, Copy)]
+struct Ask<'a> {
+    bank: &'a BasisBank,
+    pass: &'a PassRecording,
+    config: &'a EstimatorConfig,
+    series: bool,
+    dynamic: Option<&'a WheelForceSpec>,
+}
+
+/// [`weigh`], then the wheel forces on what it leaves (`ask.dynamic`).
+fn weigh_and_hammer(
+    ask: Ask,
+    signals: &[PointSignal],
+    cols: &Columns,
+    traj: &[super::trajectory::AxleTrajectory],
+    msg: &TrainMessage,
+) -> Result<Weighed, EstimateError> {
+    let Ask {
+        bank,
+        pass,
+        config,
+        series,
+        dynamic,
+    } = ask;
+    let (est, fits) = weigh(bank, signals, cols, traj, msg, config, series)?;
+    let Some(spec) = dynamic else {
+        return Ok((est, fits, Vec::new()));
+    };
+    let nf = bank.params.fictitious.load;
+    let up = msg.direction == crate::pass::Direction::Up;
+    // Each track rail's wheel loads, in N_f: running up, the left rail carries the
+    // train's left wheels.
+    let rail = |left: bool| -> Vec<f64> {
+        est.axles
+            .iter()
+            .map(|a| if left == up { a.left_n } else { a.right_n } / nf)
+            .collect()
+    };
+    let (l, r) = (rail(true), rail(false));
+    let terms = est.fit.zeros.first().map_or(0, Vec::len);
+    let forces = super::wheel_force::wheel_forces(
+        bank,
+        pass,
+        traj,
+        [&l, &r],
+        up,
+        config.cutoff_hz,
+        terms,
+        spec,
+    )?;
+    Ok((est, fits, forces))
 }
 
 /// Weighs one pass; with `series`, also each channel's rows and fit.
@@ -496,19 +567,27 @@ fn weigh_pass(
     pass: &PassRecording,
     config: &EstimatorConfig,
     series: bool,
-) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
+    dynamic: Option<&WheelForceSpec>,
+) -> Result<Weighed, EstimateError> {
     validate(config)?;
+    let ask = Ask {
+        bank,
+        pass,
+        config,
+        series,
+        dynamic,
+    };
     let raw = point_signals(bank, pass)?;
     if config.method == Method::Paper {
         // The paper's method: one speed, every sample, unfiltered columns.
         let traj = trajectories(&pass.train, Timing::Constant)?;
         let cols = columns(bank, &raw, &traj)?;
-        return weigh(bank, &raw, &cols, &traj, &pass.train, config, series);
+        return weigh_and_hammer(ask, &raw, &cols, &traj, &pass.train);
     }
     let refine = config.refine_positions;
     let (signals, traj, cols, slopes) = block_rows(bank, raw, pass, config, refine)?;
     let (Some(slopes), true) = (slopes, refine) else {
-        return weigh(bank, &signals, &cols, &traj, &pass.train, config, series);
+        return weigh_and_hammer(ask, &signals, &cols, &traj, &pass.train);
     };
     let n = pass.train.axle_distances_m.len();
     let speeds: Vec<f64> = pass
@@ -596,7 +675,7 @@ fn weigh_pass(
         last,
         ..
     } = state;
-    let (mut est, fits) = weigh(bank, &signals, &cols, &traj, &moved, config, series)?;
+    let (mut est, fits, forces) = weigh_and_hammer(ask, &signals, &cols, &traj, &moved)?;
     if let Some((i, t)) = total
         .iter()
         .enumerate()
@@ -621,7 +700,7 @@ fn weigh_pass(
             }
         }
     }
-    Ok((est, fits))
+    Ok((est, fits, forces))
 }
 
 /// Makes the chain functions (see [`super::chain`]) that weighing `pass` will use and

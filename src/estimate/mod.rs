@@ -23,6 +23,7 @@ pub mod grouping;
 pub mod normal;
 pub mod paper;
 pub mod trajectory;
+pub mod wheel_force;
 pub mod zero;
 
 use std::path::Path;

@@ -20,3 +20,4 @@ mod statics;
 mod station;
 mod structure;
 mod tread;
+mod wheel_force;

@@ -1,0 +1,383 @@
+//! The dynamic wheel force Q(t) of every wheel while it rolls over the measure points
+//! (#17): the constant load of Eqs. 19–20 made a function of time.
+//!
+//! The static fit gives each wheel its load α_i (in units of N_f) on its own rail's
+//! columns c_pi (point p, block row b). What it leaves, r_p(b), is explained by a
+//! time-varying part of each load on the same columns:
+//!
+//!   r_p(b) ≈ Σ_i c_pi(b)·Σ_j β_ij·B_j(b),   Q_i(t) = N_f·(α_i + Σ_j β_ij·B_j(t)),
+//!
+//! with B_j hat functions on knots every [`WheelForceSpec::knot_spacing_s`], on every
+//! sample (the weighing's block means would smear an impact). The columns answer a
+//! constant load; a varying one reaches the strain through the lag of the rail's Rayleigh
+//! damping (u + β_r·u̇ = K⁻¹f, Eq. 2, the slow pole that delays the strain peak), so the
+//! fitted history is the lagged force, and Q = N_f·(α + β + β_r·β̇) the force itself. Between the
+//! points a mid-bay gauge hardly sees a wheel, so the fit is regularised by the second
+//! differences of each wheel's β (weight [`WheelForceSpec::smoothing`] times the mean
+//! diagonal of the data's normal matrix: a low-pass of the force history), and a faint
+//! ridge pins a wheel's knots where no gauge sees it. Ordered knot by knot, the normal
+//! matrix is banded (the wheels near the points at one time), and is factored by banded
+//! Cholesky. The columns are the static fit's (chain-filtered): for a force that varies
+//! slowly against the chain's own response (1.5 kHz at a wheel-condition site) their
+//! product with the hats is the filtered product.
+
+use serde::{Deserialize, Serialize};
+
+use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
+use super::basis::BasisBank;
+use super::trajectory::AxleTrajectory;
+use super::zero::{legendre, tau};
+use super::EstimateError;
+use crate::model::banded::SymBand;
+use crate::pass::{PassRecording, Side};
+
+/// How the dynamic wheel forces are fitted.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WheelForceSpec {
+    /// Time between the force history's knots, s.
+    pub knot_spacing_s: f64,
+    /// Weight of the second-difference penalty, relative to the data's mean diagonal.
+    pub smoothing: f64,
+    /// The force counts as over the points from this far before the first point to this
+    /// far past the last, m.
+    pub margin_m: f64,
+}
+
+impl Default for WheelForceSpec {
+    fn default() -> Self {
+        WheelForceSpec {
+            knot_spacing_s: 5e-4,
+            smoothing: 0.01,
+            margin_m: 0.3,
+        }
+    }
+}
+
+/// One wheel's estimated force history.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WheelForceEstimate {
+    /// Axle, from 1 at the front.
+    pub axle: usize,
+    /// The train's side.
+    pub side: Side,
+    /// Time of the first knot, s after the first axle passed the detector.
+    pub start_s: f64,
+    /// Time between knots, s.
+    pub step_s: f64,
+    /// Q at each knot while the wheel is over the points, N.
+    pub forces_n: Vec<f64>,
+    /// The static wheel load (the weighing's), N.
+    pub static_n: f64,
+    /// Largest Q, N.
+    pub peak_n: f64,
+    /// Peak over static.
+    pub dynamic_ratio: f64,
+    /// RMS of Q − static, N.
+    pub dynamic_rms_n: f64,
+}
+
+/// Fits every wheel's force history on both rails of `pass`, around the weighing's
+/// trajectories `traj` and each track rail's wheel loads `loads` (in N_f): on every
+/// sample (the weighing's block means would smear an impact), on chain-filtered columns
+/// at `cutoff`. `up` tells which wheels run on which rail, `terms` how many zero-drift
+/// terms each channel has.
+#[allow(clippy::too_many_arguments)]
+pub fn wheel_forces(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    traj: &[AxleTrajectory],
+    loads: [&[f64]; 2],
+    up: bool,
+    cutoff: Option<f64>,
+    terms: usize,
+    spec: &WheelForceSpec,
+) -> Result<Vec<WheelForceEstimate>, EstimateError> {
+    check(spec)?;
+    let signals = point_signals(bank, pass)?;
+    let (cols, _) = block_columns(bank, &signals, traj, cutoff, false)?;
+    let np = signals.len();
+    if np == 0 {
+        return Ok(Vec::new());
+    }
+    let nf = bank.params.fictitious.load;
+    let lag = bank.params.track.rayleigh_beta;
+    let (start, rate) = (signals[0].start, signals[0].rate);
+    let m = ((spec.knot_spacing_s * rate).round() as usize).max(1);
+    let (first, last) = (signals[0].position, signals[np - 1].position);
+    let mut out = Vec::new();
+    for (r, rail) in [Rail::Left, Rail::Right].into_iter().enumerate() {
+        let residual: Vec<Vec<f64>> = (0..np)
+            .map(|p| static_residual(signals[p].rail(rail), &cols.segments[p], loads[r], terms))
+            .collect();
+        let beta = fit_rail(&cols, &residual, m, spec)?;
+        // Track rail r carries the train's left wheels running up, its right ones down.
+        let side = if (r == 0) == up {
+            Side::Left
+        } else {
+            Side::Right
+        };
+        for (i, b) in beta.into_iter().enumerate() {
+            let Some((k0, beta)) = b else { continue };
+            let a = loads[r][i];
+            // The knots at which the wheel is over the points.
+            let at = |x: f64| traj[i].time_past(x, 0.0);
+            let (Some(t0), Some(t1)) = (at(first - spec.margin_m), at(last + spec.margin_m)) else {
+                continue;
+            };
+            let knot = |t: f64| (t - start) * rate / m as f64;
+            let lo = (knot(t0).ceil().max(k0 as f64) as usize).saturating_sub(k0);
+            let hi = ((knot(t1).floor() as usize + 1).saturating_sub(k0)).min(beta.len());
+            if lo >= hi {
+                continue;
+            }
+            // The rail answers a force through the lag of its Rayleigh damping,
+            // u + β_r·u̇ = K⁻¹f (Eq. 2): what the columns find is the lagged force, which
+            // β + β_r·β̇ undoes.
+            let h = m as f64 / rate;
+            let rate_of = |k: usize| {
+                let (a, b) = (k.saturating_sub(1), (k + 1).min(beta.len() - 1));
+                (beta[b] - beta[a]) / ((b - a).max(1) as f64 * h)
+            };
+            let forces_n: Vec<f64> = (lo..hi)
+                .map(|k| nf * (a + beta[k] + lag * rate_of(k)))
+                .collect();
+            out.push(indicators(
+                i + 1,
+                side,
+                start + ((k0 + lo) * m) as f64 / rate,
+                m as f64 / rate,
+                forces_n,
+                nf * a,
+            ));
+        }
+    }
+    out.sort_by_key(|w| (w.axle, w.side));
+    Ok(out)
+}
+
+/// A wheel's history and what it shows: peak, dynamic ratio, RMS of the dynamic part.
+fn indicators(
+    axle: usize,
+    side: Side,
+    start_s: f64,
+    step_s: f64,
+    forces_n: Vec<f64>,
+    static_n: f64,
+) -> WheelForceEstimate {
+    let peak_n = forces_n.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let dynamic_rms_n = (forces_n.iter().map(|q| (q - static_n).powi(2)).sum::<f64>()
+        / forces_n.len().max(1) as f64)
+        .sqrt();
+    WheelForceEstimate {
+        axle,
+        side,
+        start_s,
+        step_s,
+        forces_n,
+        static_n,
+        peak_n,
+        dynamic_ratio: peak_n / static_n,
+        dynamic_rms_n,
+    }
+}
+
+/// One channel's samples less its static fit: the loads `alpha` on the point's columns,
+/// and the channel's zero (`terms` Legendre terms over its rows) fitted to what is left.
+fn static_residual(
+    y: &[f64],
+    segments: &[Option<Segment>],
+    alpha: &[f64],
+    terms: usize,
+) -> Vec<f64> {
+    let mut r = y.to_vec();
+    for (seg, a) in segments.iter().zip(alpha) {
+        if let Some(seg) = seg {
+            for (x, c) in r[seg.first..seg.end()].iter_mut().zip(&seg.values) {
+                *x -= a * c;
+            }
+        }
+    }
+    let t = terms.min(3);
+    if t == 0 || r.is_empty() {
+        return r;
+    }
+    let n = r.len();
+    let mut gram = nalgebra::Matrix3::<f64>::identity();
+    let mut rhs = nalgebra::Vector3::<f64>::zeros();
+    for (b, &x) in r.iter().enumerate() {
+        let p: Vec<f64> = (0..t).map(|k| legendre(k, tau(b, n))).collect();
+        for u in 0..t {
+            rhs[u] += p[u] * x;
+            for v in 0..t {
+                gram[(u, v)] += p[u] * p[v] - if u == v && b == 0 { 1.0 } else { 0.0 };
+            }
+        }
+    }
+    let Some(chol) = gram.cholesky() else {
+        return r;
+    };
+    let z = chol.solve(&rhs);
+    for (b, x) in r.iter_mut().enumerate() {
+        *x -= (0..t).map(|k| z[k] * legendre(k, tau(b, n))).sum::<f64>();
+    }
+    r
+}
+
+fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
+    for (field, value) in [
+        ("knot_spacing_s", spec.knot_spacing_s),
+        ("smoothing", spec.smoothing),
+        ("margin_m", spec.margin_m),
+    ] {
+        if !(value.is_finite() && value >= 0.0) || (field == "knot_spacing_s" && value == 0.0) {
+            return Err(EstimateError::Setting {
+                field,
+                value,
+                why: "must be a non-negative finite number (the knot spacing positive)",
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The unknowns: each axle's knots (first knot, count) and the index of (axle, knot)
+/// in knot-major order.
+struct Knots {
+    range: Vec<Option<(usize, usize)>>,
+    index: Vec<Vec<usize>>,
+    count: usize,
+    kd: usize,
+}
+
+impl Knots {
+    /// The knots (every `m` rows) under each axle's columns.
+    fn new(cols: &Columns, m: usize) -> Knots {
+        let n = cols.n_axles;
+        let mut range = vec![None; n];
+        for (i, r) in range.iter_mut().enumerate() {
+            let rows = cols.segments.iter().filter_map(|p| p[i].as_ref());
+            let (lo, hi) = rows.fold((usize::MAX, 0), |(lo, hi), s| {
+                (lo.min(s.first), hi.max(s.end()))
+            });
+            if lo < hi {
+                *r = Some((lo / m, (hi - 1) / m + 2 - lo / m));
+            }
+        }
+        let last = range
+            .iter()
+            .flatten()
+            .map(|(k, c)| k + c)
+            .max()
+            .unwrap_or(0);
+        let mut index: Vec<Vec<usize>> = vec![Vec::new(); n];
+        let mut count = 0;
+        for j in 0..last {
+            for (i, r) in range.iter().enumerate() {
+                if let Some((k, c)) = *r {
+                    if (k..k + c).contains(&j) {
+                        index[i].push(count);
+                        count += 1;
+                    }
+                }
+            }
+        }
+        // Coupled unknowns are at most two knots apart (the penalty's reach).
+        let mut kd: usize = 0;
+        for (i, r) in range.iter().enumerate() {
+            let Some((k, _)) = *r else { continue };
+            for (a, &u) in index[i].iter().enumerate() {
+                let j = k + a;
+                for (i2, r2) in range.iter().enumerate() {
+                    let Some((k2, c2)) = *r2 else { continue };
+                    for j2 in j.saturating_sub(2)..=j + 2 {
+                        if (k2..k2 + c2).contains(&j2) {
+                            kd = kd.max(u.abs_diff(index[i2][j2 - k2]));
+                        }
+                    }
+                }
+            }
+        }
+        Knots {
+            range,
+            index,
+            count,
+            kd,
+        }
+    }
+
+    /// The unknown of axle `i` at knot `j`, if it has one.
+    fn at(&self, i: usize, j: usize) -> Option<usize> {
+        let (k, c) = self.range[i]?;
+        (k..k + c).contains(&j).then(|| self.index[i][j - k])
+    }
+}
+
+/// β of every axle on one rail (None for an axle no point sees), with its first knot.
+#[allow(clippy::type_complexity)]
+fn fit_rail(
+    cols: &Columns,
+    residual: &[Vec<f64>],
+    m: usize,
+    spec: &WheelForceSpec,
+) -> Result<Vec<Option<(usize, Vec<f64>)>>, EstimateError> {
+    let knots = Knots::new(cols, m);
+    let mut a = SymBand::zeros(knots.count, knots.kd);
+    let mut rhs = vec![0.0; knots.count];
+    let mut row: Vec<(usize, f64)> = Vec::new();
+    for (p, res) in residual.iter().enumerate() {
+        for (b, &y) in res.iter().enumerate() {
+            row.clear();
+            let (j, f) = (b / m, (b % m) as f64 / m as f64);
+            for (i, seg) in cols.segments[p].iter().enumerate() {
+                let Some(seg) = seg.as_ref().filter(|s| (s.first..s.end()).contains(&b)) else {
+                    continue;
+                };
+                let c = seg.values[b - seg.first];
+                for (jj, w) in [(j, 1.0 - f), (j + 1, f)] {
+                    if let (Some(u), true) = (knots.at(i, jj), w > 0.0) {
+                        row.push((u, w * c));
+                    }
+                }
+            }
+            for (k, &(u, x)) in row.iter().enumerate() {
+                rhs[u] += x * y;
+                for &(v, z) in &row[..=k] {
+                    a.add(u, v, x * z);
+                }
+            }
+        }
+    }
+    let mean_diag = (0..knots.count).map(|u| a.get(u, u)).sum::<f64>() / knots.count.max(1) as f64;
+    let (lambda, ridge) = (
+        spec.smoothing * mean_diag,
+        1e-6 * mean_diag.max(f64::MIN_POSITIVE),
+    );
+    for (i, r) in knots.range.iter().enumerate() {
+        let Some((k, c)) = *r else { continue };
+        for u in 0..c {
+            a.add(knots.index[i][u], knots.index[i][u], ridge);
+        }
+        for j in k + 1..k + c.saturating_sub(1) {
+            let d = [(j - 1, 1.0), (j, -2.0), (j + 1, 1.0)];
+            for &(j1, w1) in &d {
+                for &(j2, w2) in &d {
+                    let (u, v) = (knots.index[i][j1 - k], knots.index[i][j2 - k]);
+                    if u >= v {
+                        a.add(u, v, lambda * w1 * w2);
+                    }
+                }
+            }
+        }
+    }
+    let factor = a.cholesky().map_err(|e| EstimateError::RankDeficient {
+        what: format!("the wheel-force history ({e})"),
+    })?;
+    factor.solve_in_place(&mut rhs);
+    Ok(knots
+        .range
+        .iter()
+        .enumerate()
+        .map(|(i, r)| r.map(|(k, _)| (k, knots.index[i].iter().map(|&u| rhs[u]).collect())))
+        .collect())
+}

@@ -1,0 +1,166 @@
+//! The dynamic wheel force from the strain (`railwim::estimate::wheel_force`, #17): the
+//! benchmark train at 20 m/s over the wheel-condition site (nine points, 10 kHz behind a
+//! 1.5 kHz low-pass), noise-free, with a 60 mm flat on the bogie wagon, against the true
+//! contact force seen through the same chain, and against its round twin. (One test: the
+//! two passes at 10 kHz are simulated once.)
+
+use std::sync::OnceLock;
+
+use railwim::estimate::fit::{estimate, estimate_wheel_forces};
+use railwim::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
+use railwim::estimate::EstimatorConfig;
+use railwim::model::measurement::{Butterworth2, FilterStart};
+use railwim::model::simulate::{simulate, SimulatedPass, SimulationSpec};
+use railwim::model::tread::{Flat, FlatShape, WheelDefects};
+use railwim::pass::{PassRecording, Side};
+
+use crate::common::*;
+use crate::estimate::bank_10_40;
+
+/// The benchmark train at 20 m/s on the wheel-condition site, with (or without) a fresh
+/// 60 mm flat on the left wheel of axle 10 (the bogie wagon's second).
+fn pass(flat: bool) -> &'static SimulatedPass {
+    static PASSES: [OnceLock<SimulatedPass>; 2] = [OnceLock::new(), OnceLock::new()];
+    PASSES[flat as usize].get_or_init(|| {
+        let mut train = benchmark_train();
+        if flat {
+            train.vehicles[2].defects.push(WheelDefects {
+                axle: 2,
+                side: Side::Left,
+                flats: vec![Flat {
+                    length_m: 0.06,
+                    depth_m: None,
+                    shape: FlatShape::Fresh,
+                    rounded_length_m: None,
+                    angle_deg: 90.0,
+                }],
+                polygon: Vec::new(),
+            });
+        }
+        let spec = SimulationSpec {
+            speed: 20.0,
+            rate: 10_000.0,
+            cutoff: Some(1500.0),
+            wheel_forces: Some(true),
+            ..SimulationSpec::default()
+        };
+        simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
+    })
+}
+
+fn config() -> EstimatorConfig {
+    EstimatorConfig {
+        cutoff_hz: Some(1500.0),
+        ..EstimatorConfig::default()
+    }
+}
+
+/// The true force of the estimate's wheel through the chain, at each of its knots.
+fn truth_at_knots(p: &PassRecording, w: &WheelForceEstimate) -> Vec<f64> {
+    let truth = p.truth.as_ref().unwrap();
+    let f = truth.wheel_forces.as_ref().unwrap();
+    let wheel = f
+        .wheels
+        .iter()
+        .find(|x| x.axle == w.axle && x.side == w.side)
+        .unwrap();
+    let chain = Butterworth2::low_pass(1500.0, f.sample_rate_hz).unwrap();
+    let seen = chain.apply(&wheel.samples_n, FilterStart::SteadyState);
+    // Truth sample k is at t0 + (first_sample + k)/rate; the estimate's times are after
+    // the first axle passed the detector.
+    let t_det = (p.train.first_axle_time_ns - truth.t0_ns) as f64 * 1e-9;
+    (0..w.forces_n.len())
+        .map(|k| {
+            let t = t_det + w.start_s + k as f64 * w.step_s;
+            let i = (t * f.sample_rate_hz).round() as usize - wheel.first_sample;
+            seen[i]
+        })
+        .collect()
+}
+
+#[test]
+fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
+    let (flat, round) = (pass(true), pass(false));
+    let (est, wheels) = estimate_wheel_forces(
+        bank_10_40(),
+        &flat.recording,
+        &config(),
+        &WheelForceSpec::default(),
+    )
+    .expect("wheel forces");
+    assert_eq!(wheels.len(), 24);
+    let mut ratios = Vec::new();
+    for w in &wheels {
+        let truth = truth_at_knots(&flat.recording, w);
+        let peak = truth.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let rms = (w
+            .forces_n
+            .iter()
+            .zip(&truth)
+            .map(|(q, t)| (q - t).powi(2))
+            .sum::<f64>()
+            / truth.len() as f64)
+            .sqrt();
+        println!(
+            "axle {:2} {:5}: peak {:6.1} kN against {:6.1} kN ({:+.2} %), ratio {:.3}, RMS error {:.2} kN ({:.2} % of static)",
+            w.axle,
+            format!("{:?}", w.side),
+            w.peak_n / 1e3,
+            peak / 1e3,
+            100.0 * (w.peak_n / peak - 1.0),
+            w.dynamic_ratio,
+            rms / 1e3,
+            100.0 * rms / w.static_n
+        );
+        let flat_wheel = w.axle == 10 && w.side == Side::Left;
+        if flat_wheel {
+            // The history follows the hammering (RMS error 6.2 % of the static load,
+            // most of it at the landing), but the landing's spike, 1 ms wide, is beyond
+            // a basis of constant-load columns: 68.8 kN against 87.5 kN at the knots
+            // (99.4 kN between them).
+            assert!(rms < 0.12 * w.static_n, "flat wheel: RMS error {rms} N");
+            assert!(w.peak_n > 0.6 * peak && w.peak_n < 1.1 * peak);
+        } else {
+            // Measured: within 0.35 %, but 4.4 % for axle 9 left, the flat wheel's bogie
+            // neighbour on its rail; RMS errors 0.26–0.63 % of the static load.
+            assert!(
+                (w.peak_n / peak - 1.0).abs() < 0.09,
+                "axle {} {:?}",
+                w.axle,
+                w.side
+            );
+            assert!(
+                rms < 0.012 * w.static_n,
+                "axle {} {:?}: RMS {rms} N",
+                w.axle,
+                w.side
+            );
+        }
+        ratios.push((w.dynamic_ratio, flat_wheel));
+    }
+    // The flat wheel's dynamic ratio stands out of every round wheel's.
+    ratios.sort_by(|a, b| b.0.total_cmp(&a.0));
+    assert!(
+        ratios[0].1 && ratios[0].0 > 1.5 && ratios[1].0 < 1.1,
+        "{ratios:?}"
+    );
+    // A flat does not bias the weighing (#17: within 1 % of the round twin).
+    let twin = estimate(bank_10_40(), &round.recording, &config()).unwrap();
+    let d = est.axles[9].left_n / twin.axles[9].left_n - 1.0;
+    println!(
+        "static load of the flat wheel against its round twin: {:+.3} %",
+        100.0 * d
+    );
+    assert!(d.abs() < 0.01);
+    // Without a flat, no wheel hammers.
+    let (_, quiet) = estimate_wheel_forces(
+        bank_10_40(),
+        &round.recording,
+        &config(),
+        &WheelForceSpec::default(),
+    )
+    .unwrap();
+    let worst = quiet.iter().map(|w| w.dynamic_ratio).fold(0.0, f64::max);
+    println!("round twin: largest dynamic ratio {worst:.3}");
+    assert!(worst < 1.01);
+}

@@ -11,6 +11,8 @@ use serde::Serialize;
 use crate::estimate::axles::{coarse_kinematics, weigh_from_strain};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::weigh_checked;
+use crate::estimate::fit::estimate_wheel_forces;
+use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use crate::estimate::{estimate, AxleSource, EstimationConfig, Method, PassEstimate};
 use crate::io::recording::read_pass;
 use crate::pass::PassRecording;
@@ -52,7 +54,17 @@ pub struct EstimateArgs {
     /// the strain's axles.
     #[arg(long)]
     check_detector: bool,
+    /// Also fit every wheel's dynamic force while it is over the points (a wheel-condition
+    /// site: 5 kHz or more behind a chain of 500 Hz or more), and give each wheel's peak,
+    /// dynamic ratio and force history.
+    #[arg(long, conflicts_with_all = ["axles_from_strain", "check_detector"])]
+    wheel_forces: bool,
 }
+
+/// The slowest sampling and the narrowest chain on which a wheel's impact can be assessed:
+/// an impact lasts a few milliseconds.
+const WHEEL_FORCE_MIN_RATE_HZ: f64 = 5000.0;
+const WHEEL_FORCE_MIN_CUTOFF_HZ: f64 = 500.0;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum MethodArg {
@@ -78,6 +90,9 @@ struct Output<'a> {
     prepare_ms: f64,
     /// How many chain functions the pass uses (made then, or already held).
     chain_functions: usize,
+    /// With `--wheel-forces`: every wheel's force history and indicators.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    wheel_forces: Option<&'a [WheelForceEstimate]>,
 }
 
 pub fn run(a: EstimateArgs) -> Result<()> {
@@ -129,10 +144,20 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     };
     let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = Instant::now();
+    let mut wheels = Vec::new();
     let weighed = if from_strain {
         weigh_from_strain(&bank, &pass, &config.estimator).map(|(e, f, _)| (e, f))
     } else if a.check_detector {
         weigh_checked(&bank, &pass, &config.estimator)
+    } else if a.wheel_forces {
+        assessable(&pass, config.estimator.cutoff_hz)
+            .with_context(|| format!("{}: no wheel forces", a.pass.display()))?;
+        estimate_wheel_forces(&bank, &pass, &config.estimator, &WheelForceSpec::default()).map(
+            |(e, w)| {
+                wheels = w;
+                (e, Vec::new())
+            },
+        )
     } else {
         estimate(&bank, &pass, &config.estimator).map(|e| (e, Vec::new()))
     };
@@ -183,6 +208,7 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             estimate_ms,
             prepare_ms,
             chain_functions: prepared,
+            wheel_forces: a.wheel_forces.then_some(wheels.as_slice()),
         };
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
@@ -197,6 +223,41 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         println!(
             "max |e| against the ground truth: {:.4} % (Eq. 33)",
             100.0 * e
+        );
+    }
+    if a.wheel_forces {
+        println!("wheel  side   static kN  peak kN  ratio  dynamic RMS kN");
+        for w in &wheels {
+            println!(
+                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}",
+                w.axle,
+                w.side.as_str(),
+                w.static_n / 1e3,
+                w.peak_n / 1e3,
+                w.dynamic_ratio,
+                w.dynamic_rms_n / 1e3
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Whether the pass's chain can show a wheel's impact: sampled at
+/// [`WHEEL_FORCE_MIN_RATE_HZ`] or more, behind no filter or one of
+/// [`WHEEL_FORCE_MIN_CUTOFF_HZ`] or more (the estimator's `cutoff_hz`).
+fn assessable(pass: &PassRecording, cutoff_hz: Option<f64>) -> Result<()> {
+    let rate = pass
+        .channels
+        .iter()
+        .map(|c| c.sample_rate_hz)
+        .fold(f64::INFINITY, f64::min);
+    let narrow = cutoff_hz.filter(|&fc| fc < WHEEL_FORCE_MIN_CUTOFF_HZ);
+    if rate < WHEEL_FORCE_MIN_RATE_HZ || narrow.is_some() {
+        bail!(
+            "wheel condition cannot be assessed on a {rate} Hz chain{}: an impact lasts a \
+             few milliseconds, which takes sampling at {WHEEL_FORCE_MIN_RATE_HZ} Hz or more \
+             behind a chain of {WHEEL_FORCE_MIN_CUTOFF_HZ} Hz or more",
+            narrow.map_or(String::new(), |fc| format!(" behind a {fc} Hz low-pass"))
         );
     }
     Ok(())

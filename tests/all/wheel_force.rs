@@ -164,3 +164,76 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
     println!("round twin: largest dynamic ratio {worst:.3}");
     assert!(worst < 1.01);
 }
+
+#[test]
+fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weighing_chain() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    bank_10_40()
+        .save(std::path::Path::new(&path("bank.bin")))
+        .unwrap();
+    railwim::io::recording::write_pass(
+        std::path::Path::new(&path("flat.mcap")),
+        &pass(true).recording,
+        &Default::default(),
+    )
+    .unwrap();
+    let out = crate::cli::railwim(&[
+        "estimate",
+        &path("flat.mcap"),
+        "--bank",
+        &path("bank.bin"),
+        "--cutoff",
+        "1500",
+        "--wheel-forces",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let wheels = json["wheel_forces"].as_array().expect("wheel_forces");
+    assert_eq!(wheels.len(), 24);
+    let hammering: Vec<(u64, &str)> = wheels
+        .iter()
+        .filter(|w| w["dynamic_ratio"].as_f64().unwrap() > 1.5)
+        .map(|w| (w["axle"].as_u64().unwrap(), w["side"].as_str().unwrap()))
+        .collect();
+    assert_eq!(hammering, [(10, "left")]);
+    // The paper's weighing chain, 1 kHz behind 20 Hz, cannot show an impact: said so.
+    let weighing = simulate(
+        &benchmark_train(),
+        &layout("two-point"),
+        &SimulationSpec {
+            speed: 20.0,
+            cutoff: Some(20.0),
+            ..SimulationSpec::default()
+        },
+        &|_| {},
+    )
+    .unwrap();
+    railwim::io::recording::write_pass(
+        std::path::Path::new(&path("weighing.mcap")),
+        &weighing.recording,
+        &Default::default(),
+    )
+    .unwrap();
+    let out = crate::cli::railwim(&[
+        "estimate",
+        &path("weighing.mcap"),
+        "--bank",
+        &path("bank.bin"),
+        "--cutoff",
+        "20",
+        "--wheel-forces",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("weighing.mcap")
+            && err.contains("cannot be assessed on a 1000 Hz chain behind a 20 Hz low-pass"),
+        "{err}"
+    );
+}

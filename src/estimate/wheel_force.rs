@@ -13,9 +13,11 @@
 //! damping (u + β_r·u̇ = K⁻¹f, Eq. 2, the slow pole that delays the strain peak), so the
 //! fitted history is the lagged force, and Q = N_f·(α + β + β_r·β̇) the force itself. Between the
 //! points a mid-bay gauge hardly sees a wheel, so the fit is regularised by the second
-//! differences of each wheel's β (weight [`WheelForceSpec::smoothing`] times the mean
-//! diagonal of the data's normal matrix: a low-pass of the force history), and a faint
-//! ridge pins a wheel's knots where no gauge sees it. Ordered knot by knot, the normal
+//! differences of each wheel's β (a low-pass of the force history), and a faint ridge
+//! pins a wheel's knots where no gauge sees it. The penalty's weight is the largest (by
+//! decades from [`WheelForceSpec::smoothing`]) that leaves a residual no larger than the
+//! noise's, σ² per row with σ from the rows' first differences (Morozov's discrepancy
+//! principle): noise-free, the least; under noise, as much as the noise asks. Ordered knot by knot, the normal
 //! matrix is banded (the wheels near the points at one time), and is factored by banded
 //! Cholesky. The columns are the static fit's (chain-filtered): for a force that varies
 //! slowly against the chain's own response (1.5 kHz at a wheel-condition site) their
@@ -37,7 +39,9 @@ use crate::pass::{PassRecording, Side};
 pub struct WheelForceSpec {
     /// Time between the force history's knots, s.
     pub knot_spacing_s: f64,
-    /// Weight of the second-difference penalty, relative to the data's mean diagonal.
+    /// Least weight of the second-difference penalty, relative to the data's mean
+    /// diagonal; the noise raises it (by decades, up to 10⁶ times) as far as the
+    /// residual stays the noise's (Morozov's discrepancy principle).
     pub smoothing: f64,
     /// The force counts as over the points from this far before the first point to this
     /// far past the last, m.
@@ -224,6 +228,15 @@ fn static_residual(
     r
 }
 
+/// Decades of smoothing the discrepancy principle tries above `smoothing`.
+const SMOOTHING_DECADES: i32 = 6;
+/// The residual the smoothing may leave, over the noise's expected rows × σ².
+const DISCREPANCY: f64 = 1.0;
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
 fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
     for (field, value) in [
         ("knot_spacing_s", spec.knot_spacing_s),
@@ -325,6 +338,15 @@ fn fit_rail(
     let mut a = SymBand::zeros(knots.count, knots.kd);
     let mut rhs = vec![0.0; knots.count];
     let mut row: Vec<(usize, f64)> = Vec::new();
+    let yy: f64 = residual.iter().flatten().map(|y| y * y).sum();
+    let rows: usize = residual.iter().map(Vec::len).sum();
+    // White noise per row, from first differences (the strain's own signal is smooth at
+    // the sample rate): Var(Δr) = 2σ².
+    let (dsum, dn) = residual.iter().fold((0.0, 0usize), |(s, n), r| {
+        let d: f64 = r.windows(2).map(|w| (w[1] - w[0]).powi(2)).sum();
+        (s + d, n + r.len().saturating_sub(1))
+    });
+    let noise_var = 0.5 * dsum / dn.max(1) as f64;
     for (p, res) in residual.iter().enumerate() {
         for (b, &y) in res.iter().enumerate() {
             row.clear();
@@ -349,14 +371,17 @@ fn fit_rail(
         }
     }
     let mean_diag = (0..knots.count).map(|u| a.get(u, u)).sum::<f64>() / knots.count.max(1) as f64;
-    let (lambda, ridge) = (
-        spec.smoothing * mean_diag,
-        1e-6 * mean_diag.max(f64::MIN_POSITIVE),
-    );
+    let ridge = 1e-6 * mean_diag.max(f64::MIN_POSITIVE);
+    // The penalty: a faint ridge, and each wheel's second differences.
+    let mut pen = SymBand::zeros(knots.count, knots.kd);
     for (i, r) in knots.range.iter().enumerate() {
         let Some((k, c)) = *r else { continue };
         for u in 0..c {
-            a.add(knots.index[i][u], knots.index[i][u], ridge);
+            pen.add(
+                knots.index[i][u],
+                knots.index[i][u],
+                ridge / mean_diag.max(f64::MIN_POSITIVE),
+            );
         }
         for j in k + 1..k + c.saturating_sub(1) {
             let d = [(j - 1, 1.0), (j, -2.0), (j + 1, 1.0)];
@@ -364,16 +389,38 @@ fn fit_rail(
                 for &(j2, w2) in &d {
                     let (u, v) = (knots.index[i][j1 - k], knots.index[i][j2 - k]);
                     if u >= v {
-                        a.add(u, v, lambda * w1 * w2);
+                        pen.add(u, v, w1 * w2);
                     }
                 }
             }
         }
     }
-    let factor = a.cholesky().map_err(|e| EstimateError::RankDeficient {
-        what: format!("the wheel-force history ({e})"),
-    })?;
-    factor.solve_in_place(&mut rhs);
+    let solve = |weight: f64| -> Result<(Vec<f64>, f64), EstimateError> {
+        let m = a.combine(1.0, &pen, weight * mean_diag);
+        let factor = m.cholesky().map_err(|e| EstimateError::RankDeficient {
+            what: format!("the wheel-force history ({e})"),
+        })?;
+        let mut beta = rhs.clone();
+        factor.solve_in_place(&mut beta);
+        // The residual's sum of squares, from the data's normal matrix.
+        let mut nb = vec![0.0; beta.len()];
+        a.mul(&beta, &mut nb);
+        let rss = yy - 2.0 * dot(&beta, &rhs) + dot(&beta, &nb);
+        Ok((beta, rss))
+    };
+    // Morozov's discrepancy principle: the most smoothing whose residual is still the
+    // noise's (rows × σ², σ from the rows' first differences), at least `smoothing`.
+    let target = rows as f64 * noise_var * DISCREPANCY;
+    let mut best = solve(spec.smoothing)?;
+    for k in 1..=SMOOTHING_DECADES {
+        let weight = spec.smoothing * 10f64.powi(k);
+        let trial = solve(weight)?;
+        if trial.1 > target {
+            break;
+        }
+        best = trial;
+    }
+    let rhs = best.0;
     Ok(knots
         .range
         .iter()

@@ -24,18 +24,7 @@ fn pass(flat: bool) -> &'static SimulatedPass {
     PASSES[flat as usize].get_or_init(|| {
         let mut train = benchmark_train();
         if flat {
-            train.vehicles[2].defects.push(WheelDefects {
-                axle: 2,
-                side: Side::Left,
-                flats: vec![Flat {
-                    length_m: 0.06,
-                    depth_m: None,
-                    shape: FlatShape::Fresh,
-                    rounded_length_m: None,
-                    angle_deg: 90.0,
-                }],
-                polygon: Vec::new(),
-            });
+            train.vehicles[2].defects = pass_defects();
         }
         let spec = SimulationSpec {
             speed: 20.0,
@@ -46,6 +35,23 @@ fn pass(flat: bool) -> &'static SimulatedPass {
         };
         simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
     })
+}
+
+/// The fresh 60 mm flat on the bogie wagon's second axle, left, meeting the rail after a
+/// quarter turn.
+fn pass_defects() -> Vec<WheelDefects> {
+    vec![WheelDefects {
+        axle: 2,
+        side: Side::Left,
+        flats: vec![Flat {
+            length_m: 0.06,
+            depth_m: None,
+            shape: FlatShape::Fresh,
+            rounded_length_m: None,
+            angle_deg: 90.0,
+        }],
+        polygon: Vec::new(),
+    }]
 }
 
 fn config() -> EstimatorConfig {
@@ -236,4 +242,50 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
             && err.contains("cannot be assessed on a 1000 Hz chain behind a 20 Hz low-pass"),
         "{err}"
     );
+}
+
+#[test]
+fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_out() {
+    // The same train and flat with the Table 6 disturbances at 10 kHz, two seeds: the
+    // discrepancy principle smooths the histories until their residual is the noise's.
+    let mut train = benchmark_train();
+    train.vehicles[2].defects = pass_defects();
+    for seed in [3, 4] {
+        let spec = SimulationSpec {
+            speed: 20.0,
+            rate: 10_000.0,
+            cutoff: Some(1500.0),
+            noise: Some(Default::default()),
+            seed,
+            ..SimulationSpec::default()
+        };
+        let sim = simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).unwrap();
+        let (_, wheels) = estimate_wheel_forces(
+            bank_10_40(),
+            &sim.recording,
+            &config(),
+            &WheelForceSpec::default(),
+        )
+        .unwrap();
+        let is_flat = |w: &&WheelForceEstimate| w.axle == 10 && w.side == Side::Left;
+        let flat = wheels.iter().find(is_flat).unwrap();
+        let others = wheels
+            .iter()
+            .filter(|w| !is_flat(w))
+            .map(|w| w.dynamic_ratio)
+            .fold(0.0, f64::max);
+        println!(
+            "seed {seed}: the flat wheel's ratio {:.3} (peak {:.1} kN), every other wheel's at most {others:.3}",
+            flat.dynamic_ratio,
+            flat.peak_n / 1e3
+        );
+        // Measured: 1.334 and 1.357 against at most 1.046 and 1.069; the smoothing the
+        // noise asks for takes the peak down to 51 kN (87.5 kN true at the knots).
+        assert!(
+            flat.dynamic_ratio > 1.2,
+            "seed {seed}: {}",
+            flat.dynamic_ratio
+        );
+        assert!(others < 1.15, "seed {seed}: a round wheel's ratio {others}");
+    }
 }

@@ -226,16 +226,18 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         );
     }
     if a.wheel_forces {
-        println!("wheel  side   static kN  peak kN  ratio  dynamic RMS kN");
+        println!("wheel  side   static kN  peak kN  ratio  dynamic RMS kN  impacts  repeat m");
         for w in &wheels {
             println!(
-                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}",
+                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}  {:7}  {}",
                 w.axle,
                 w.side.as_str(),
                 w.static_n / 1e3,
                 w.peak_n / 1e3,
                 w.dynamic_ratio,
-                w.dynamic_rms_n / 1e3
+                w.dynamic_rms_n / 1e3,
+                w.impacts.len(),
+                w.repeat_m.map_or("-".into(), |r| format!("{r:.3}"))
             );
         }
     }

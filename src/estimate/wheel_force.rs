@@ -79,7 +79,33 @@ pub struct WheelForceEstimate {
     pub dynamic_ratio: f64,
     /// RMS of Q − static, N.
     pub dynamic_rms_n: f64,
+    /// The impacts found: peaks of Q standing out of the static load by
+    /// [`IMPACT_SHARE`] of it and by [`IMPACT_SIGMAS`] of the history's own spread, at
+    /// least [`IMPACT_SPACING_M`] of travel apart.
+    pub impacts: Vec<Impact>,
+    /// The travel between the impacts when they repeat once a wheel turn (spacings
+    /// within 10 % of their mean, between 1.9 and 4.4 m: wheels of 0.3–0.7 m), m: the
+    /// wheel's circumference, as a flat strikes.
+    pub repeat_m: Option<f64>,
 }
+
+/// One impact of a wheel on the rail.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Impact {
+    /// Time, s after the first axle passed the detector.
+    pub time_s: f64,
+    /// Where: the wheel's travel past the first measure point, m.
+    pub past_first_point_m: f64,
+    /// Q there, N.
+    pub peak_n: f64,
+}
+
+/// An impact stands out of the static load by this share of it...
+pub const IMPACT_SHARE: f64 = 0.2;
+/// ... and by this many robust standard deviations (1.4826 × MAD) of Q − static.
+pub const IMPACT_SIGMAS: f64 = 5.0;
+/// Two impacts are at least this much travel apart (a landing rings for a few ms).
+pub const IMPACT_SPACING_M: f64 = 0.5;
 
 /// Fits every wheel's force history on both rails of `pass`, around the weighing's
 /// trajectories `traj` and each track rail's wheel loads `loads` (in N_f): on every
@@ -146,14 +172,16 @@ pub fn wheel_forces(
             let forces_n: Vec<f64> = (lo..hi)
                 .map(|k| nf * (a + beta[k] + lag * rate_of(k)))
                 .collect();
-            out.push(indicators(
+            let mut w = indicators(
                 i + 1,
                 side,
                 start + ((k0 + lo) * m) as f64 / rate,
                 m as f64 / rate,
                 forces_n,
                 nf * a,
-            ));
+            );
+            (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
+            out.push(w);
         }
     }
     out.sort_by_key(|w| (w.axle, w.side));
@@ -183,7 +211,50 @@ fn indicators(
         peak_n,
         dynamic_ratio: peak_n / static_n,
         dynamic_rms_n,
+        impacts: Vec::new(),
+        repeat_m: None,
     }
+}
+
+/// A wheel's impacts (on trajectory `tr`, travel counted past the point at `first`), and
+/// their repeat distance when they repeat once a turn.
+fn impacts(w: &WheelForceEstimate, tr: &AxleTrajectory, first: f64) -> (Vec<Impact>, Option<f64>) {
+    let dynamic: Vec<f64> = w.forces_n.iter().map(|q| q - w.static_n).collect();
+    let mut dev: Vec<f64> = dynamic.iter().map(|d| d.abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    let mad = dev.get(dev.len() / 2).copied().unwrap_or(0.0);
+    let level = (IMPACT_SHARE * w.static_n).max(IMPACT_SIGMAS * 1.4826 * mad);
+    let time = |k: usize| w.start_s + k as f64 * w.step_s;
+    // Local maxima over the level, the highest kept where two are closer than the spacing.
+    let mut found: Vec<Impact> = Vec::new();
+    for k in 1..dynamic.len().saturating_sub(1) {
+        let d = dynamic[k];
+        if d < level || d < dynamic[k - 1] || d < dynamic[k + 1] {
+            continue;
+        }
+        let here = Impact {
+            time_s: time(k),
+            past_first_point_m: tr.past(first, time(k)),
+            peak_n: w.forces_n[k],
+        };
+        match found.last_mut() {
+            Some(last) if here.past_first_point_m - last.past_first_point_m < IMPACT_SPACING_M => {
+                if here.peak_n > last.peak_n {
+                    *last = here;
+                }
+            }
+            _ => found.push(here),
+        }
+    }
+    let gaps: Vec<f64> = found
+        .windows(2)
+        .map(|p| p[1].past_first_point_m - p[0].past_first_point_m)
+        .collect();
+    let mean = gaps.iter().sum::<f64>() / gaps.len().max(1) as f64;
+    let repeats = !gaps.is_empty()
+        && (1.9..=4.4).contains(&mean)
+        && gaps.iter().all(|g| (g - mean).abs() <= 0.1 * mean);
+    (found, repeats.then_some(mean))
 }
 
 /// One channel's samples less its static fit: the loads `alpha` on the point's columns,

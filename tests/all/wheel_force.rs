@@ -143,6 +143,27 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
             );
         }
         ratios.push((w.dynamic_ratio, flat_wheel));
+        if flat_wheel {
+            println!(
+                "flat wheel: impacts {:?}, repeat {:?}",
+                w.impacts, w.repeat_m
+            );
+            // It strikes once a turn: 2πR = 2.890 m apart.
+            assert!(w.impacts.len() >= 2);
+            let repeat = w.repeat_m.expect("the impacts repeat");
+            assert!(
+                (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
+                "{repeat}"
+            );
+        } else {
+            assert!(
+                w.impacts.is_empty(),
+                "axle {} {:?}: {:?}",
+                w.axle,
+                w.side,
+                w.impacts
+            );
+        }
     }
     // The flat wheel's dynamic ratio stands out of every round wheel's.
     ratios.sort_by(|a, b| b.0.total_cmp(&a.0));
@@ -287,5 +308,17 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
             flat.dynamic_ratio
         );
         assert!(others < 1.15, "seed {seed}: a round wheel's ratio {others}");
+        // Its impacts are found, and no round wheel's.
+        println!("  impacts {:?}, repeat {:?}", flat.impacts, flat.repeat_m);
+        assert!(!flat.impacts.is_empty());
+        let repeat = flat.repeat_m.expect("the impacts repeat");
+        assert!(
+            (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
+            "{repeat}"
+        );
+        assert!(wheels
+            .iter()
+            .filter(|w| !is_flat(w))
+            .all(|w| w.impacts.is_empty()));
     }
 }

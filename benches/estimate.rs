@@ -11,7 +11,8 @@
 //!   the N̂ fit only (assembly of the dense A included).
 //!
 //! Then the axles from the strain alone: the detection's cost per pass at 1 and 10 kHz,
-//! and weighing on it end to end against weighing on the message.
+//! and weighing on it end to end against weighing on the message; and the dynamic wheel
+//! forces' cost at 10 kHz (#17).
 //!
 //! File reading is excluded throughout.
 
@@ -269,6 +270,30 @@ fn main() {
         );
     }
     detection(&bank, &nine, &two, &ours);
+    wheel_forces(&bank, &nine, &ours);
+}
+
+/// The dynamic-force step's cost (#17): weighing a 12-axle, 9-point pass at 10 kHz with
+/// and without every wheel's force history.
+fn wheel_forces(bank: &BasisBank, nine: &[f64], config: &EstimatorConfig) {
+    use railwim::estimate::fit::estimate_wheel_forces;
+    use railwim::estimate::wheel_force::WheelForceSpec;
+    let pass = synthetic_at(bank, nine, 12, 10_000.0);
+    let spec = WheelForceSpec::default();
+    estimate_wheel_forces(bank, &pass, config, &spec).expect("wheel forces");
+    let (weigh, weigh_best) = times(10, || {
+        estimate(bank, &pass, config).expect("estimate");
+    });
+    let (both, both_best) = times(10, || {
+        estimate_wheel_forces(bank, &pass, config, &spec).expect("wheel forces");
+    });
+    println!(
+        "wheel forces, 12 axles × 9 points at 10 kHz: weighing {:.1} ms (best {:.1}), with every wheel's force history {:.1} ms (best {:.1})",
+        weigh * 1e3,
+        weigh_best * 1e3,
+        both * 1e3,
+        both_best * 1e3
+    );
 }
 
 /// Axles from the strain alone (`estimate::axles`): the detection's own cost per pass, and

@@ -104,10 +104,13 @@ pub fn run(a: SimulateArgs) -> Result<()> {
     };
     let chain = layout.chain;
     let rate = a.rate.or(chain.map(|c| c.sample_rate_hz)).unwrap_or(1000.0);
-    let cutoff = match (a.unfiltered, a.cutoff) {
-        (true, _) => None,
-        (false, Some(fc)) => Some(fc),
-        (false, None) => chain.and_then(|c| c.cutoff_hz),
+    // The layout's chain is taken whole, or not at all: a rate of one's own has no filter
+    // unless one names it too.
+    let cutoff = match (a.unfiltered, a.cutoff, a.rate) {
+        (true, _, _) => None,
+        (false, Some(fc), _) => Some(fc),
+        (false, None, Some(_)) => None,
+        (false, None, None) => chain.and_then(|c| c.cutoff_hz),
     };
     let spec = SimulationSpec {
         station: a.station,

@@ -134,7 +134,19 @@ pub fn wheel_forces(
     let lag = bank.params.track.rayleigh_beta;
     let (start, rate) = (signals[0].start, signals[0].rate);
     let m = ((spec.knot_spacing_s * rate).round() as usize).max(1);
-    let (first, last) = (signals[0].position, signals[np - 1].position);
+    // The points the wheels reach first and last, and where they are over the points:
+    // the signals are in track order, and a train running down meets the last first.
+    let (lo_x, hi_x) = (signals[0].position, signals[np - 1].position);
+    let (first, last, margin) = if up {
+        (lo_x, hi_x, spec.margin_m)
+    } else {
+        (hi_x, lo_x, -spec.margin_m)
+    };
+    if let Some(s) = signals.iter().find(|s| s.start != start || s.rate != rate) {
+        return Err(EstimateError::MisalignedChannels {
+            point: s.point.clone(),
+        });
+    }
     let mut out = Vec::new();
     for (r, rail) in [Rail::Left, Rail::Right].into_iter().enumerate() {
         let residual: Vec<Vec<f64>> = (0..np)
@@ -150,9 +162,13 @@ pub fn wheel_forces(
         for (i, b) in beta.into_iter().enumerate() {
             let Some((k0, beta)) = b else { continue };
             let a = loads[r][i];
+            if a.is_nan() || a <= 0.0 {
+                // A wheel without load (flagged by the weighing) has no dynamic ratio.
+                continue;
+            }
             // The knots at which the wheel is over the points.
             let at = |x: f64| traj[i].time_past(x, 0.0);
-            let (Some(t0), Some(t1)) = (at(first - spec.margin_m), at(last + spec.margin_m)) else {
+            let (Some(t0), Some(t1)) = (at(first - margin), at(last + margin)) else {
                 continue;
             };
             let knot = |t: f64| (t - start) * rate / m as f64;
@@ -314,11 +330,11 @@ fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
         ("smoothing", spec.smoothing),
         ("margin_m", spec.margin_m),
     ] {
-        if !(value.is_finite() && value >= 0.0) || (field == "knot_spacing_s" && value == 0.0) {
+        if !(value.is_finite() && value >= 0.0) || (field != "margin_m" && value == 0.0) {
             return Err(EstimateError::Setting {
                 field,
                 value,
-                why: "must be a non-negative finite number (the knot spacing positive)",
+                why: "must be a finite number, positive (the margin may be 0)",
             });
         }
     }
@@ -442,17 +458,14 @@ fn fit_rail(
         }
     }
     let mean_diag = (0..knots.count).map(|u| a.get(u, u)).sum::<f64>() / knots.count.max(1) as f64;
-    let ridge = 1e-6 * mean_diag.max(f64::MIN_POSITIVE);
-    // The penalty: a faint ridge, and each wheel's second differences.
+    let ridge = 1e-6;
+    // The penalty: a faint ridge, and each wheel's second differences (its weight is
+    // positive, so the ridge always pins the knots no row reaches).
     let mut pen = SymBand::zeros(knots.count, knots.kd);
     for (i, r) in knots.range.iter().enumerate() {
         let Some((k, c)) = *r else { continue };
         for u in 0..c {
-            pen.add(
-                knots.index[i][u],
-                knots.index[i][u],
-                ridge / mean_diag.max(f64::MIN_POSITIVE),
-            );
+            pen.add(knots.index[i][u], knots.index[i][u], ridge);
         }
         for j in k + 1..k + c.saturating_sub(1) {
             let d = [(j - 1, 1.0), (j, -2.0), (j + 1, 1.0)];

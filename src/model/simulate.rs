@@ -497,10 +497,12 @@ pub const WHEEL_FORCE_MARGIN_M: f64 = 4.0;
 /// [`WHEEL_FORCE_MARGIN_M`] of the measure points.
 fn near_points(c: &CleanPass, x0: f64, len: usize) -> std::ops::Range<usize> {
     let (first, last) = c.layout.extent();
-    let at = |x: f64| {
-        c.kinematics
-            .time_to_travel(x - x0)
-            .map_or(len as f64, |t| t * c.spec.rate)
+    // Never reached: before the start if behind it (an accelerating train that was not
+    // yet moving), past the end if ahead.
+    let at = |x: f64| match c.kinematics.time_to_travel(x - x0) {
+        Some(t) => t * c.spec.rate,
+        None if x < x0 => 0.0,
+        None => len as f64,
     };
     let lo = at(first - WHEEL_FORCE_MARGIN_M).ceil().max(0.0) as usize;
     let hi = (at(last + WHEEL_FORCE_MARGIN_M).floor() + 1.0).clamp(0.0, len as f64) as usize;

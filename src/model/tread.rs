@@ -53,16 +53,26 @@ impl WheelDefects {
                     ),
                 );
             }
+            if f.length_m > 0.0 && f.length_m < MIN_FLAT_M {
+                return fault(
+                    at("length_m"),
+                    format!(
+                        "{} m is below the model's resolution ({MIN_FLAT_M} m); give 0 for no flat",
+                        f.length_m
+                    ),
+                );
+            }
             if let Some(d) = f.depth_m {
                 if !(d.is_finite() && d >= 0.0) {
                     return fault(at("depth_m"), format!("{d} must be non-negative"));
                 }
-                if d >= 0.1 * radius {
-                    return fault(
-                        at("depth_m"),
-                        format!("{d} m is implausible on a wheel of radius {radius} m"),
-                    );
-                }
+            }
+            let depth = f.depth_m.unwrap_or_else(|| sagitta(f.length_m, radius));
+            if depth >= 0.1 * radius {
+                return fault(
+                    at("depth_m"),
+                    format!("{depth} m is implausible on a wheel of radius {radius} m"),
+                );
             }
             match (f.shape, f.rounded_length_m) {
                 (FlatShape::Fresh, Some(_)) => {
@@ -105,6 +115,9 @@ impl WheelDefects {
         Ok(())
     }
 }
+
+/// The shortest flat the model takes, m (a shorter one's sagitta is below 10⁻⁹ m).
+pub const MIN_FLAT_M: f64 = 1e-3;
 
 /// One flat as the tread profile uses it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -320,6 +320,17 @@ fn bad_defects_are_refused_naming_the_field() {
     assert!(e.contains("middle"), "{e}");
     let e = refused("[[vehicles.defects]]\naxle = 1\nside = \"left\"\npolygon = [{ order = 0, amplitude_m = 1e-4 }]\n");
     assert!(e.contains("polygon[0].order"), "{e}");
+    // The default depth is checked too: a 0.9 m chord is 0.365 m deep.
+    let e = refused(&flat(900.0, 0.0));
+    assert!(
+        e.contains("flats[0].depth_m") && e.contains("implausible"),
+        "{e}"
+    );
+    let e = refused(&flat(1e-6, 0.0));
+    assert!(
+        e.contains("flats[0].length_m") && e.contains("resolution"),
+        "{e}"
+    );
     let e = refused("wheel_radii = [0.46]\n");
     assert!(e.contains("wheel_radii has 1 entries"), "{e}");
 }

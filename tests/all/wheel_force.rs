@@ -322,3 +322,49 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
             .all(|w| w.impacts.is_empty()));
     }
 }
+
+#[test]
+fn a_train_running_down_has_its_flat_wheel_found_on_the_train_s_own_side() {
+    // The same train and flat running down (the wheel detector on the high side): the
+    // train's left wheels are on the track's right rail.
+    let mut train = benchmark_train();
+    train.vehicles[2].defects = pass_defects();
+    let mut site = layout("wheel-condition");
+    site.detector_position = 70.0;
+    let spec = SimulationSpec {
+        speed: 20.0,
+        rate: 10_000.0,
+        cutoff: Some(1500.0),
+        direction: railwim::pass::Direction::Down,
+        ..SimulationSpec::default()
+    };
+    let sim = simulate(&train, &site, &spec, &|_| {}).expect("simulation");
+    let (_, wheels) = estimate_wheel_forces(
+        bank_10_40(),
+        &sim.recording,
+        &config(),
+        &WheelForceSpec::default(),
+    )
+    .expect("wheel forces");
+    assert_eq!(wheels.len(), 24);
+    let hammering: Vec<(usize, Side)> = wheels
+        .iter()
+        .filter(|w| w.dynamic_ratio > 1.3)
+        .map(|w| (w.axle, w.side))
+        .collect();
+    assert_eq!(hammering, [(10, Side::Left)]);
+    let flat = wheels
+        .iter()
+        .find(|w| w.axle == 10 && w.side == Side::Left)
+        .unwrap();
+    println!(
+        "running down: ratio {:.3}, impacts {:?}, repeat {:?}",
+        flat.dynamic_ratio, flat.impacts, flat.repeat_m
+    );
+    assert!(flat.impacts.iter().all(|i| i.past_first_point_m > -0.5));
+    let repeat = flat.repeat_m.expect("the impacts repeat");
+    assert!(
+        (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
+        "{repeat}"
+    );
+}

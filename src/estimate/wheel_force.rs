@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
 use super::trajectory::AxleTrajectory;
-use super::zero::{legendre, tau};
+use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::EstimateError;
 use crate::model::banded::SymBand;
 use crate::pass::{PassRecording, Side};
@@ -293,25 +293,16 @@ fn static_residual(
     if t == 0 || r.is_empty() {
         return r;
     }
+    // The zero's normal equations from the module that owns them: ZᵀZ in closed form,
+    // Zᵀr by the one-pass sums.
     let n = r.len();
-    let mut gram = nalgebra::Matrix3::<f64>::identity();
-    let mut rhs = nalgebra::Vector3::<f64>::zeros();
-    for (b, &x) in r.iter().enumerate() {
-        let p: Vec<f64> = (0..t).map(|k| legendre(k, tau(b, n))).collect();
-        for u in 0..t {
-            rhs[u] += p[u] * x;
-            for v in 0..t {
-                gram[(u, v)] += p[u] * p[v] - if u == v && b == 0 { 1.0 } else { 0.0 };
-            }
-        }
-    }
+    let gram = nalgebra::DMatrix::from_row_slice(t, t, &zero_gram(n, t));
+    let sums = legendre_sums(&r, 0, n);
     let Some(chol) = gram.cholesky() else {
         return r;
     };
-    let z = chol.solve(&rhs);
-    for (b, x) in r.iter_mut().enumerate() {
-        *x -= (0..t).map(|k| z[k] * legendre(k, tau(b, n))).sum::<f64>();
-    }
+    let z = chol.solve(&nalgebra::DVector::from_column_slice(&sums[..t]));
+    subtract_zero(&mut r, z.as_slice());
     r
 }
 

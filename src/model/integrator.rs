@@ -243,10 +243,8 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
     let kin = req.kinematics;
     let top_speed = kin.speed.max(kin.speed_at(req.duration)).max(1e-9);
     let by_defects = defect_step(req, top_speed);
-    let dt_cap = req
-        .dt_max
-        .min(req.max_step_travel / top_speed)
-        .min(by_defects);
+    let by_settings = req.dt_max.min(req.max_step_travel / top_speed);
+    let dt_cap = by_settings.min(by_defects);
     let substeps = (period / dt_cap - 1e-9).ceil().max(1.0) as usize;
     let dt = period / substeps as f64;
     let samples_f = (req.duration * req.output_rate).floor() + 1.0;
@@ -373,8 +371,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         wheel_spring: per_wheel(),
         static_contact: st.contact_forces.clone(),
         dt,
-        defect_step: (by_defects < req.dt_max.min(req.max_step_travel / top_speed))
-            .then_some(by_defects),
+        defect_step: (by_defects < by_settings).then_some(by_defects),
         steps,
     };
     for (s, f) in out.strain.iter_mut().zip(&strain_fns) {

@@ -18,7 +18,7 @@ use super::ModelError;
 use crate::layout::Layout;
 use crate::pass::{
     AxleTruth, Direction, GroundTruth, PassRecording, Side, StrainChannel, TrainMessage,
-    WheelDefects, WheelForce, WheelForces,
+    WheelForce, WheelForces,
 };
 
 /// 2026-01-01T00:00:00Z, the default time origin of simulated passes, ns.
@@ -386,19 +386,17 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
 
     let left = train.static_wheel_loads(Side::Left);
     let right = train.static_wheel_loads(Side::Right);
-    let defects = wheel_defects(&c.train_spec, train.axles.len());
     let axles = train
         .axles
         .iter()
-        .zip(defects)
         .enumerate()
-        .map(|(k, (a, defects))| AxleTruth {
+        .map(|(k, a)| AxleTruth {
             vehicle: a.vehicle,
             left_n: left[k],
             right_n: right[k],
             initial_position_m: x0 - a.behind_first,
             wheel_radius_m: Some(a.treads[0].radius),
-            defects,
+            defects: a.defects.clone(),
         })
         .collect();
     let wheel_forces = (!runs[0].contact.is_empty()).then(|| WheelForces {
@@ -468,24 +466,6 @@ fn measure(c: &CleanPass, spec: &SimulationSpec) -> Result<SimulatedPass, ModelE
         track: c.track.clone(),
         n_dofs: c.n_dofs,
     })
-}
-
-/// The tread defects of each of the train's `n` axles, in running order, as the train
-/// file gives them.
-fn wheel_defects(spec: &TrainSpec, n: usize) -> Vec<Vec<WheelDefects>> {
-    let mut out = Vec::with_capacity(n);
-    for (_, t, entry) in spec.expanded() {
-        let axles = super::train_file::axle_offsets(t).len();
-        out.extend((1..=axles).map(|k| {
-            entry
-                .defects
-                .iter()
-                .filter(|d| d.axle == k)
-                .cloned()
-                .collect::<Vec<_>>()
-        }));
-    }
-    out
 }
 
 /// How far either side of the measure points the truth keeps a wheel's contact force, m:

@@ -21,7 +21,7 @@ pub use super::train_file::{
     BogieType, ConsistEntry, ContactParams, LeftShare, Payload, Suspension, TrainError, TrainSpec,
     VehicleType,
 };
-use super::tread::Tread;
+use super::tread::{Tread, WheelDefects};
 use crate::pass::Side;
 
 /// Gravitational acceleration used throughout, m/s² (gives the paper's 86655 N exactly).
@@ -36,6 +36,8 @@ pub struct Axle {
     pub contact: ContactParams,
     /// The treads of its left and right wheel (the train's sides), with their radius.
     pub treads: [Tread; 2],
+    /// Its wheels' defects as the train file gives them (the truth's description).
+    pub defects: Vec<WheelDefects>,
 }
 
 impl Axle {
@@ -158,12 +160,14 @@ impl Train {
             let first_axle = axles.len();
             for (k, &(off, _)) in offsets.iter().enumerate() {
                 let radius = entry.wheel_radius(t, k);
+                let defects: Vec<WheelDefects> = entry
+                    .defects
+                    .iter()
+                    .filter(|d| d.axle == k + 1)
+                    .cloned()
+                    .collect();
                 let tread = |side: Side| {
-                    let on: Vec<_> = entry
-                        .defects
-                        .iter()
-                        .filter(|d| d.axle == k + 1 && d.side == side)
-                        .collect();
+                    let on: Vec<_> = defects.iter().filter(|d| d.side == side).collect();
                     Tread::new(radius, &on)
                 };
                 axles.push(Axle {
@@ -171,6 +175,7 @@ impl Train {
                     behind_first: front_of_vehicle + (front_offset - off),
                     contact,
                     treads: [tread(Side::Left), tread(Side::Right)],
+                    defects,
                 });
             }
             let rear_offset = offsets[offsets.len() - 1].0;
@@ -253,6 +258,7 @@ impl Train {
                     segment: f.segment,
                 },
                 treads: [Tread::round(1.0), Tread::round(1.0)],
+                defects: Vec::new(),
             }],
             vehicle_ids: vec![hv.id.clone()],
             vehicle_masses: vec![f.load / GRAVITY],

@@ -46,11 +46,17 @@ fn distances(n: usize) -> Vec<f64> {
 
 /// A pass whose strain is the superposition of the bank's functions, filtered at CUTOFF.
 fn synthetic(bank: &BasisBank, points: &[f64], n: usize) -> PassRecording {
-    synthetic_at(bank, points, n, RATE)
+    synthetic_at(bank, points, n, RATE, CUTOFF)
 }
 
 /// [`synthetic`] sampled at `rate`, Hz.
-fn synthetic_at(bank: &BasisBank, points: &[f64], n: usize, rate: f64) -> PassRecording {
+fn synthetic_at(
+    bank: &BasisBank,
+    points: &[f64],
+    n: usize,
+    rate: f64,
+    cutoff: f64,
+) -> PassRecording {
     let d = distances(n);
     let detector = points[0] - 5.3;
     let lead = 8.0;
@@ -64,7 +70,7 @@ fn synthetic_at(bank: &BasisBank, points: &[f64], n: usize, rate: f64) -> PassRe
     let loads: Vec<f64> = (0..n)
         .map(|i| 40_000.0 + 5_000.0 * ((i * 7) % 5) as f64)
         .collect();
-    let filter = Butterworth2::low_pass(CUTOFF, rate).expect("filter");
+    let filter = Butterworth2::low_pass(cutoff, rate).expect("filter");
     let mut channels = Vec::new();
     for (pi, &p) in points.iter().enumerate() {
         let bp = bank
@@ -278,7 +284,12 @@ fn main() {
 fn wheel_forces(bank: &BasisBank, nine: &[f64], config: &EstimatorConfig) {
     use railwim::estimate::fit::estimate_wheel_forces;
     use railwim::estimate::wheel_force::WheelForceSpec;
-    let pass = synthetic_at(bank, nine, 12, 10_000.0);
+    // A wheel-condition site: 10 kHz behind a 1.5 kHz chain.
+    let config = &EstimatorConfig {
+        cutoff_hz: Some(1500.0),
+        ..config.clone()
+    };
+    let pass = synthetic_at(bank, nine, 12, 10_000.0, 1500.0);
     let spec = WheelForceSpec::default();
     estimate_wheel_forces(bank, &pass, config, &spec).expect("wheel forces");
     let (weigh, weigh_best) = times(10, || {
@@ -288,7 +299,7 @@ fn wheel_forces(bank: &BasisBank, nine: &[f64], config: &EstimatorConfig) {
         estimate_wheel_forces(bank, &pass, config, &spec).expect("wheel forces");
     });
     println!(
-        "wheel forces, 12 axles × 9 points at 10 kHz: weighing {:.1} ms (best {:.1}), with every wheel's force history {:.1} ms (best {:.1})",
+        "wheel forces, 12 axles × 9 points at 10 kHz behind 1.5 kHz: weighing {:.1} ms (best {:.1}), with every wheel's force history {:.1} ms (best {:.1})",
         weigh * 1e3,
         weigh_best * 1e3,
         both * 1e3,
@@ -308,7 +319,7 @@ fn detection(bank: &BasisBank, nine: &[f64], two: &[f64], config: &EstimatorConf
         (134, nine, 1000.0),
         (400, nine, 1000.0),
     ] {
-        let pass = synthetic_at(bank, points, n, rate);
+        let pass = synthetic_at(bank, points, n, rate, CUTOFF);
         let runs = if n <= 12 { 20 } else { 3 };
         let mut found = 0;
         let t_detect = time(runs, || {

@@ -147,12 +147,17 @@ pub fn wheel_forces(
             point: s.point.clone(),
         });
     }
-    let mut out = Vec::new();
-    for (r, rail) in [Rail::Left, Rail::Right].into_iter().enumerate() {
+    // The two rails are independent fits: one on each core.
+    let fit = |r: usize| {
+        let rail = [Rail::Left, Rail::Right][r];
         let residual: Vec<Vec<f64>> = (0..np)
             .map(|p| static_residual(signals[p].rail(rail), &cols.segments[p], loads[r], terms))
             .collect();
-        let beta = fit_rail(&cols, &residual, m, spec)?;
+        fit_rail(&cols, &residual, m, spec)
+    };
+    let (left, right) = rayon::join(|| fit(0), || fit(1));
+    let mut out = Vec::new();
+    for (r, beta) in [left?, right?].into_iter().enumerate() {
         // Track rail r carries the train's left wheels running up, its right ones down.
         let side = if (r == 0) == up {
             Side::Left
@@ -332,6 +337,9 @@ fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
     Ok(())
 }
 
+/// A knot is fitted where the axle's column reaches this share of its largest value.
+const FELT: f64 = 0.01;
+
 /// The unknowns: each axle's knots (first knot, count) and the index of (axle, knot)
 /// in knot-major order.
 struct Knots {
@@ -342,16 +350,29 @@ struct Knots {
 }
 
 impl Knots {
-    /// The knots (every `m` rows) under each axle's columns.
+    /// The knots (every `m` rows) where each axle's columns are felt: over the rows at
+    /// which one of them reaches [`FELT`] of the axle's largest (the elementary functions
+    /// run 6 m either side of a point; a force far out of a gauge's reach is not
+    /// measured, and fitting it would only widen the band).
     fn new(cols: &Columns, m: usize) -> Knots {
         let n = cols.n_axles;
         let mut range = vec![None; n];
         for (i, r) in range.iter_mut().enumerate() {
-            let rows = cols.segments.iter().filter_map(|p| p[i].as_ref());
-            let (lo, hi) = rows.fold((usize::MAX, 0), |(lo, hi), s| {
-                (lo.min(s.first), hi.max(s.end()))
+            let segs = || cols.segments.iter().filter_map(|p| p[i].as_ref());
+            let peak = segs()
+                .flat_map(|s| s.values.iter())
+                .fold(0.0f64, |m, v| m.max(v.abs()));
+            let (lo, hi) = segs().fold((usize::MAX, 0), |(lo, hi), s| {
+                let felt = |v: &f64| v.abs() >= FELT * peak;
+                match (
+                    s.values.iter().position(felt),
+                    s.values.iter().rposition(felt),
+                ) {
+                    (Some(a), Some(b)) => (lo.min(s.first + a), hi.max(s.first + b + 1)),
+                    _ => (lo, hi),
+                }
             });
-            if lo < hi {
+            if lo < hi && peak > 0.0 {
                 *r = Some((lo / m, (hi - 1) / m + 2 - lo / m));
             }
         }
@@ -484,16 +505,20 @@ fn fit_rail(
         Ok((beta, rss))
     };
     // Morozov's discrepancy principle: the most smoothing whose residual is still the
-    // noise's (rows × σ², σ from the rows' first differences), at least `smoothing`.
+    // noise's (rows × σ², σ from the rows' first differences), at least `smoothing`. The
+    // residual grows with the weight, so the decade is found by bisection.
     let target = rows as f64 * noise_var * DISCREPANCY;
-    let mut best = solve(spec.smoothing)?;
-    for k in 1..=SMOOTHING_DECADES {
-        let weight = spec.smoothing * 10f64.powi(k);
-        let trial = solve(weight)?;
+    let weight = |k: i32| spec.smoothing * 10f64.powi(k);
+    let (mut lo, mut hi) = (0, SMOOTHING_DECADES + 1);
+    let mut best = solve(weight(0))?;
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        let trial = solve(weight(mid))?;
         if trial.1 > target {
-            break;
+            hi = mid;
+        } else {
+            (lo, best) = (mid, trial);
         }
-        best = trial;
     }
     let rhs = best.0;
     Ok(knots

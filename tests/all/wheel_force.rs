@@ -122,13 +122,13 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
         if flat_wheel {
             // The history follows the hammering (RMS error 6.2 % of the static load,
             // most of it at the landing), but the landing's spike, 1 ms wide, is beyond
-            // a basis of constant-load columns: 68.8 kN against 87.5 kN at the knots
+            // a basis of constant-load columns: 68.5 kN against 87.5 kN at the knots
             // (99.4 kN between them).
             assert!(rms < 0.12 * w.static_n, "flat wheel: RMS error {rms} N");
             assert!(w.peak_n > 0.6 * peak && w.peak_n < 1.1 * peak);
         } else {
-            // Measured: within 0.35 %, but 4.4 % for axle 9 left, the flat wheel's bogie
-            // neighbour on its rail; RMS errors 0.26–0.63 % of the static load.
+            // Measured: within 0.33 %, but 4.1 % for axle 9 left, the flat wheel's bogie
+            // neighbour on its rail; RMS errors 0.26–0.60 % of the static load.
             assert!(
                 (w.peak_n / peak - 1.0).abs() < 0.09,
                 "axle {} {:?}",
@@ -300,8 +300,8 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
             flat.dynamic_ratio,
             flat.peak_n / 1e3
         );
-        // Measured: 1.334 and 1.357 against at most 1.046 and 1.069; the smoothing the
-        // noise asks for takes the peak down to 51 kN (87.5 kN true at the knots).
+        // Measured: 1.296 and 1.317 against at most 1.039 and 1.059; the smoothing the
+        // noise asks for takes the peak down to 49–50 kN (87.5 kN true at the knots).
         assert!(
             flat.dynamic_ratio > 1.2,
             "seed {seed}: {}",

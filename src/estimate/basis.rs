@@ -150,6 +150,9 @@ pub struct BasisBank {
     /// The functions as the measurement chain delivers them, made as passes need them.
     #[serde(skip)]
     pub chain: ChainCache,
+    /// The track's answers to force pulses, made as wheel-force fits need them.
+    #[serde(skip)]
+    pub pulses: super::pulse::PulseCache,
 }
 
 /// Distance run before the first stored position, so that the start-up transient has
@@ -159,7 +162,26 @@ const LEAD: f64 = 8.0;
 /// Track modelled beyond the load's run at either end, m.
 const TRACK_MARGIN: f64 = 10.0;
 
+/// The track the bank's functions are simulated on: the parameters' track, meshed for
+/// `points`, over the load's run and 10 m either side (beyond that the rail's response
+/// is below 1e-5 of the peak, and the shorter model builds the bank ~2.5× faster).
+fn track_model(params: &BasisParams, points: &[f64]) -> Result<Track, ModelError> {
+    let p_min = points.iter().cloned().fold(f64::INFINITY, f64::min);
+    let p_max = points.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let (start, end) = (p_min - params.before - LEAD, p_max + params.after);
+    let track_params = params
+        .track
+        .spanning(start - TRACK_MARGIN, end + TRACK_MARGIN);
+    let mesh = Mesh::build(&track_params, &params.mesh, points)?;
+    Ok(Track::assemble(&track_params, mesh)?)
+}
+
 impl BasisBank {
+    /// The track model the bank was simulated on.
+    pub fn track_model(&self) -> Result<Track, ModelError> {
+        track_model(&self.params, &self.points)
+    }
+
     /// Simulates the fictitious load once per grid speed.
     pub fn build(
         params: &BasisParams,
@@ -192,16 +214,8 @@ impl BasisBank {
         let p_max = points.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         let start = p_min - params.before - LEAD;
         let end = p_max + params.after;
-        // 10 m of track either side of the load's run: beyond that the rail's response is
-        // below 1e-5 of the peak, and the shorter model builds the bank ~2.5× faster.
-        let track_params = params
-            .track
-            .spanning(start - TRACK_MARGIN, end + TRACK_MARGIN);
         let model = |speed: f64, e: ModelError| BasisError::Model { speed, source: e };
-        let mesh = Mesh::build(&track_params, &params.mesh, points)
-            .map_err(|e| model(params.speed_min, e.into()))?;
-        let track =
-            Track::assemble(&track_params, mesh).map_err(|e| model(params.speed_min, e.into()))?;
+        let track = track_model(params, points).map_err(|e| model(params.speed_min, e))?;
         let train = Train::fictitious(&params.fictitious);
         // The speeds are independent runs: one task each, results in speed order.
         use rayon::prelude::*;
@@ -258,6 +272,7 @@ impl BasisBank {
             strain,
             hash: parameter_hash(params, points),
             chain: ChainCache::default(),
+            pulses: Default::default(),
         })
     }
 
@@ -279,6 +294,7 @@ impl BasisBank {
             strain,
             hash,
             chain: ChainCache::default(),
+            pulses: Default::default(),
         }
     }
 
@@ -591,6 +607,7 @@ impl BasisBank {
             strain,
             hash: h.hash,
             chain: ChainCache::default(),
+            pulses: Default::default(),
         })
     }
 

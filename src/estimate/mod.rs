@@ -22,6 +22,8 @@ pub mod fit;
 pub mod grouping;
 pub mod normal;
 pub mod paper;
+pub mod pulse;
+pub mod spike;
 pub mod trajectory;
 pub mod wheel_force;
 pub mod zero;
@@ -96,6 +98,8 @@ pub enum EstimateError {
     },
     #[error(transparent)]
     Basis(#[from] BasisError),
+    #[error("the track's answer to a force pulse: {0}")]
+    Pulse(#[source] crate::model::ModelError),
 }
 
 /// Estimation method.

@@ -27,10 +27,13 @@ use serde::{Deserialize, Serialize};
 
 use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
+use super::pulse::pulse_table;
+use super::spike::RailFit;
 use super::trajectory::AxleTrajectory;
 use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::EstimateError;
 use crate::model::banded::SymBand;
+use crate::model::measurement::Butterworth2;
 use crate::pass::{PassRecording, Side};
 
 /// How the dynamic wheel forces are fitted.
@@ -46,6 +49,12 @@ pub struct WheelForceSpec {
     /// The force counts as over the points from this far before the first point to this
     /// far past the last, m.
     pub margin_m: f64,
+    /// Time between the knots of an impact's refit on the track's pulse answers
+    /// ([`super::spike`]), s.
+    pub spike_knot_spacing_s: f64,
+    /// Least smoothing of an impact's refit, as `smoothing` (the noise raises it the
+    /// same way).
+    pub spike_smoothing: f64,
 }
 
 impl Default for WheelForceSpec {
@@ -54,6 +63,8 @@ impl Default for WheelForceSpec {
             knot_spacing_s: 5e-4,
             smoothing: 0.01,
             margin_m: 0.3,
+            spike_knot_spacing_s: 2e-4,
+            spike_smoothing: 1e-5,
         }
     }
 }
@@ -83,9 +94,9 @@ pub struct WheelForceEstimate {
     /// [`IMPACT_SHARE`] of it and by [`IMPACT_SIGMAS`] of the history's own spread, at
     /// least [`IMPACT_SPACING_M`] of travel apart.
     pub impacts: Vec<Impact>,
-    /// The travel between the impacts when they repeat once a wheel turn (spacings
-    /// within 10 % of their mean, between 1.9 and 4.4 m: wheels of 0.3–0.7 m), m: the
-    /// wheel's circumference, as a flat strikes.
+    /// The travel from the highest impact to the highest other one a wheel turn away
+    /// (1.9 to 4.4 m: wheels of 0.3–0.7 m radius), m: the wheel's circumference, as a
+    /// flat strikes once a turn.
     pub repeat_m: Option<f64>,
 }
 
@@ -153,19 +164,37 @@ pub fn wheel_forces(
         let residual: Vec<Vec<f64>> = (0..np)
             .map(|p| static_residual(signals[p].rail(rail), &cols.segments[p], loads[r], terms))
             .collect();
-        fit_rail(&cols, &residual, m, spec)
+        fit_rail(&cols, &residual, m, spec).map(|(beta, noise)| (residual, beta, noise))
     };
     let (left, right) = rayon::join(|| fit(0), || fit(1));
+    let fine = ((spec.spike_knot_spacing_s * rate).round() as usize).max(1);
+    let table = pulse_table(bank, rate, cutoff, fine)?;
+    let chain = chain_at(cutoff, rate)?;
+    let dir = if up { 1.0 } else { -1.0 };
     let mut out = Vec::new();
-    for (r, beta) in [left?, right?].into_iter().enumerate() {
+    for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
+        let rail = RailFit {
+            signals: &signals,
+            cols: &cols,
+            residual: &residual,
+            beta: &beta,
+            m,
+            noise_var,
+            table: &table,
+            fine,
+            chain: chain.as_ref(),
+            dir,
+            nf,
+        };
         // Track rail r carries the train's left wheels running up, its right ones down.
         let side = if (r == 0) == up {
             Side::Left
         } else {
             Side::Right
         };
-        for (i, b) in beta.into_iter().enumerate() {
+        for (i, b) in beta.iter().enumerate() {
             let Some((k0, beta)) = b else { continue };
+            let k0 = *k0;
             let a = loads[r][i];
             if a.is_nan() || a <= 0.0 {
                 // A wheel without load (flagged by the weighing) has no dynamic ratio.
@@ -190,9 +219,29 @@ pub fn wheel_forces(
                 let (a, b) = (k.saturating_sub(1), (k + 1).min(beta.len() - 1));
                 (beta[b] - beta[a]) / ((b - a).max(1) as f64 * h)
             };
-            let forces_n: Vec<f64> = (lo..hi)
+            let mut forces_n: Vec<f64> = (lo..hi)
                 .map(|k| nf * (a + beta[k] + lag * rate_of(k)))
                 .collect();
+            // The impacts, refitted on the track's pulse answers: the history there is
+            // the force as the chain passes it.
+            let inside = match (at(first), at(last)) {
+                (Some(ta), Some(tb)) => {
+                    let k = |t: f64| (knot(t).max(0.0) as usize).saturating_sub(k0 + lo);
+                    k(ta)..k(tb) + 1
+                }
+                _ => 0..0,
+            };
+            let spikes = rail.spikes(i, &traj[i], k0 + lo, &forces_n, inside, a, spec)?;
+            for sp in &spikes {
+                for (k, q) in forces_n.iter_mut().enumerate() {
+                    if let Some(v) = ((k0 + lo + k) * m)
+                        .checked_sub(sp.first_sample)
+                        .and_then(|b| sp.seen.get(b))
+                    {
+                        *q = nf * v;
+                    }
+                }
+            }
             let mut w = indicators(
                 i + 1,
                 side,
@@ -201,7 +250,18 @@ pub fn wheel_forces(
                 forces_n,
                 nf * a,
             );
+            for sp in &spikes {
+                w.peak_n = w.peak_n.max(nf * sp.peak());
+            }
+            w.dynamic_ratio = w.peak_n / w.static_n;
             (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
+            // An impact in a refitted window peaks where the chain's view of it does.
+            for imp in &mut w.impacts {
+                let b = ((imp.time_s - start) * rate).round() as usize;
+                if let Some(sp) = spikes.iter().find(|sp| sp.covers(b)) {
+                    imp.peak_n = imp.peak_n.max(nf * sp.peak());
+                }
+            }
             out.push(w);
         }
     }
@@ -267,16 +327,26 @@ fn impacts(w: &WheelForceEstimate, tr: &AxleTrajectory, first: f64) -> (Vec<Impa
             _ => found.push(here),
         }
     }
-    let gaps: Vec<f64> = found
-        .windows(2)
-        .map(|p| p[1].past_first_point_m - p[0].past_first_point_m)
-        .collect();
-    let mean = gaps.iter().sum::<f64>() / gaps.len().max(1) as f64;
-    let repeats = !gaps.is_empty()
-        && (1.9..=4.4).contains(&mean)
-        && gaps.iter().all(|g| (g - mean).abs() <= 0.1 * mean);
-    (found, repeats.then_some(mean))
+    let turn = repeat(&found);
+    (found, turn)
 }
+
+/// The travel from the highest impact to the highest other one a wheel turn away (1.9 to
+/// 4.4 m: wheels of 0.3–0.7 m), when there is one: a flat strikes once a turn, and the
+/// smaller hammer blows between (the wheel's rebound after a landing) are not its turns.
+fn repeat(found: &[Impact]) -> Option<f64> {
+    let top = found.iter().max_by(|a, b| a.peak_n.total_cmp(&b.peak_n))?;
+    found
+        .iter()
+        .map(|o| (o, (o.past_first_point_m - top.past_first_point_m).abs()))
+        .filter(|(_, d)| (REPEAT_MIN_M..=REPEAT_MAX_M).contains(d))
+        .max_by(|a, b| a.0.peak_n.total_cmp(&b.0.peak_n))
+        .map(|(_, d)| d)
+}
+
+/// A wheel's circumference lies between these, m (wheels of 0.3–0.7 m radius).
+const REPEAT_MIN_M: f64 = 1.9;
+const REPEAT_MAX_M: f64 = 4.4;
 
 /// One channel's samples less its static fit: the loads `alpha` on the point's columns,
 /// and the channel's zero (`terms` Legendre terms over its rows) fitted to what is left.
@@ -313,6 +383,47 @@ fn static_residual(
 
 /// Decades of smoothing the discrepancy principle tries above `smoothing`.
 const SMOOTHING_DECADES: i32 = 6;
+
+/// The solution under the largest penalty weight, by decades from `least` up to
+/// [`SMOOTHING_DECADES`] above, whose residual (the second of what `solve` gives) stays
+/// within the target; `target` is told the least-smoothed residual. The residual grows
+/// with the weight, so the decade is found by bisection.
+pub(super) fn most_smoothing<T>(
+    least: f64,
+    target: impl Fn(f64) -> f64,
+    solve: impl Fn(f64) -> Result<(T, f64), EstimateError>,
+) -> Result<T, EstimateError> {
+    let weight = |d: i32| least * 10f64.powi(d);
+    let (mut lo, mut hi) = (0, SMOOTHING_DECADES + 1);
+    let mut best = solve(weight(0))?;
+    let target = target(best.1);
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        let trial = solve(weight(mid))?;
+        if trial.1 > target {
+            hi = mid;
+        } else {
+            (lo, best) = (mid, trial);
+        }
+    }
+    Ok(best.0)
+}
+
+/// The site's chain at `rate` (None: unfiltered).
+pub(super) fn chain_at(
+    cutoff: Option<f64>,
+    rate: f64,
+) -> Result<Option<Butterworth2>, EstimateError> {
+    cutoff
+        .map(|fc| {
+            Butterworth2::low_pass(fc, rate).ok_or(EstimateError::Setting {
+                field: "cutoff_hz",
+                value: fc,
+                why: "must lie between 0 and half the sample rate",
+            })
+        })
+        .transpose()
+}
 /// The residual the smoothing may leave, over the noise's expected rows × σ².
 const DISCREPANCY: f64 = 1.0;
 
@@ -325,6 +436,8 @@ fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
         ("knot_spacing_s", spec.knot_spacing_s),
         ("smoothing", spec.smoothing),
         ("margin_m", spec.margin_m),
+        ("spike_knot_spacing_s", spec.spike_knot_spacing_s),
+        ("spike_smoothing", spec.spike_smoothing),
     ] {
         if !(value.is_finite() && value >= 0.0) || (field != "margin_m" && value == 0.0) {
             return Err(EstimateError::Setting {
@@ -426,13 +539,15 @@ impl Knots {
 }
 
 /// β of every axle on one rail (None for an axle no point sees), with its first knot.
-#[allow(clippy::type_complexity)]
+type History = Vec<Option<(usize, Vec<f64>)>>;
+
+/// β of every axle on one rail, and the noise's variance per row.
 fn fit_rail(
     cols: &Columns,
     residual: &[Vec<f64>],
     m: usize,
     spec: &WheelForceSpec,
-) -> Result<Vec<Option<(usize, Vec<f64>)>>, EstimateError> {
+) -> Result<(History, f64), EstimateError> {
     let knots = Knots::new(cols, m);
     let mut a = SymBand::zeros(knots.count, knots.kd);
     let mut rhs = vec![0.0; knots.count];
@@ -508,23 +623,12 @@ fn fit_rail(
     // noise's (rows × σ², σ from the rows' first differences), at least `smoothing`. The
     // residual grows with the weight, so the decade is found by bisection.
     let target = rows as f64 * noise_var * DISCREPANCY;
-    let weight = |k: i32| spec.smoothing * 10f64.powi(k);
-    let (mut lo, mut hi) = (0, SMOOTHING_DECADES + 1);
-    let mut best = solve(weight(0))?;
-    while hi - lo > 1 {
-        let mid = (lo + hi) / 2;
-        let trial = solve(weight(mid))?;
-        if trial.1 > target {
-            hi = mid;
-        } else {
-            (lo, best) = (mid, trial);
-        }
-    }
-    let rhs = best.0;
-    Ok(knots
+    let rhs = most_smoothing(spec.smoothing, |_| target, solve)?;
+    let history = knots
         .range
         .iter()
         .enumerate()
         .map(|(i, r)| r.map(|(k, _)| (k, knots.index[i].iter().map(|&u| rhs[u]).collect())))
-        .collect())
+        .collect();
+    Ok((history, noise_var))
 }

@@ -7,6 +7,7 @@
 
 pub mod banded;
 pub mod contact;
+pub mod impulse;
 pub mod integrator;
 pub mod measurement;
 pub mod simulate;

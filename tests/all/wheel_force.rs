@@ -61,8 +61,9 @@ fn config() -> EstimatorConfig {
     }
 }
 
-/// The true force of the estimate's wheel through the chain, at each of its knots.
-fn truth_at_knots(p: &PassRecording, w: &WheelForceEstimate) -> Vec<f64> {
+/// The true force of the estimate's wheel through the chain at each of its knots, and
+/// its largest value at any sample over the knots' span.
+fn truth_seen(p: &PassRecording, w: &WheelForceEstimate) -> (Vec<f64>, f64) {
     let truth = p.truth.as_ref().unwrap();
     let f = truth.wheel_forces.as_ref().unwrap();
     let wheel = f
@@ -75,13 +76,16 @@ fn truth_at_knots(p: &PassRecording, w: &WheelForceEstimate) -> Vec<f64> {
     // Truth sample k is at t0 + (first_sample + k)/rate; the estimate's times are after
     // the first axle passed the detector.
     let t_det = (p.train.first_axle_time_ns - truth.t0_ns) as f64 * 1e-9;
-    (0..w.forces_n.len())
-        .map(|k| {
-            let t = t_det + w.start_s + k as f64 * w.step_s;
-            let i = (t * f.sample_rate_hz).round() as usize - wheel.first_sample;
-            seen[i]
-        })
-        .collect()
+    let sample = |k: usize| {
+        let t = t_det + w.start_s + k as f64 * w.step_s;
+        (t * f.sample_rate_hz).round() as usize - wheel.first_sample
+    };
+    let at_knots = (0..w.forces_n.len()).map(|k| seen[sample(k)]).collect();
+    let span = &seen[sample(0)..=sample(w.forces_n.len() - 1)];
+    (
+        at_knots,
+        span.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
+    )
 }
 
 #[test]
@@ -97,8 +101,7 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
     assert_eq!(wheels.len(), 24);
     let mut ratios = Vec::new();
     for w in &wheels {
-        let truth = truth_at_knots(&flat.recording, w);
-        let peak = truth.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let (truth, peak) = truth_seen(&flat.recording, w);
         let rms = (w
             .forces_n
             .iter()
@@ -120,12 +123,16 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
         );
         let flat_wheel = w.axle == 10 && w.side == Side::Left;
         if flat_wheel {
-            // The history follows the hammering (RMS error 6.2 % of the static load,
-            // most of it at the landing), but the landing's spike, 1 ms wide, is beyond
-            // a basis of constant-load columns: 68.5 kN against 87.5 kN at the knots
-            // (99.4 kN between them).
-            assert!(rms < 0.12 * w.static_n, "flat wheel: RMS error {rms} N");
-            assert!(w.peak_n > 0.6 * peak && w.peak_n < 1.1 * peak);
+            // The history follows the hammering (RMS error 8.9 % of the static load,
+            // most of it at the landing, where the refit on the track's pulse answers
+            // follows the spike: 92.5 kN against 99.4 kN, where the constant-load columns
+            // alone gave 68.5 kN).
+            assert!(rms < 0.15 * w.static_n, "flat wheel: RMS error {rms} N");
+            assert!(
+                (w.peak_n / peak - 1.0).abs() < 0.10,
+                "flat wheel: peak {} N against {peak} N",
+                w.peak_n
+            );
         } else {
             // Measured: within 0.33 %, but 4.1 % for axle 9 left, the flat wheel's bogie
             // neighbour on its rail; RMS errors 0.26–0.60 % of the static load.
@@ -300,10 +307,11 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
             flat.dynamic_ratio,
             flat.peak_n / 1e3
         );
-        // Measured: 1.296 and 1.317 against at most 1.039 and 1.059; the smoothing the
-        // noise asks for takes the peak down to 49–50 kN (87.5 kN true at the knots).
+        // Measured: 1.887 and 1.786 against at most 1.039 and 1.059; the smoothing the
+        // noise asks for takes the peak down to 71.4 and 67.6 kN (99.4 kN true through
+        // the chain): a free history of 0.2 ms knots cannot be both sharp and quiet.
         assert!(
-            flat.dynamic_ratio > 1.2,
+            flat.dynamic_ratio > 1.5,
             "seed {seed}: {}",
             flat.dynamic_ratio
         );
@@ -367,4 +375,37 @@ fn a_train_running_down_has_its_flat_wheel_found_on_the_train_s_own_side() {
         (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
         "{repeat}"
     );
+}
+
+/// The track's answers to force pulses (by reciprocity, `model::impulse`) and the basis
+/// bank's elementary functions (a fictitious vehicle rolling over the track) are two runs
+/// of the model: the hats of a constant load N_f, summed along its travel, are the
+/// elementary function. What they may differ by is the fictitious wheel's own dynamics
+/// on its contact spring and the hats' 1 cm of travel each.
+#[test]
+fn the_pulse_answers_of_a_rolling_load_sum_to_its_elementary_function() {
+    let bank = bank_10_40();
+    let (rate, lead) = (10_000.0, 5);
+    let table = railwim::estimate::pulse::pulse_table(bank, rate, None, lead).unwrap();
+    let v = 20.0;
+    let dt = 1.0 / rate;
+    // The load passes the first point at t = 0.2 s, a hat every `lead` samples from 4 m
+    // before it; compared from 2 m before to 8 m after, the start's transient gone.
+    let (mut worst, mut peak) = (0.0f64, 0.0f64);
+    for b in 1000..6000 {
+        let mut sum = 0.0;
+        for k in 1..1200 {
+            let s0 = (k - 1) * lead;
+            if b >= s0 {
+                let xi = v * ((k * lead) as f64 * dt - 0.2);
+                sum += table.at(0, xi, b - s0);
+            }
+        }
+        let col = bank.eval(0, v, v * (b as f64 * dt - 0.2)).unwrap();
+        worst = worst.max((sum - col).abs());
+        peak = peak.max(col.abs());
+    }
+    println!("largest difference {worst:.3} µε against a peak of {peak:.3} µε");
+    // Measured: 1.13 µε against 146.2 µε (0.78 %).
+    assert!(worst < 0.02 * peak, "{worst} µε against {peak} µε");
 }

@@ -12,7 +12,7 @@ use crate::estimate::axles::{coarse_kinematics, weigh_from_strain};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::weigh_checked;
 use crate::estimate::fit::estimate_wheel_forces;
-use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
+use crate::estimate::wheel_force::{self, WheelForceEstimate, WheelForceSpec};
 use crate::estimate::{estimate, AxleSource, EstimationConfig, Method, PassEstimate};
 use crate::io::recording::read_pass;
 use crate::pass::PassRecording;
@@ -60,11 +60,6 @@ pub struct EstimateArgs {
     #[arg(long, conflicts_with_all = ["axles_from_strain", "check_detector"])]
     wheel_forces: bool,
 }
-
-/// The slowest sampling and the narrowest chain on which a wheel's impact can be assessed:
-/// an impact lasts a few milliseconds.
-const WHEEL_FORCE_MIN_RATE_HZ: f64 = 5000.0;
-const WHEEL_FORCE_MIN_CUTOFF_HZ: f64 = 500.0;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum MethodArg {
@@ -244,25 +239,14 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Whether the pass's chain can show a wheel's impact: sampled at
-/// [`WHEEL_FORCE_MIN_RATE_HZ`] or more, behind no filter or one of
-/// [`WHEEL_FORCE_MIN_CUTOFF_HZ`] or more (the estimator's `cutoff_hz`).
+/// Whether the pass's chain can show a wheel's impact ([`wheel_force::assessable`]).
 fn assessable(pass: &PassRecording, cutoff_hz: Option<f64>) -> Result<()> {
     let rate = pass
         .channels
         .iter()
         .map(|c| c.sample_rate_hz)
         .fold(f64::INFINITY, f64::min);
-    let narrow = cutoff_hz.filter(|&fc| fc < WHEEL_FORCE_MIN_CUTOFF_HZ);
-    if rate < WHEEL_FORCE_MIN_RATE_HZ || narrow.is_some() {
-        bail!(
-            "wheel condition cannot be assessed on a {rate} Hz chain{}: an impact lasts a \
-             few milliseconds, which takes sampling at {WHEEL_FORCE_MIN_RATE_HZ} Hz or more \
-             behind a chain of {WHEEL_FORCE_MIN_CUTOFF_HZ} Hz or more",
-            narrow.map_or(String::new(), |fc| format!(" behind a {fc} Hz low-pass"))
-        );
-    }
-    Ok(())
+    wheel_force::assessable(rate, cutoff_hz).map_err(anyhow::Error::msg)
 }
 
 /// The cut-off a simulated pass was made with, from its ground truth.

@@ -204,20 +204,31 @@ pub fn weigh_checked(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
+    weigh_checked_on(bank, pass, config).map(|(e, f, _)| (e, f))
+}
+
+/// [`weigh_checked`], with the axle list the pass was weighed on, as a message: the
+/// pass's own, or the strain's.
+pub fn weigh_checked_on(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+) -> Result<(PassEstimate, Vec<ChannelFit>, TrainMessage), EstimateError> {
     super::fit::validate(config)?;
+    let on_pass = |(e, f): (PassEstimate, Vec<ChannelFit>)| (e, f, pass.train.clone());
     if pass.train.axle_distances_m.is_empty() {
-        let (est, fits, _) = weigh_from_strain(bank, pass, config)?;
-        return Ok((est, fits));
+        let (est, fits, found) = weigh_from_strain(bank, pass, config)?;
+        return Ok((est, fits, found.message));
     }
     if !config.detector.enabled {
-        return estimate_with_fits(bank, pass, config);
+        return estimate_with_fits(bank, pass, config).map(on_pass);
     }
     // A strain the detection cannot read (a quiet or short window): the message stands.
     let Ok(found) = detect(bank, pass, config.cutoff_hz, &config.detection) else {
-        return estimate_with_fits(bank, pass, config);
+        return estimate_with_fits(bank, pass, config).map(on_pass);
     };
     if compare(&pass.train, &found, &config.detector)?.is_empty() {
-        return estimate_with_fits(bank, pass, config);
+        return estimate_with_fits(bank, pass, config).map(on_pass);
     }
     // Peaks the message does not have may be side lobes of heavy axles: the fit on the
     // strain's axles, which drops the loadless, has the last word.
@@ -242,11 +253,11 @@ pub fn weigh_checked(
     }
     if faults.is_empty() {
         return match on_message {
-            Some(weighed) => Ok(weighed),
-            None => estimate_with_fits(bank, pass, config),
+            Some(weighed) => Ok(on_pass(weighed)),
+            None => estimate_with_fits(bank, pass, config).map(on_pass),
         };
     }
-    let (mut est, fits, _) = weighing.finish(bank, pass)?;
+    let (mut est, fits, found) = weighing.finish(bank, pass)?;
     est.detector_faults = faults;
-    Ok((est, fits))
+    Ok((est, fits, found.message))
 }

@@ -40,6 +40,10 @@ use crate::pass::{PassRecording, Side};
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct WheelForceSpec {
+    /// Whether the station fits them on every pass (`[wheel_forces]`: a wheel-condition
+    /// site, sampled at [`MIN_RATE_HZ`] or more behind [`MIN_CUTOFF_HZ`] or more; the
+    /// command line asks with `--wheel-forces`).
+    pub enabled: bool,
     /// Time between the force history's knots, s.
     pub knot_spacing_s: f64,
     /// Least weight of the second-difference penalty, relative to the data's mean
@@ -60,6 +64,7 @@ pub struct WheelForceSpec {
 impl Default for WheelForceSpec {
     fn default() -> Self {
         WheelForceSpec {
+            enabled: false,
             knot_spacing_s: 5e-4,
             smoothing: 0.01,
             margin_m: 0.3,
@@ -67,6 +72,26 @@ impl Default for WheelForceSpec {
             spike_smoothing: 1e-5,
         }
     }
+}
+
+/// The slowest sampling and the narrowest chain on which a wheel's impact can be
+/// assessed: an impact lasts a few milliseconds.
+pub const MIN_RATE_HZ: f64 = 5000.0;
+pub const MIN_CUTOFF_HZ: f64 = 500.0;
+
+/// Whether a chain sampled at `rate` Hz behind a low-pass of `cutoff_hz` (None: none) can
+/// show a wheel's impact; if not, why, in words.
+pub fn assessable(rate: f64, cutoff_hz: Option<f64>) -> Result<(), String> {
+    let narrow = cutoff_hz.filter(|&fc| fc < MIN_CUTOFF_HZ);
+    if rate < MIN_RATE_HZ || narrow.is_some() {
+        return Err(format!(
+            "wheel condition cannot be assessed on a {rate} Hz chain{}: an impact lasts a few \
+             milliseconds, which takes sampling at {MIN_RATE_HZ} Hz or more behind a chain of \
+             {MIN_CUTOFF_HZ} Hz or more",
+            narrow.map_or(String::new(), |fc| format!(" behind a {fc} Hz low-pass"))
+        ));
+    }
+    Ok(())
 }
 
 /// One wheel's estimated force history.

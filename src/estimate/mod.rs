@@ -219,6 +219,7 @@ impl Default for EstimatorConfig {
 pub struct EstimationConfig {
     pub estimator: EstimatorConfig,
     pub basis: basis::BasisParams,
+    pub wheel_forces: wheel_force::WheelForceSpec,
     /// A station layout's channel calibration (µε = gain · (raw − zero) per point and
     /// side), applied to a recording's samples by point id: a station's recordings hold
     /// the raw samples. Absent: the samples are µε already.

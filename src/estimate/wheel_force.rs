@@ -59,6 +59,9 @@ pub struct WheelForceSpec {
     /// Least smoothing of an impact's refit, as `smoothing` (the noise raises it the
     /// same way).
     pub spike_smoothing: f64,
+    /// A wheel's turn the watched zone should cover, m (a 0.92 m freight wheel: 2.89 m);
+    /// a shorter zone is flagged, as a flat may strike outside it.
+    pub turn_m: f64,
 }
 
 impl Default for WheelForceSpec {
@@ -70,6 +73,7 @@ impl Default for WheelForceSpec {
             margin_m: 0.3,
             spike_knot_spacing_s: 2e-4,
             spike_smoothing: 1e-5,
+            turn_m: 2.89,
         }
     }
 }
@@ -95,7 +99,7 @@ pub fn assessable(rate: f64, cutoff_hz: Option<f64>) -> Result<(), String> {
 }
 
 /// One wheel's estimated force history.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WheelForceEstimate {
     /// Axle, from 1 at the front.
     pub axle: usize,
@@ -126,7 +130,7 @@ pub struct WheelForceEstimate {
 }
 
 /// One impact of a wheel on the rail.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Impact {
     /// Time, s after the first axle passed the detector.
     pub time_s: f64,
@@ -463,6 +467,7 @@ fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
         ("margin_m", spec.margin_m),
         ("spike_knot_spacing_s", spec.spike_knot_spacing_s),
         ("spike_smoothing", spec.spike_smoothing),
+        ("turn_m", spec.turn_m),
     ] {
         if !(value.is_finite() && value >= 0.0) || (field != "margin_m" && value == 0.0) {
             return Err(EstimateError::Setting {

@@ -107,6 +107,11 @@ const MIGRATIONS: &[&str] = &[
     );",
     // 4: the direction of travel ('up' or 'down'; NULL without an axle message).
     "ALTER TABLE passes ADD COLUMN direction TEXT;",
+    // 5: every wheel's force history at a wheel-condition site (JSON, served on request).
+    "CREATE TABLE wheel_forces (
+        pass_seq INTEGER PRIMARY KEY REFERENCES passes(seq) ON DELETE CASCADE,
+        forces TEXT NOT NULL
+    );",
 ];
 
 /// One line of `GET /passes`.
@@ -142,6 +147,8 @@ pub struct PassRow {
     /// The full result as JSON, with a `recording` field the store keeps in step with
     /// the summary's.
     pub result: String,
+    /// Every wheel's force history as JSON, at a wheel-condition site.
+    pub wheel_forces: Option<String>,
 }
 
 /// A stored alarm, as raised on a pass.
@@ -299,8 +306,27 @@ impl Store {
                 stmt.execute(params![seq, clamp_i64(p.closed_ns), kind, json])?;
             }
         }
+        if let Some(forces) = &r.wheel_forces {
+            tx.execute(
+                "INSERT INTO wheel_forces (pass_seq, forces) VALUES (?1, ?2)",
+                params![seq, forces],
+            )?;
+        }
         tx.commit()?;
         Ok(())
+    }
+
+    /// Every wheel's force history of pass `pass_id` as stored (JSON), if it has them.
+    pub fn wheel_forces(&self, pass_id: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn
+            .query_row(
+                "SELECT w.forces FROM wheel_forces w JOIN passes p ON p.seq = w.pass_seq
+                 WHERE p.id = ?1",
+                [pass_id],
+                |r| r.get(0),
+            )
+            .optional()?)
     }
 
     /// Whether pass `pass_id` is stored.

@@ -17,6 +17,7 @@ pub use crate::config::ConfigError;
 use crate::config::Layers;
 use crate::estimate::basis::BasisParams;
 use crate::estimate::calibrate::CalibrationRecord;
+use crate::estimate::wheel_force::WheelForceSpec;
 use crate::estimate::{EstimationConfig, EstimatorConfig};
 use crate::layout::{Layout, LayoutSection};
 use crate::pass::Side;
@@ -45,6 +46,7 @@ pub struct StationConfig {
     pub http: HttpSection,
     pub demo: DemoSection,
     pub drift: DriftConfig,
+    pub wheel_forces: WheelForceSpec,
     /// What `railwim calibrate` fitted, when and on which passes (present in the
     /// fragment it writes; the fitted values themselves are in their own sections).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -157,6 +159,7 @@ impl Default for StationConfig {
             http: HttpSection::default(),
             demo: DemoSection::default(),
             drift: DriftConfig::default(),
+            wheel_forces: WheelForceSpec::default(),
             calibration: None,
         }
     }
@@ -271,10 +274,50 @@ impl StationConfig {
                 self.station.shutdown_timeout_s,
             ),
             ("demo.interval_s", self.demo.interval_s),
+            (
+                "alarms.wheel_impact_warning_kn",
+                self.alarms.wheel_impact_warning_kn,
+            ),
+            (
+                "alarms.wheel_impact_alarm_kn",
+                self.alarms.wheel_impact_alarm_kn,
+            ),
+            (
+                "alarms.dynamic_ratio_warning",
+                self.alarms.dynamic_ratio_warning,
+            ),
+            (
+                "alarms.dynamic_ratio_alarm",
+                self.alarms.dynamic_ratio_alarm,
+            ),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(key, format!("= {v} must be positive")));
             }
+        }
+        for (key, warning, alarm) in [
+            (
+                "alarms.wheel_impact_alarm_kn",
+                self.alarms.wheel_impact_warning_kn,
+                self.alarms.wheel_impact_alarm_kn,
+            ),
+            (
+                "alarms.dynamic_ratio_alarm",
+                self.alarms.dynamic_ratio_warning,
+                self.alarms.dynamic_ratio_alarm,
+            ),
+        ] {
+            if alarm < warning {
+                return Err(invalid(
+                    key,
+                    format!("= {alarm} is below its warning level {warning}"),
+                ));
+            }
+        }
+        if self.wheel_forces.enabled {
+            let (rate, cutoff) = (self.layout.sample_rate_hz, self.estimator.cutoff_hz);
+            crate::estimate::wheel_force::assessable(rate, cutoff)
+                .map_err(|why| invalid("wheel_forces.enabled", format!("= true, but {why}")))?;
         }
         self.drift
             .validate()
@@ -302,6 +345,7 @@ impl StationConfig {
             estimator: &self.estimator,
             alarms: &self.alarms,
             drift: &self.drift,
+            wheel_forces: &self.wheel_forces,
         }
     }
 

@@ -82,6 +82,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/passes/{id}", get(pass))
         .route("/passes/{id}/recording", get(recording))
         .route("/passes/{id}/plot.svg", get(plot))
+        .route("/passes/{id}/wheel-forces", get(wheel_forces))
         .route("/alarms", get(alarms))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
@@ -186,6 +187,24 @@ async fn recording(State(s): Station, Path(id): Path<String>) -> Result<Response
     }
 }
 
+/// `GET /passes/{id}/wheel-forces`: every wheel's force history over the points, as
+/// stored with the result at a wheel-condition site.
+async fn wheel_forces(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let key = id.clone();
+    match s.with_store(move |st| st.wheel_forces(&key)).await {
+        Ok(Some(json)) => Ok((
+            [(header::CONTENT_TYPE, "application/json".to_string())],
+            json,
+        )
+            .into_response()),
+        Ok(None) => Err(ApiError::not_found(format!(
+            "pass {id} has no wheel forces (no such pass, or not a wheel-condition site)"
+        ))),
+        Err(e) => Err(ApiError::internal(e)),
+    }
+}
+
 /// `GET /passes/{id}/plot.svg`: the pass drawn when it was weighed (the train diagram and
 /// every channel against its fit), kept beside its recording and expired with it.
 async fn plot(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
@@ -259,6 +278,7 @@ pub fn openapi_document() -> serde_json::Value {
     let alarms = gen.subschema_for::<Vec<AlarmMessage>>();
     let status = gen.subschema_for::<StatusMessage>();
     let health = gen.subschema_for::<Health>();
+    let forces = gen.subschema_for::<Vec<crate::estimate::wheel_force::WheelForceEstimate>>();
     let error = gen.subschema_for::<ApiError>();
     let schemas = gen.take_definitions(true);
     let json_body = |schema: &schemars::Schema, what: &str| json!({ "description": what, "content": { "application/json": { "schema": schema } } });
@@ -313,6 +333,11 @@ pub fn openapi_document() -> serde_json::Value {
                 "responses": {
                     "200": { "description": "The SVG.", "content": { "image/svg+xml": { "schema": { "type": "string" } } } },
                     "400": bad, "404": json_body(&error, "No such pass, or it has no plot (not weighed, or expired).") } } },
+            "/passes/{id}/wheel-forces": { "get": {
+                "summary": "Every wheel's force history over the points, at a wheel-condition site (the pass result carries each wheel's indicators).",
+                "parameters": [id],
+                "responses": { "200": json_body(&forces, "Each wheel's force history."), "400": bad,
+                    "404": json_body(&error, "No such pass, or no wheel forces (not a wheel-condition site).") } } },
             "/alarms": { "get": {
                 "summary": "Alarms, newest first.",
                 "parameters": [time_param("since", "From this time on"), limit],
@@ -342,6 +367,7 @@ mod tests {
             "/passes/{id}",
             "/passes/{id}/recording",
             "/passes/{id}/plot.svg",
+            "/passes/{id}/wheel-forces",
             "/alarms",
             "/metrics",
             "/openapi.json",

@@ -31,6 +31,12 @@ pub fn all() -> Vec<(&'static str, Value)> {
         ("openapi.json", super::http::openapi_document()),
     ];
     all.extend(MessageSchema::ALL.map(|s| (s.file_name(), s.schema())));
+    // The `/wheel_forces` message of a wheel-condition site's recordings (and the body of
+    // `GET /passes/{id}/wheel-forces`).
+    all.push((
+        "recording-wheel-forces.schema.json",
+        schema::<Vec<crate::estimate::wheel_force::WheelForceEstimate>>(),
+    ));
     all
 }
 

@@ -19,6 +19,7 @@ use super::ingest::Closed;
 use super::retention;
 use super::shared::{now_ns, Shared};
 use crate::estimate::basis::BasisBank;
+use crate::estimate::wheel_force::WheelForceEstimate;
 use crate::estimate::ChannelFit;
 use crate::io::plot::pass::pass_figure;
 use crate::io::recording::{
@@ -29,7 +30,7 @@ use crate::station::alarms::Alarm;
 use crate::station::events::Event;
 use crate::station::passes::AssembledPass;
 use crate::station::result::{plot_file, recording_file, AlarmMessage, PassResult};
-use crate::station::weigh::{unweighed, weigh_pass};
+use crate::station::weigh::{self as station, unweighed, weigh_pass};
 
 /// How often results waiting for the store are committed again.
 const RETRY: Duration = Duration::from_secs(2);
@@ -45,6 +46,8 @@ struct Weighed {
     /// Each channel's rows and fit, for the pass's plot (drawn with the recording, after
     /// the result is out).
     fits: Vec<ChannelFit>,
+    /// Every wheel's force history, stored with the result and recorded with it.
+    wheel_forces: Vec<WheelForceEstimate>,
     /// The raw pass, for its recording (`None` once dropped while waiting).
     pass: Option<Arc<AssembledPass>>,
     closed_at: Instant,
@@ -97,7 +100,7 @@ fn wait(shared: &Shared, waiting: &mut VecDeque<Weighed>, mut w: Weighed) {
 /// first the store refuses.
 async fn deliver(shared: &Arc<Shared>, waiting: &mut VecDeque<Weighed>) {
     while let Some(w) = waiting.front() {
-        if !store(shared, &w.result).await {
+        if !store(shared, &w.result, &w.wheel_forces).await {
             break;
         }
         let w = waiting.pop_front().expect("the front");
@@ -111,7 +114,9 @@ async fn deliver(shared: &Arc<Shared>, waiting: &mut VecDeque<Weighed>) {
         }
         .emit(&shared.metrics);
         match w.pass {
-            Some(p) if w.result.recording.is_some() => record(shared, p, w.result, w.fits).await,
+            Some(p) if w.result.recording.is_some() => {
+                record(shared, p, w.result, w.fits, w.wheel_forces).await
+            }
             _ => {}
         }
         retention::expire(shared).await;
@@ -149,14 +154,20 @@ async fn weigh(
         weigh_pass(&sh.config.weighing(), &bk, &held, closed_ns, &tracked)
     })
     .await;
-    let (result, estimate_s, fits) = weighed.unwrap_or_else(|e| {
+    let station::Weighed {
+        result,
+        estimate_s,
+        fits,
+        wheel_forces,
+    } = weighed.unwrap_or_else(|e| {
         let why = format!("the estimator failed: {e}");
         tracing::error!(pass_id = %p.recording.pass_id, "{why}");
-        (
-            unweighed(&shared.config.weighing(), &p, closed_ns, why),
-            0.0,
-            Vec::new(),
-        )
+        station::Weighed {
+            result: unweighed(&shared.config.weighing(), &p, closed_ns, why),
+            estimate_s: 0.0,
+            fits: Vec::new(),
+            wheel_forces: Vec::new(),
+        }
     });
     if let Some(why) = &result.not_weighed {
         Event::PassNotWeighed {
@@ -169,6 +180,7 @@ async fn weigh(
     Weighed {
         result,
         fits,
+        wheel_forces,
         pass: Some(p),
         closed_at,
         estimate_s,
@@ -209,8 +221,10 @@ async fn keep_drift(shared: &Arc<Shared>, result: &PassResult) {
 }
 
 /// Commits the result to the store; false when the store refused it.
-async fn store(shared: &Arc<Shared>, result: &PassResult) -> bool {
-    let row = row(result);
+async fn store(shared: &Arc<Shared>, result: &PassResult, forces: &[WheelForceEstimate]) -> bool {
+    let mut row = row(result);
+    row.wheel_forces = (!forces.is_empty())
+        .then(|| serde_json::to_string(forces).expect("wheel forces serialise"));
     match shared.with_store(move |s| s.insert_pass(&row)).await {
         Ok(()) => {
             shared.output("store", Ok(()));
@@ -252,6 +266,7 @@ pub fn row(r: &PassResult) -> PassRow {
             })
             .collect(),
         result: serde_json::to_string(r).expect("a pass result serialises"),
+        wheel_forces: None,
     }
 }
 
@@ -296,6 +311,7 @@ async fn record(
     p: Arc<AssembledPass>,
     result: PassResult,
     fits: Vec<ChannelFit>,
+    wheel_forces: Vec<WheelForceEstimate>,
 ) {
     let id = result.pass_id.clone();
     let file = recording_file(&id);
@@ -313,6 +329,10 @@ async fn record(
         let fit = |f| ChannelFitPayload::new(&result.station, &result.pass_id, origin, f);
         let written = ResultMessage::new(&result, result.closed_ns)
             .map(|m| m.with_fits(fits.iter().map(fit).collect()))
+            .and_then(|m| match wheel_forces.is_empty() {
+                true => Ok(m),
+                false => m.with_wheel_forces(&wheel_forces),
+            })
             .map_err(|e| e.to_string())
             .and_then(|message| {
                 write_pass_with_result(&path, &p.raw, &WriteOptions::default(), Some(&message))

@@ -61,6 +61,17 @@ pub struct AlarmConfig {
     /// A channel whose peak-to-peak strain during a pass is below this fraction of the
     /// median of the station's channels is dead.
     pub min_signal_ratio: f64,
+    /// A wheel's peak force that raises a warning, kN (Trafikverket: 350 kN, stop and
+    /// inspect).
+    pub wheel_impact_warning_kn: f64,
+    /// ... and an alarm, kN (FRA Safety Advisory 2023-04: 90 kips, about 400 kN, the
+    /// wheel replaced where it is found).
+    pub wheel_impact_alarm_kn: f64,
+    /// A wheel's dynamic ratio (peak over static) that raises a warning (2 × static: a
+    /// loaded freight wheel of 178 kN at FRA's 80 kips) ...
+    pub dynamic_ratio_warning: f64,
+    /// ... and an alarm (2.5 × static, above FRA's 90 kips on that wheel).
+    pub dynamic_ratio_alarm: f64,
 }
 
 impl Default for AlarmConfig {
@@ -73,6 +84,10 @@ impl Default for AlarmConfig {
             max_noise_ue: 15.0,
             saturation_samples: 20,
             min_signal_ratio: 0.1,
+            wheel_impact_warning_kn: 350.0,
+            wheel_impact_alarm_kn: 400.0,
+            dynamic_ratio_warning: 2.0,
+            dynamic_ratio_alarm: 2.5,
         }
     }
 }
@@ -134,6 +149,58 @@ pub enum Alarm {
     /// axle, a wrong speed, another train's message): the pass was weighed on the strain's
     /// axles; the detector needs checking.
     DetectorFault { fault: DetectorFault },
+    /// A wheel struck the rail harder than the level (`[alarms]`
+    /// `wheel_impact_warning_kn`, `wheel_impact_alarm_kn`).
+    WheelImpact {
+        axle: usize,
+        side: Side,
+        vehicle: Option<usize>,
+        peak_kn: f64,
+        level: Level,
+        limit_kn: f64,
+    },
+    /// A wheel's peak over its static load beyond the level (`dynamic_ratio_warning`,
+    /// `dynamic_ratio_alarm`).
+    WheelDynamicRatio {
+        axle: usize,
+        side: Side,
+        vehicle: Option<usize>,
+        ratio: f64,
+        level: Level,
+        limit: f64,
+    },
+}
+
+/// How urgent a wheel alarm is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum Level {
+    /// Inspect the wheel.
+    Warning,
+    /// Take the wheel out of service.
+    Alarm,
+}
+
+impl Level {
+    /// The level `value` reaches against `warning` and `alarm`, if any.
+    pub fn of(value: f64, warning: f64, alarm: f64) -> Option<(Level, f64)> {
+        if value > alarm {
+            Some((Level::Alarm, alarm))
+        } else if value > warning {
+            Some((Level::Warning, warning))
+        } else {
+            None
+        }
+    }
+}
+
+impl std::fmt::Display for Level {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Level::Warning => "warning",
+            Level::Alarm => "alarm",
+        })
+    }
 }
 
 /// What is wrong with a channel.
@@ -248,11 +315,78 @@ impl std::fmt::Display for Alarm {
             ),
             Alarm::NotWeighed { reason } => write!(f, "not weighed: {reason}"),
             Alarm::DetectorFault { fault } => write!(f, "wheel detector fault: {fault}"),
+            Alarm::WheelImpact {
+                axle,
+                side,
+                vehicle,
+                peak_kn,
+                level,
+                limit_kn,
+            } => write!(
+                f,
+                "{level}: axle {axle} {side}{} strikes {peak_kn:.0} kN (limit {limit_kn:.0} kN)",
+                in_vehicle(vehicle)
+            ),
+            Alarm::WheelDynamicRatio {
+                axle,
+                side,
+                vehicle,
+                ratio,
+                level,
+                limit,
+            } => write!(
+                f,
+                "{level}: axle {axle} {side}{} peaks at {ratio:.2} × its static load (limit {limit:.2})",
+                in_vehicle(vehicle)
+            ),
         }
     }
 }
 
 impl AlarmConfig {
+    /// The wheel alarms of a pass's wheel condition: peak force and dynamic ratio, each
+    /// at its warning or alarm level.
+    pub fn check_wheels(
+        &self,
+        report: &crate::station::wheels::WheelConditionReport,
+    ) -> Vec<Alarm> {
+        let mut out = Vec::new();
+        for w in &report.wheels {
+            let at = (w.axle, w.side, w.vehicle);
+            let peak = Level::of(
+                w.peak_kn,
+                self.wheel_impact_warning_kn,
+                self.wheel_impact_alarm_kn,
+            );
+            if let Some((level, limit_kn)) = peak {
+                out.push(Alarm::WheelImpact {
+                    axle: at.0,
+                    side: at.1,
+                    vehicle: at.2,
+                    peak_kn: w.peak_kn,
+                    level,
+                    limit_kn,
+                });
+            }
+            let ratio = Level::of(
+                w.dynamic_ratio,
+                self.dynamic_ratio_warning,
+                self.dynamic_ratio_alarm,
+            );
+            if let Some((level, limit)) = ratio {
+                out.push(Alarm::WheelDynamicRatio {
+                    axle: at.0,
+                    side: at.1,
+                    vehicle: at.2,
+                    ratio: w.dynamic_ratio,
+                    level,
+                    limit,
+                });
+            }
+        }
+        out
+    }
+
     /// The axle-load limit in force, t.
     pub fn axle_limit(&self) -> f64 {
         self.axle_limit_t

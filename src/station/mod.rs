@@ -17,3 +17,4 @@ pub mod ingest;
 pub mod passes;
 pub mod result;
 pub mod weigh;
+pub mod wheels;

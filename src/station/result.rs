@@ -81,6 +81,11 @@ pub struct PassResult {
     /// The channels' tracked sensitivities this pass updated.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub drift: Vec<crate::station::drift::DriftUpdate>,
+    /// Each wheel's dynamic force indicators, at a wheel-condition site
+    /// (`[wheel_forces] enabled`); the force histories are at
+    /// `GET /passes/{id}/wheel-forces`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wheel_condition: Option<crate::station::wheels::WheelConditionReport>,
     /// File name of the pass recording under the recordings directory (served at
     /// `GET /passes/{id}/recording`), written just after the result goes out; absent when it
     /// could not be written, or once expired.
@@ -112,6 +117,8 @@ impl Alarm {
             Alarm::GainDrift { .. } => "gain-drift",
             Alarm::NotWeighed { .. } => "not-weighed",
             Alarm::DetectorFault { .. } => "detector-fault",
+            Alarm::WheelImpact { .. } => "wheel-impact",
+            Alarm::WheelDynamicRatio { .. } => "wheel-dynamic-ratio",
         }
     }
 }

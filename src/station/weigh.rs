@@ -9,8 +9,11 @@ use super::drift::{self, DriftConfig, DriftUpdate, Sensitivities};
 use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
+use super::wheels::{report, WheelFlag};
 use crate::estimate::basis::BasisBank;
-use crate::estimate::detector::{weigh_checked, DetectorFault};
+use crate::estimate::detector::{weigh_checked_on, DetectorFault};
+use crate::estimate::fit::estimate_wheel_forces;
+use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use crate::estimate::{ChannelFit, EstimatorConfig};
 use crate::layout::LayoutSection;
 use crate::pass::PassRecording;
@@ -24,18 +27,28 @@ pub struct Weighing<'a> {
     pub estimator: &'a EstimatorConfig,
     pub alarms: &'a AlarmConfig,
     pub drift: &'a DriftConfig,
+    pub wheel_forces: &'a WheelForceSpec,
 }
 
-/// Weighs one closed pass: channel health, the estimate on the healthy points, alarms.
-/// Also gives each healthy channel's rows and fit (for the pass's plot) and the estimate's
-/// time, s.
+/// A weighed pass: its result, the estimate's time (s), each healthy channel's rows and
+/// fit (for the pass's plot), and every wheel's force history at a wheel-condition site.
+#[derive(Debug, Clone)]
+pub struct Weighed {
+    pub result: PassResult,
+    pub estimate_s: f64,
+    pub fits: Vec<ChannelFit>,
+    pub wheel_forces: Vec<WheelForceEstimate>,
+}
+
+/// Weighs one closed pass: channel health, the estimate on the healthy points, the
+/// wheels' condition where the site can show it, alarms.
 pub fn weigh_pass(
     config: &Weighing,
     bank: &BasisBank,
     p: &AssembledPass,
     closed_ns: u64,
     tracked: &Sensitivities,
-) -> (PassResult, f64, Vec<ChannelFit>) {
+) -> Weighed {
     let faults = channel_faults(p, config.alarms);
     let mut excluded: Vec<String> = faults.iter().map(|f| f.point.clone()).collect();
     excluded.sort();
@@ -58,6 +71,7 @@ pub fn weigh_pass(
     let started = Instant::now();
     let mut estimated: Option<PassRecording> = None;
     let mut fits = Vec::new();
+    let mut wheels: Option<(Vec<WheelForceEstimate>, Result<(), String>)> = None;
     let no_signal = p
         .flags
         .iter()
@@ -83,9 +97,12 @@ pub fn weigh_pass(
         if config.drift.enabled && config.drift.apply {
             drift::correct(rec.to_mut(), tracked);
         }
-        match weigh_checked(bank, &rec, config.estimator) {
-            Ok((e, f)) => {
+        match weigh_checked_on(bank, &rec, config.estimator) {
+            Ok((e, f, train)) => {
                 fits = f;
+                if config.wheel_forces.enabled {
+                    wheels = Some(wheel_forces(config, bank, &rec, train));
+                }
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
                     estimated = Some(rec.into_owned());
@@ -99,6 +116,18 @@ pub fn weigh_pass(
     if let Some(e) = &estimate {
         alarms.extend(config.alarms.check(e, &[]));
     }
+    let (histories, wheel_condition) = match (&estimate, wheels) {
+        (Some(e), Some((h, done))) => {
+            let zone = zone_m(&healthy, config.wheel_forces.margin_m);
+            let mut report = report(&h, e, &p.recording, zone, config.wheel_forces.turn_m);
+            if let Err(why) = done {
+                report.flags.push(WheelFlag::NotAssessed { reason: why });
+            }
+            alarms.extend(config.alarms.check_wheels(&report));
+            (h, Some(report))
+        }
+        _ => (Vec::new(), None),
+    };
     // Reference vehicles: the channels' sensitivities followed on a clean fit.
     let mut references = Vec::new();
     let mut updates: Vec<DriftUpdate> = Vec::new();
@@ -155,9 +184,43 @@ pub fn weigh_pass(
         alarms,
         references,
         drift: updates,
+        wheel_condition,
         ..unnamed
     };
-    (result, estimate_s, fits)
+    Weighed {
+        result,
+        estimate_s,
+        fits,
+        wheel_forces: histories,
+    }
+}
+
+/// Every wheel's force history on the axles the pass was weighed on (`train`), and
+/// whether the fit ran (a failure is said in the report, never a silent number).
+fn wheel_forces(
+    config: &Weighing,
+    bank: &BasisBank,
+    rec: &PassRecording,
+    train: crate::pass::TrainMessage,
+) -> (Vec<WheelForceEstimate>, Result<(), String>) {
+    let on = PassRecording {
+        train,
+        ..rec.clone()
+    };
+    match estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces) {
+        Ok((_, w)) => (w, Ok(())),
+        Err(e) => (Vec::new(), Err(e.to_string())),
+    }
+}
+
+/// The zone watched for impacts: the healthy points' span and `margin` either side, m.
+fn zone_m(points: &[f64], margin: f64) -> f64 {
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| {
+            (l.min(x), h.max(x))
+        });
+    (hi - lo).max(0.0) + 2.0 * margin
 }
 
 /// The result of a pass that could not be weighed at all.
@@ -182,6 +245,7 @@ pub fn unweighed(config: &Weighing, p: &AssembledPass, closed_ns: u64, why: Stri
         not_weighed: Some(why),
         references: Vec::new(),
         drift: Vec::new(),
+        wheel_condition: None,
         recording: Some(recording_file(&p.recording.pass_id)),
     }
 }

@@ -38,9 +38,10 @@ fn problem_wagons_raise_their_alarms_and_the_reference_wagon_none() {
     }
     let of = |v: usize| {
         alarms.iter().filter(move |a| match a {
-            Alarm::AxleOverload { vehicle, .. } | Alarm::WheelImbalance { vehicle, .. } => {
-                *vehicle == Some(v)
-            }
+            Alarm::AxleOverload { vehicle, .. }
+            | Alarm::WheelImbalance { vehicle, .. }
+            | Alarm::WheelImpact { vehicle, .. }
+            | Alarm::WheelDynamicRatio { vehicle, .. } => *vehicle == Some(v),
             Alarm::BogieImbalance { vehicle, .. } | Alarm::VehicleOverMass { vehicle, .. } => {
                 *vehicle == v
             }

@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
@@ -1242,9 +1242,16 @@ fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
         axles: Vec::new(),
         alarms: Vec::new(),
         result: format!(r#"{{"pass_id": "{id}", "recording": "{id}.mcap"}}"#),
+        // The force histories of a wheel-condition site, kept beside the result.
+        wheel_forces: (id == "demo-7").then(|| r#"[{"axle": 1}]"#.into()),
     };
     store.insert_pass(&row("demo-7")).unwrap();
     store.insert_pass(&row("demo-8")).unwrap();
+    assert_eq!(
+        store.wheel_forces("demo-7").unwrap().as_deref(),
+        Some(r#"[{"axle": 1}]"#)
+    );
+    assert_eq!(store.wheel_forces("demo-8").unwrap(), None);
     // Committed, not yet published, the recordings pending (not named in the list).
     let ids = |v: Vec<(String, String)>| v.into_iter().map(|(id, _)| id).collect::<Vec<_>>();
     assert_eq!(ids(store.unpublished().unwrap()), ["demo-7", "demo-8"]);
@@ -1574,4 +1581,179 @@ async fn in_a_browser(station: &Station, overloaded: &PassResult) {
         let png = std::fs::read(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
         assert_eq!(&png[1..4], b"PNG", "{}", file.display());
     }
+}
+
+/// The wheel-condition site of `config/wheel-condition.toml` (nine points, 10 kHz behind
+/// 1.5 kHz, wheel forces on), with the tests' short waits.
+fn wheel_condition_config() -> StationConfig {
+    let text = std::fs::read_to_string(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("config/wheel-condition.toml"),
+    )
+    .unwrap();
+    let mut c = StationConfig::from_layers(&[(&text, "config/wheel-condition.toml")], [])
+        .expect("the wheel-condition configuration");
+    let t = test_config();
+    (c.passes, c.station) = (t.passes, t.station);
+    c
+}
+
+/// A station asked for wheel condition on a chain that cannot show an impact refuses to
+/// start, naming the key; the shipped wheel-condition site is accepted.
+#[test]
+fn wheel_condition_on_a_weighing_chain_is_refused_by_name() {
+    let e = StationConfig::from_layers(&[("[wheel_forces]\nenabled = true\n", "site.toml")], [])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("wheel_forces.enabled")
+            && e.contains("cannot be assessed on a 1000 Hz chain behind a 20 Hz low-pass"),
+        "{e}"
+    );
+    let c = wheel_condition_config();
+    assert_eq!(c.layout.points.len(), 9);
+    assert_eq!(
+        (c.layout.sample_rate_hz, c.estimator.cutoff_hz),
+        (10_000.0, Some(1500.0))
+    );
+    let e = StationConfig::from_layers(
+        &[("[alarms]\ndynamic_ratio_alarm = 1.5\n", "site.toml")],
+        [],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("alarms.dynamic_ratio_alarm"), "{e}");
+}
+
+/// The demo's flat wagon (a 60 mm flat on axle 11 left, 98 kN static, 16 m/s) over the
+/// wheel-condition site with the Table 6 noise: the station fits every wheel's force,
+/// finds the flat wheel's impacts once a turn, raises its wheel alarm over Zenoh, stores
+/// and serves it, records the force histories, and the recording replays to the same
+/// wheel condition.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_same_result() {
+    use railwim::model::simulate::{simulate, SimulationSpec};
+    use railwim::model::vehicle::TrainSpec;
+    let mut config = wheel_condition_config();
+    // The estimator finds this flat's peak at 1.8–1.9 × static under the noise (2.0 noise-
+    // free); the shipped warning is 2.0 × static: this site warns at 1.5.
+    config.alarms.dynamic_ratio_warning = 1.5;
+    let train = TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    let spec = SimulationSpec {
+        speed: 16.0,
+        rate: config.layout.sample_rate_hz,
+        cutoff: config.estimator.cutoff_hz,
+        noise: Some(Default::default()),
+        seed: 1,
+        ..SimulationSpec::default()
+    };
+    let layout = config.layout().unwrap();
+    let mut pass = simulate(&train, &layout, &spec, &|_| {}).unwrap().recording;
+    pass.station = "demo".into();
+    let dir = tempfile::tempdir().unwrap();
+    let station = Station::start(config, dir.path()).await;
+    let client = station.client().await;
+    let alarms = client.declare_subscriber("wim/demo/alarm").await.unwrap();
+    let mut clock = 0;
+    let (r, _) = replay_and_wait(&client, &pass, ReplayOptions::default(), &mut clock).await;
+    let wc = r.wheel_condition.as_ref().expect("a wheel condition");
+    assert_eq!(wc.wheels.len(), 2 * r.estimate.as_ref().unwrap().axle_count);
+    let flat = wc
+        .wheels
+        .iter()
+        .find(|w| w.axle == 11 && w.side == Side::Left)
+        .unwrap();
+    println!(
+        "flat wheel: peak {:.1} kN, ratio {:.3}, impacts {:?}, repeat {:?}",
+        flat.peak_kn, flat.dynamic_ratio, flat.impacts, flat.repeat_m
+    );
+    let repeat = flat.repeat_m.expect("the impacts repeat once a turn");
+    assert!(
+        (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
+        "{repeat}"
+    );
+    for w in wc
+        .wheels
+        .iter()
+        .filter(|w| !(w.axle == 11 && w.side == Side::Left))
+    {
+        assert!(w.impacts.is_empty() && w.dynamic_ratio < 1.2, "{w:?}");
+    }
+    let wheel_alarms: Vec<&Alarm> = r
+        .alarms
+        .iter()
+        .filter(|a| matches!(a.kind(), "wheel-impact" | "wheel-dynamic-ratio"))
+        .collect();
+    assert!(
+        matches!(
+            wheel_alarms[..],
+            [Alarm::WheelDynamicRatio {
+                axle: 11,
+                side: Side::Left,
+                vehicle: Some(3),
+                level: railwim::station::alarms::Level::Warning,
+                ..
+            }]
+        ),
+        "{wheel_alarms:?}"
+    );
+    // Over Zenoh, once.
+    let mut heard = Vec::new();
+    while heard.len() < r.alarms.len() {
+        let s = tokio::time::timeout(WAIT, alarms.recv_async())
+            .await
+            .expect("alarm messages")
+            .unwrap();
+        let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
+        heard.push(v);
+    }
+    let wheel: Vec<&Value> = heard
+        .iter()
+        .filter(|v| v["alarm"] == "wheel-dynamic-ratio")
+        .collect();
+    assert_eq!(wheel.len(), 1, "{heard:?}");
+    assert_eq!(
+        (&wheel[0]["axle"], &wheel[0]["side"], &wheel[0]["level"]),
+        (
+            &Value::from(11),
+            &Value::from("left"),
+            &Value::from("warning")
+        )
+    );
+    // Stored and served: the alarm, the result's indicators, the histories, the count.
+    let (_, list) = station.get_json("/alarms").await;
+    assert!(list
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|a| a["alarm"] == "wheel-dynamic-ratio" && a["pass_id"] == r.pass_id.as_str()));
+    let (code, served) = station.get_json(&format!("/passes/{}", r.pass_id)).await;
+    assert_eq!(code, 200);
+    assert_eq!(served["wheel_condition"], serde_json::to_value(wc).unwrap());
+    let (code, forces) = station
+        .get_json(&format!("/passes/{}/wheel-forces", r.pass_id))
+        .await;
+    assert_eq!(code, 200);
+    let forces = forces.as_array().unwrap();
+    assert_eq!(forces.len(), wc.wheels.len());
+    assert!(forces
+        .iter()
+        .all(|f| f["forces_n"].as_array().is_some_and(|q| q.len() > 100)));
+    assert_eq!(
+        station
+            .metric("railwim_alarms_total", "wheel-dynamic-ratio")
+            .await,
+        1.0
+    );
+    // The recording holds the histories, and replays to the same wheel condition.
+    let bytes = station.recording(&r.pass_id).await;
+    let topics = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap().channel.topic.clone())
+        .collect::<std::collections::BTreeSet<_>>();
+    assert!(topics.contains("/wheel_forces"), "{topics:?}");
+    let again = read_pass_from_bytes(&bytes).unwrap();
+    let (r2, _) = replay_and_wait(&client, &again, ReplayOptions::default(), &mut clock).await;
+    assert_eq!(r2.wheel_condition, r.wheel_condition);
+    let _ = tokio::time::timeout(Duration::from_secs(2), client.close()).await;
+    station.stop().await;
 }

@@ -18,7 +18,8 @@
 //! - `/truth`: one ground-truth message, simulated passes only;
 //! - `/strain/<point>/<side>`: the channel's samples in batches, `seq` 0, 1, 2, ...;
 //! - `/result` and `/fit/<point>/<side>`: the station's result and each channel's fit,
-//!   station recordings only.
+//!   station recordings only; `/wheel_forces`: every wheel's force history, station
+//!   recordings at a wheel-condition site.
 //!
 //! `foxglove` makes the Foxglove layout that opens a recording ready to read.
 //!
@@ -54,6 +55,9 @@ pub const TRUTH_TOPIC: &str = "/truth";
 /// Topic of the station's result of the pass (station recordings only).
 pub const RESULT_TOPIC: &str = "/result";
 pub const RESULT_SCHEMA_NAME: &str = "railwim.PassResult";
+/// Topic of every wheel's force history (station recordings at a wheel-condition site).
+pub const WHEEL_FORCES_TOPIC: &str = "/wheel_forces";
+pub const WHEEL_FORCES_SCHEMA_NAME: &str = "railwim.WheelForces";
 /// Message encoding of every topic.
 pub const MESSAGE_ENCODING: &str = "json";
 /// Schema encoding of every schema.

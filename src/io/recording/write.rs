@@ -17,6 +17,7 @@ use super::schema::MessageSchema;
 use super::{
     strain_topic, RecordingError, DEFAULT_BATCH_SAMPLES, MESSAGE_ENCODING, PASS_TOPIC,
     RESULT_SCHEMA_NAME, RESULT_TOPIC, SCHEMA_ENCODING, STRAIN_UNIT, TRAIN_TOPIC, TRUTH_TOPIC,
+    WHEEL_FORCES_SCHEMA_NAME, WHEEL_FORCES_TOPIC,
 };
 use crate::pass::{PassRecording, StrainChannel};
 
@@ -29,6 +30,8 @@ pub struct ResultMessage {
     schema: Vec<u8>,
     time_ns: u64,
     fits: Vec<ChannelFitPayload>,
+    /// Every wheel's force history for `/wheel_forces`: its JSON and schema.
+    wheel_forces: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 impl ResultMessage {
@@ -44,7 +47,25 @@ impl ResultMessage {
             })?,
             time_ns,
             fits: Vec::new(),
+            wheel_forces: None,
         })
+    }
+
+    /// With every wheel's force history `forces`, one `/wheel_forces` message at the
+    /// result's time.
+    pub fn with_wheel_forces<F: Serialize + JsonSchema>(
+        mut self,
+        forces: &F,
+    ) -> Result<Self, RecordingError> {
+        let json = encode(WHEEL_FORCES_TOPIC, forces)?;
+        let schema = serde_json::to_vec(&schemars::schema_for!(F)).map_err(|source| {
+            RecordingError::Encode {
+                topic: WHEEL_FORCES_TOPIC.to_string(),
+                source,
+            }
+        })?;
+        self.wheel_forces = Some((json, schema));
+        Ok(self)
     }
 
     /// With each channel's fit, one `/fit/<point>/<side>` message each, logged at its
@@ -283,22 +304,29 @@ fn write_mcap<W: Write + Seek>(
         .map_err(mcap_err)?;
     }
     if let Some(r) = result {
-        let schema = w
-            .add_schema(RESULT_SCHEMA_NAME, SCHEMA_ENCODING, &r.schema)
+        let mut singles = vec![(RESULT_SCHEMA_NAME, &r.schema, RESULT_TOPIC, &r.json)];
+        if let Some((json, schema)) = &r.wheel_forces {
+            singles.push((WHEEL_FORCES_SCHEMA_NAME, schema, WHEEL_FORCES_TOPIC, json));
+        }
+        // The station's messages of the pass, one each, at the time the pass closed.
+        for (name, schema, topic, json) in singles {
+            let schema = w
+                .add_schema(name, SCHEMA_ENCODING, schema)
+                .map_err(mcap_err)?;
+            let chan = w
+                .add_channel(schema, topic, MESSAGE_ENCODING, &no_meta)
+                .map_err(mcap_err)?;
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: chan,
+                    sequence: 0,
+                    log_time: r.time_ns,
+                    publish_time: r.time_ns,
+                },
+                json,
+            )
             .map_err(mcap_err)?;
-        let chan = w
-            .add_channel(schema, RESULT_TOPIC, MESSAGE_ENCODING, &no_meta)
-            .map_err(mcap_err)?;
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: chan,
-                sequence: 0,
-                log_time: r.time_ns,
-                publish_time: r.time_ns,
-            },
-            &r.json,
-        )
-        .map_err(mcap_err)?;
+        }
     }
     w.finish().map_err(mcap_err)?;
     Ok(w.into_inner())

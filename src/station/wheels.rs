@@ -1,0 +1,191 @@
+//! The wheel condition of a weighed pass (#17): each wheel's indicators as the pass result
+//! carries them (peak force, dynamic ratio, RMS of the dynamic part, impacts and their
+//! repeat once a turn), made from the estimator's force histories, and what limits them:
+//! a zone shorter than a wheel's turn, a channel clipped at an impact.
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+use crate::estimate::wheel_force::WheelForceEstimate;
+use crate::estimate::PassEstimate;
+use crate::pass::{PassRecording, Side};
+
+/// The wheel condition of one pass (`wheel_condition` in the pass result).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct WheelConditionReport {
+    /// Track watched for impacts: the healthy points' span and the margin either side, m.
+    pub zone_m: f64,
+    /// What limits the assessment of the whole pass.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flags: Vec<WheelFlag>,
+    pub wheels: Vec<WheelCondition>,
+}
+
+/// One wheel's condition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct WheelCondition {
+    /// Axle, from 1 at the front.
+    pub axle: usize,
+    /// The train's side.
+    pub side: Side,
+    pub vehicle: Option<usize>,
+    /// The quasi-static wheel load (the weighing's), kN.
+    pub static_kn: f64,
+    /// The largest force over the points, as the site's chain passes it, kN.
+    pub peak_kn: f64,
+    /// Peak over static.
+    pub dynamic_ratio: f64,
+    /// RMS of the force less the static load, kN.
+    pub dynamic_rms_kn: f64,
+    /// The impacts found (peaks 20 % and 5 robust σ over the static load, 0.5 m apart).
+    pub impacts: Vec<ImpactSummary>,
+    /// Travel from the highest impact to the highest other one a turn away, m: the
+    /// wheel's circumference, as a flat strikes once a turn.
+    pub repeat_m: Option<f64>,
+    /// What limits this wheel's figures.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub flags: Vec<WheelFlag>,
+}
+
+/// One impact.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ImpactSummary {
+    /// The wheel's travel past the first measure point, m.
+    pub past_first_point_m: f64,
+    pub peak_kn: f64,
+}
+
+/// What limits a wheel-condition figure.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(tag = "flag", rename_all = "kebab-case")]
+pub enum WheelFlag {
+    /// The watched zone is shorter than a wheel's turn: a flat may strike outside it and
+    /// go unseen.
+    ZoneShorterThanTurn { zone_m: f64, turn_m: f64 },
+    /// A channel held its extreme value at the wheel's impact: the peak is a lower bound.
+    ImpactSaturated { point: String, rail: Side },
+    /// The force fit failed on this pass: no wheel figures, and why.
+    NotAssessed { reason: String },
+}
+
+/// Samples in a row at a channel's extreme value that make a clipped impact (the health
+/// check's `saturation_samples` flags a channel held far longer).
+pub const CLIPPED_SAMPLES: usize = 3;
+
+/// The report of a pass: `wheels` from the estimator, vehicles from `est`, the zone of
+/// length `zone_m` against a turn of `turn_m`, and each impact checked for clipping in
+/// the channels of `rec` at the points a wheel stands over.
+pub fn report(
+    wheels: &[WheelForceEstimate],
+    est: &PassEstimate,
+    rec: &PassRecording,
+    zone_m: f64,
+    turn_m: f64,
+) -> WheelConditionReport {
+    let mut flags = Vec::new();
+    if zone_m < turn_m {
+        flags.push(WheelFlag::ZoneShorterThanTurn { zone_m, turn_m });
+    }
+    let wheels = wheels
+        .iter()
+        .map(|w| WheelCondition {
+            axle: w.axle,
+            side: w.side,
+            vehicle: est.axles.get(w.axle - 1).and_then(|a| a.vehicle),
+            static_kn: w.static_n / 1e3,
+            peak_kn: w.peak_n / 1e3,
+            dynamic_ratio: w.dynamic_ratio,
+            dynamic_rms_kn: w.dynamic_rms_n / 1e3,
+            impacts: w
+                .impacts
+                .iter()
+                .map(|i| ImpactSummary {
+                    past_first_point_m: i.past_first_point_m,
+                    peak_kn: i.peak_n / 1e3,
+                })
+                .collect(),
+            repeat_m: w.repeat_m,
+            flags: clipped(w, rec),
+        })
+        .collect();
+    WheelConditionReport {
+        zone_m,
+        flags,
+        wheels,
+    }
+}
+
+/// The channels clipped at a wheel's impacts: of the rail the wheel runs on, at the
+/// point nearest it, over the 2 ms about the impact.
+fn clipped(w: &WheelForceEstimate, rec: &PassRecording) -> Vec<WheelFlag> {
+    let mut out: Vec<WheelFlag> = Vec::new();
+    let t0 = rec.train.first_axle_time_ns as i128;
+    let rail = if rec.train.direction == crate::pass::Direction::Up {
+        w.side
+    } else {
+        w.side.opposite()
+    };
+    let first = rec
+        .channels
+        .iter()
+        .map(|c| c.position_m)
+        .fold(f64::INFINITY, f64::min);
+    for imp in &w.impacts {
+        let at = first + imp.past_first_point_m;
+        let at = if rec.train.direction == crate::pass::Direction::Up {
+            at
+        } else {
+            rec.channels
+                .iter()
+                .map(|c| c.position_m)
+                .fold(f64::NEG_INFINITY, f64::max)
+                - imp.past_first_point_m
+        };
+        let Some(ch) = rec
+            .channels
+            .iter()
+            .filter(|c| c.side == rail)
+            .min_by(|a, b| {
+                (a.position_m - at)
+                    .abs()
+                    .total_cmp(&(b.position_m - at).abs())
+            })
+        else {
+            continue;
+        };
+        let t = t0 + (imp.time_s * 1e9) as i128 - ch.start_ns as i128;
+        let k = (t as f64 * 1e-9 * ch.sample_rate_hz).round();
+        let half = (1e-3 * ch.sample_rate_hz).ceil() as usize;
+        if k < 0.0 {
+            continue;
+        }
+        let k = k as usize;
+        let window = &ch.samples
+            [k.saturating_sub(half).min(ch.samples.len())..(k + half + 1).min(ch.samples.len())];
+        if held_at_extreme(window, &ch.samples) {
+            let flag = WheelFlag::ImpactSaturated {
+                point: ch.point.clone(),
+                rail,
+            };
+            if !out.contains(&flag) {
+                out.push(flag);
+            }
+        }
+    }
+    out
+}
+
+/// Whether `window` holds its channel's largest or smallest value for
+/// [`CLIPPED_SAMPLES`] samples in a row.
+fn held_at_extreme(window: &[f64], all: &[f64]) -> bool {
+    let (lo, hi) = all
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
+            (l.min(v), h.max(v))
+        });
+    [lo, hi].iter().any(|&x| {
+        window
+            .split(|&v| v != x)
+            .any(|run| run.len() >= CLIPPED_SAMPLES)
+    })
+}

@@ -17,7 +17,9 @@
 //! the sample rate (default 10000 Hz), `RAILWIM_BENCH_LAYOUT` the layout (default
 //! `nine-point`; `two-point` with 1000 Hz is the paper's validation station) and
 //! `RAILWIM_BENCH_TRAIN_EVERY_S` the time from one train's start to the next (default:
-//! 3 s after the previous pass). The soak of #12 is
+//! 3 s after the previous pass). `RAILWIM_BENCH_WHEELS=1` makes it a wheel-condition site
+//! (#17): a 1.5 kHz chain, every wheel's force fitted on each pass, and the demo's flat
+//! wagon as the train. The soak of #12 is
 //! `RAILWIM_BENCH_SECONDS=600 RAILWIM_BENCH_TRAIN_EVERY_S=20 cargo bench --bench station`.
 //! The station runs its default `max_pass_s` (600 s), so its history is the full size.
 
@@ -154,6 +156,11 @@ fn main() {
     config.basis.speed_min = 10.0;
     config.basis.speed_max = 20.0;
     config.basis.speeds = 11;
+    // A wheel-condition site: the wide-band chain, and every wheel's force on each pass.
+    let wheels = std::env::var("RAILWIM_BENCH_WHEELS").is_ok_and(|v| v == "1");
+    let cutoff = if wheels { 1500.0 } else { 20.0 };
+    config.estimator.cutoff_hz = Some(cutoff);
+    config.wheel_forces.enabled = wheels;
     let path = dir.path().join("station.toml");
     std::fs::write(&path, toml::to_string(&config).unwrap()).unwrap();
     let exe = env!("CARGO_BIN_EXE_railwim");
@@ -180,9 +187,12 @@ fn main() {
     );
 
     // The trains: the benchmark train at 15 m/s, simulated at `rate` with the Table 6
-    // disturbances and a 20 Hz measurement chain.
+    // disturbances and a 20 Hz measurement chain; at a wheel-condition site, the demo's
+    // flat wagon behind 1.5 kHz.
+    let name = if wheels { "flat-wagon" } else { "benchmark" };
     let train = TrainSpec::load(
-        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/trains/benchmark.toml"),
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join(format!("fixtures/trains/{name}.toml")),
     )
     .unwrap();
     let sim = simulate(
@@ -192,7 +202,7 @@ fn main() {
             station: "bench".into(),
             speed: 15.0,
             rate,
-            cutoff: Some(20.0),
+            cutoff: Some(cutoff),
             noise: Some(Disturbances::default()),
             ..SimulationSpec::default()
         },

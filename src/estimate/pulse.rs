@@ -39,13 +39,10 @@ impl PulseTable {
     /// hat's start, linear between the tabulated offsets; 0 beyond the reach.
     pub fn at(&self, point: usize, offset: f64, k: usize) -> f64 {
         let f = (offset + REACH_M) / OFFSET_STEP_M;
-        if f.is_nan() || f < 0.0 || k >= self.len {
+        if f.is_nan() || f < 0.0 || f >= (self.offsets - 1) as f64 || k >= self.len {
             return 0.0;
         }
         let j = f.floor() as usize;
-        if j + 1 >= self.offsets {
-            return 0.0;
-        }
         let w = f - j as f64;
         let t = &self.points[point];
         (1.0 - w) * t[j * self.len + k] + w * t[(j + 1) * self.len + k]

@@ -44,6 +44,16 @@ impl Spike {
         self.seen.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
     }
 
+    /// The largest of `seen` within `reach` samples of sample `b`.
+    pub fn peak_near(&self, b: usize, reach: usize) -> f64 {
+        let lo = b.saturating_sub(reach).saturating_sub(self.first_sample);
+        let hi = (b + reach + 1).saturating_sub(self.first_sample);
+        self.seen[lo.min(self.seen.len())..hi.min(self.seen.len())]
+            .iter()
+            .cloned()
+            .fold(f64::NEG_INFINITY, f64::max)
+    }
+
     /// Whether sample `b` is in the window.
     pub fn covers(&self, b: usize) -> bool {
         (self.first_sample..self.first_sample + self.seen.len()).contains(&b)
@@ -117,7 +127,9 @@ impl RailFit<'_> {
                 continue;
             }
             taken.push(k);
-            if let Some(refit) = self.refit(i, traj, (first + k) * self.m, alpha, spec)? {
+            // A refit the pulse answers cannot carry (no point within their reach, no
+            // rows) leaves the first fit there.
+            if let Ok(Some(refit)) = self.refit(i, traj, (first + k) * self.m, alpha, spec) {
                 out.push(refit);
             }
         }
@@ -197,6 +209,9 @@ impl RailFit<'_> {
             for c in 0..a {
                 n[(c, a)] = n[(a, c)];
             }
+        }
+        if rows == 0 || n.diagonal().iter().all(|&d| d <= 0.0) {
+            return Ok(None);
         }
         let gamma = smoothed(&n, &rhs, yy, (rows, self.noise_var), spec.spike_smoothing)?;
         // The force at every row of the span, and through the chain.

@@ -235,8 +235,13 @@ pub fn wheel_forces(
                 continue;
             };
             let knot = |t: f64| (t - start) * rate / m as f64;
+            // A wheel that left the zone before the first knot it has: none.
+            let last_knot = knot(t1).floor();
+            if last_knot < k0 as f64 {
+                continue;
+            }
             let lo = (knot(t0).ceil().max(k0 as f64) as usize).saturating_sub(k0);
-            let hi = ((knot(t1).floor() as usize + 1).saturating_sub(k0)).min(beta.len());
+            let hi = ((last_knot as usize + 1).saturating_sub(k0)).min(beta.len());
             if lo >= hi {
                 continue;
             }
@@ -284,11 +289,12 @@ pub fn wheel_forces(
             }
             w.dynamic_ratio = w.peak_n / w.static_n;
             (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
-            // An impact in a refitted window peaks where the chain's view of it does.
+            // An impact in a refitted window peaks where the chain's view of it does,
+            // within a knot of it (a window may hold a landing and its rebound).
             for imp in &mut w.impacts {
-                let b = ((imp.time_s - start) * rate).round() as usize;
+                let b = ((imp.time_s - start) * rate).round().max(0.0) as usize;
                 if let Some(sp) = spikes.iter().find(|sp| sp.covers(b)) {
-                    imp.peak_n = imp.peak_n.max(nf * sp.peak());
+                    imp.peak_n = imp.peak_n.max(nf * sp.peak_near(b, m));
                 }
             }
             out.push(w);
@@ -460,7 +466,37 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
+/// The settings' own bounds: positive, finite, knots no coarser than [`MAX_KNOT_S`] (a
+/// coarser history cannot show an impact, and an impact's refit over its knots would
+/// grow without bound), an impact's knots no coarser than the history's.
+pub fn check(spec: &WheelForceSpec) -> Result<(), EstimateError> {
+    check_positive(spec)?;
+    for (field, value) in [
+        ("knot_spacing_s", spec.knot_spacing_s),
+        ("spike_knot_spacing_s", spec.spike_knot_spacing_s),
+    ] {
+        if value > MAX_KNOT_S {
+            return Err(EstimateError::Setting {
+                field,
+                value,
+                why: "must be at most 5 ms: a coarser history cannot show an impact",
+            });
+        }
+    }
+    if spec.spike_knot_spacing_s > spec.knot_spacing_s {
+        return Err(EstimateError::Setting {
+            field: "spike_knot_spacing_s",
+            value: spec.spike_knot_spacing_s,
+            why: "must be at most knot_spacing_s",
+        });
+    }
+    Ok(())
+}
+
+/// The coarsest knots of a force history, s.
+pub const MAX_KNOT_S: f64 = 0.005;
+
+fn check_positive(spec: &WheelForceSpec) -> Result<(), EstimateError> {
     for (field, value) in [
         ("knot_spacing_s", spec.knot_spacing_s),
         ("smoothing", spec.smoothing),

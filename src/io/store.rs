@@ -316,6 +316,16 @@ impl Store {
         Ok(())
     }
 
+    /// Forgets pass `pass_id`'s force histories (expired with its recording; the
+    /// indicators stay in the result).
+    pub fn expire_wheel_forces(&self, pass_id: &str) -> Result<(), StoreError> {
+        self.conn.execute(
+            "DELETE FROM wheel_forces WHERE pass_seq = (SELECT seq FROM passes WHERE id = ?1)",
+            [pass_id],
+        )?;
+        Ok(())
+    }
+
     /// Every wheel's force history of pass `pass_id` as stored (JSON), if it has them.
     pub fn wheel_forces(&self, pass_id: &str) -> Result<Option<String>, StoreError> {
         Ok(self

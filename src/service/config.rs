@@ -314,6 +314,12 @@ impl StationConfig {
                 ));
             }
         }
+        crate::estimate::wheel_force::check(&self.wheel_forces).map_err(|e| match e {
+            crate::estimate::EstimateError::Setting { field, value, why } => {
+                invalid(&format!("wheel_forces.{field}"), format!("= {value} {why}"))
+            }
+            other => invalid("wheel_forces", other.to_string()),
+        })?;
         if self.wheel_forces.enabled {
             let (rate, cutoff) = (self.layout.sample_rate_hz, self.estimator.cutoff_hz);
             crate::estimate::wheel_force::assessable(rate, cutoff)

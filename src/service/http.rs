@@ -199,7 +199,7 @@ async fn wheel_forces(State(s): Station, Path(id): Path<String>) -> Result<Respo
         )
             .into_response()),
         Ok(None) => Err(ApiError::not_found(format!(
-            "pass {id} has no wheel forces (no such pass, or not a wheel-condition site)"
+            "pass {id} has no wheel forces (no such pass, not a wheel-condition site, a fit that failed, or expired with its recording)"
         ))),
         Err(e) => Err(ApiError::internal(e)),
     }
@@ -337,7 +337,7 @@ pub fn openapi_document() -> serde_json::Value {
                 "summary": "Every wheel's force history over the points, at a wheel-condition site (the pass result carries each wheel's indicators).",
                 "parameters": [id],
                 "responses": { "200": json_body(&forces, "Each wheel's force history."), "400": bad,
-                    "404": json_body(&error, "No such pass, or no wheel forces (not a wheel-condition site).") } } },
+                    "404": json_body(&error, "No such pass, or no wheel forces (not a wheel-condition site, a fit that failed, or expired with the recording).") } } },
             "/alarms": { "get": {
                 "summary": "Alarms, newest first.",
                 "parameters": [time_param("since", "From this time on"), limit],

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use super::error::ServiceError;
 use super::shared::Shared;
 use super::weigh::{publish, row};
-use crate::io::recording::read_result;
+use crate::io::recording::{read_result, read_wheel_forces};
 use crate::io::store::Store;
 use crate::station::result::{recording_file, PassResult};
 
@@ -113,9 +113,9 @@ fn adopt(store: &mut Store, path: &Path, id: &str) -> Result<(), String> {
     if result.pass_id != id {
         return Err(format!("it holds the result of pass {}", result.pass_id));
     }
-    store
-        .insert_pass(&row(&result))
-        .map_err(|e| e.to_string())?;
+    let mut row = row(&result);
+    row.wheel_forces = read_wheel_forces(path).map_err(|e| e.to_string())?;
+    store.insert_pass(&row).map_err(|e| e.to_string())?;
     store
         .recording_written(id, &recording_file(id))
         .map_err(|e| e.to_string())

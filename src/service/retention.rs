@@ -47,6 +47,7 @@ pub(super) async fn expire(shared: &Arc<Shared>) {
         .with_store(move |s| {
             for id in &ids {
                 s.set_recording(id, None)?;
+                s.expire_wheel_forces(id)?;
             }
             Ok(())
         })

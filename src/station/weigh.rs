@@ -71,7 +71,7 @@ pub fn weigh_pass(
     let started = Instant::now();
     let mut estimated: Option<PassRecording> = None;
     let mut fits = Vec::new();
-    let mut wheels: Option<(Vec<WheelForceEstimate>, Result<(), String>)> = None;
+    let mut wheels: Option<WheelFit> = None;
     let no_signal = p
         .flags
         .iter()
@@ -117,14 +117,15 @@ pub fn weigh_pass(
         alarms.extend(config.alarms.check(e, &[]));
     }
     let (histories, wheel_condition) = match (&estimate, wheels) {
-        (Some(e), Some((h, done))) => {
+        (Some(e), Some(fit)) => {
             let zone = zone_m(&healthy, config.wheel_forces.margin_m);
-            let mut report = report(&h, e, &p.recording, zone, config.wheel_forces.turn_m);
-            if let Err(why) = done {
+            let turn = config.wheel_forces.turn_m;
+            let mut report = report(&fit.wheels, e, &fit.on, zone, turn);
+            if let Err(why) = fit.done {
                 report.flags.push(WheelFlag::NotAssessed { reason: why });
             }
             alarms.extend(config.alarms.check_wheels(&report));
-            (h, Some(report))
+            (fit.wheels, Some(report))
         }
         _ => (Vec::new(), None),
     };
@@ -195,22 +196,33 @@ pub fn weigh_pass(
     }
 }
 
-/// Every wheel's force history on the axles the pass was weighed on (`train`), and
-/// whether the fit ran (a failure is said in the report, never a silent number).
+/// The wheels' force fit of a pass: the histories, whether the fit ran (a failure is
+/// said in the report, never a silent number), and the recording it ran on (the healthy
+/// points, with the axles the pass was weighed on: the times and points of its impacts).
+struct WheelFit {
+    wheels: Vec<WheelForceEstimate>,
+    done: Result<(), String>,
+    on: PassRecording,
+}
+
+/// Every wheel's force history on the healthy points of `rec` and the axles the pass was
+/// weighed on (`train`).
 fn wheel_forces(
     config: &Weighing,
     bank: &BasisBank,
     rec: &PassRecording,
     train: crate::pass::TrainMessage,
-) -> (Vec<WheelForceEstimate>, Result<(), String>) {
+) -> WheelFit {
     let on = PassRecording {
         train,
         ..rec.clone()
     };
-    match estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces) {
-        Ok((_, w)) => (w, Ok(())),
-        Err(e) => (Vec::new(), Err(e.to_string())),
-    }
+    let (wheels, done) =
+        match estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces) {
+            Ok((_, w)) => (w, Ok(())),
+            Err(e) => (Vec::new(), Err(e.to_string())),
+        };
+    WheelFit { wheels, done, on }
 }
 
 /// The zone watched for impacts: the healthy points' span and `margin` either side, m.

@@ -176,16 +176,76 @@ fn clipped(w: &WheelForceEstimate, rec: &PassRecording) -> Vec<WheelFlag> {
 }
 
 /// Whether `window` holds its channel's largest or smallest value for
-/// [`CLIPPED_SAMPLES`] samples in a row.
+/// [`CLIPPED_SAMPLES`] samples in a row, entered and left within it by steps of at least
+/// [`STEEP_COUNTS`] of the channel's resolution (its smallest non-zero step): a clipped
+/// impact arrives many counts per sample, where a quantised chain's smooth maximum creeps
+/// to its top a count at a time and may rest there, and a quiet baseline rests at its
+/// minimum.
 fn held_at_extreme(window: &[f64], all: &[f64]) -> bool {
     let (lo, hi) = all
         .iter()
+        .filter(|v| v.is_finite())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| {
             (l.min(v), h.max(v))
         });
+    let count = all
+        .windows(2)
+        .map(|w| (w[1] - w[0]).abs())
+        .filter(|d| *d > 0.0)
+        .fold(f64::INFINITY, f64::min);
+    let steep = |d: f64| d >= STEEP_COUNTS * count;
     [lo, hi].iter().any(|&x| {
-        window
-            .split(|&v| v != x)
-            .any(|run| run.len() >= CLIPPED_SAMPLES)
+        let mut k = 0;
+        while k < window.len() {
+            if window[k] != x {
+                k += 1;
+                continue;
+            }
+            let start = k;
+            while k < window.len() && window[k] == x {
+                k += 1;
+            }
+            let enter = start.checked_sub(1).map(|j| (x - window[j]).abs());
+            let leave = window.get(k).map(|v| (x - v).abs());
+            if k - start >= CLIPPED_SAMPLES && enter.is_some_and(steep) && leave.is_some_and(steep)
+            {
+                return true;
+            }
+        }
+        false
     })
+}
+
+/// A clipped run's entry and exit steps are at least this many of the channel's counts.
+pub const STEEP_COUNTS: f64 = 5.0;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A quantised chain (0.06 µε a count) over a smooth 300 µε peak, and an impact
+    /// clipped at the amplifier's range on it.
+    fn quantised(clip: Option<f64>) -> Vec<f64> {
+        (0..4000)
+            .map(|k| {
+                let t = (k as f64 - 2000.0) * 1e-4;
+                let mut v = 300.0 * (-(t / 0.025).powi(2)).exp();
+                if clip.is_some() {
+                    v += 400.0 * (-((t - 0.001) / 0.0005).powi(2)).exp();
+                }
+                let v = clip.map_or(v, |c| v.min(c));
+                (v / 0.06).round() * 0.06
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_clipped_impact_is_flagged_and_a_quantised_smooth_peak_is_not() {
+        let smooth = quantised(None);
+        assert!(!held_at_extreme(&smooth[1980..2020], &smooth));
+        let clipped = quantised(Some(500.0));
+        assert!(held_at_extreme(&clipped[1990..2030], &clipped));
+        // Away from the clipped impact, nothing.
+        assert!(!held_at_extreme(&clipped[100..140], &clipped));
+    }
 }

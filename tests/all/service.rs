@@ -1252,6 +1252,10 @@ fn the_store_is_the_outbox_and_reserves_the_pass_numbers() {
         Some(r#"[{"axle": 1}]"#)
     );
     assert_eq!(store.wheel_forces("demo-8").unwrap(), None);
+    // Expired with the recording.
+    store.expire_wheel_forces("demo-7").unwrap();
+    assert_eq!(store.wheel_forces("demo-7").unwrap(), None);
+
     // Committed, not yet published, the recordings pending (not named in the list).
     let ids = |v: Vec<(String, String)>| v.into_iter().map(|(id, _)| id).collect::<Vec<_>>();
     assert_eq!(ids(store.unpublished().unwrap()), ["demo-7", "demo-8"]);

@@ -40,7 +40,7 @@ pub use payload::{
     pass_header, strain_batches, train_payload, truth_payload, ChannelFitPayload, HeaderChannel,
     PassHeader, StrainBatch, TrainPayload, TruthPayload,
 };
-pub use read::{read_pass, read_pass_from_bytes, read_result};
+pub use read::{read_pass, read_pass_from_bytes, read_result, read_wheel_forces};
 pub use schema::{file_text as schema_file_text, MessageSchema};
 pub use write::{write_pass, write_pass_to, write_pass_with_result, ResultMessage, WriteOptions};
 

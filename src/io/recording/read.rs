@@ -12,7 +12,7 @@ use serde::Deserialize;
 use super::payload::{HeaderChannel, PassHeader, StrainBatchIn, TrainPayload, TruthPayload};
 use super::{
     strain_topic, RecordingError, FORMAT_VERSION, MESSAGE_ENCODING, PASS_TOPIC, RESULT_TOPIC,
-    TRAIN_TOPIC, TRUTH_TOPIC,
+    TRAIN_TOPIC, TRUTH_TOPIC, WHEEL_FORCES_TOPIC,
 };
 use crate::pass::{PassRecording, StrainChannel};
 
@@ -35,6 +35,35 @@ pub fn read_pass(path: &Path) -> Result<PassRecording, RecordingError> {
 
 /// The station's result in a recording's `/result` topic, if it has one.
 pub fn read_result<R: DeserializeOwned>(path: &Path) -> Result<Option<R>, RecordingError> {
+    let Some((data, file)) = topic_payload(path, RESULT_TOPIC)? else {
+        return Ok(None);
+    };
+    serde_json::from_slice(&data)
+        .map(Some)
+        .map_err(|source| RecordingError::MalformedJson {
+            file,
+            topic: RESULT_TOPIC.into(),
+            source,
+        })
+}
+
+/// The wheels' force histories in a station recording's `/wheel_forces` topic, as their
+/// JSON text, if it has them.
+pub fn read_wheel_forces(path: &Path) -> Result<Option<String>, RecordingError> {
+    let Some((data, file)) = topic_payload(path, WHEEL_FORCES_TOPIC)? else {
+        return Ok(None);
+    };
+    String::from_utf8(data)
+        .map(Some)
+        .map_err(|e| RecordingError::MalformedJson {
+            file,
+            topic: WHEEL_FORCES_TOPIC.into(),
+            source: serde::de::Error::custom(e),
+        })
+}
+
+/// The first message on `topic` in the recording at `path`, with the file's name.
+fn topic_payload(path: &Path, topic: &str) -> Result<Option<(Vec<u8>, String)>, RecordingError> {
     let bytes = std::fs::read(path).map_err(|source| RecordingError::Io {
         path: path.to_path_buf(),
         source,
@@ -49,14 +78,8 @@ pub fn read_result<R: DeserializeOwned>(path: &Path) -> Result<Option<R>, Record
             file: file.clone(),
             source,
         })?;
-        if m.channel.topic == RESULT_TOPIC {
-            return serde_json::from_slice(&m.data).map(Some).map_err(|source| {
-                RecordingError::MalformedJson {
-                    file,
-                    topic: RESULT_TOPIC.into(),
-                    source,
-                }
-            });
+        if m.channel.topic == topic {
+            return Ok(Some((m.data.to_vec(), file)));
         }
     }
     Ok(None)

@@ -98,6 +98,18 @@ pub fn assessable(rate: f64, cutoff_hz: Option<f64>) -> Result<(), String> {
     Ok(())
 }
 
+/// Makes the bank's pulse answers a site at `rate` behind `cutoff` will use, so that the
+/// first pass does not pay for them.
+pub fn prepare(
+    bank: &BasisBank,
+    rate: f64,
+    cutoff: Option<f64>,
+    spec: &WheelForceSpec,
+) -> Result<(), EstimateError> {
+    let fine = ((spec.spike_knot_spacing_s * rate).round() as usize).max(1);
+    pulse_table(bank, rate, cutoff, fine).map(|_| ())
+}
+
 /// One wheel's estimated force history.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WheelForceEstimate {

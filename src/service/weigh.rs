@@ -56,6 +56,7 @@ struct Weighed {
 
 /// Weighs, stores, publishes and records each closed pass in turn.
 pub(super) async fn run(shared: Arc<Shared>, bank: Arc<BasisBank>, mut rx: mpsc::Receiver<Closed>) {
+    prepare_wheel_forces(&shared, &bank).await;
     let mut waiting: VecDeque<Weighed> = VecDeque::new();
     let mut retry = tokio::time::interval(RETRY);
     retry.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -79,6 +80,28 @@ pub(super) async fn run(shared: Arc<Shared>, bank: Arc<BasisBank>, mut rx: mpsc:
             &w.result,
             "the station stopped before the store took it",
         );
+    }
+}
+
+/// At a wheel-condition site, the track's pulse answers for the site's chain, made before
+/// the first pass needs them (a failure is logged; each pass then says its own).
+async fn prepare_wheel_forces(shared: &Arc<Shared>, bank: &Arc<BasisBank>) {
+    let c = &shared.config;
+    if !c.wheel_forces.enabled {
+        return;
+    }
+    let (bk, rate, cutoff, spec) = (
+        bank.clone(),
+        c.layout.sample_rate_hz,
+        c.estimator.cutoff_hz,
+        c.wheel_forces,
+    );
+    let made = tokio::task::spawn_blocking(move || {
+        crate::estimate::wheel_force::prepare(&bk, rate, cutoff, &spec)
+    })
+    .await;
+    if let Ok(Err(e)) = made {
+        tracing::error!("the wheel forces' pulse answers: {e}");
     }
 }
 

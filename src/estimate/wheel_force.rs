@@ -64,6 +64,13 @@ pub struct WheelForceSpec {
     pub turn_m: f64,
 }
 
+impl WheelForceSpec {
+    /// Rows per knot of an impact's refit at `rate`: its pulse answers' half-width.
+    fn spike_rows(&self, rate: f64) -> usize {
+        ((self.spike_knot_spacing_s * rate).round() as usize).max(1)
+    }
+}
+
 impl Default for WheelForceSpec {
     fn default() -> Self {
         WheelForceSpec {
@@ -106,7 +113,7 @@ pub fn prepare(
     cutoff: Option<f64>,
     spec: &WheelForceSpec,
 ) -> Result<(), EstimateError> {
-    let fine = ((spec.spike_knot_spacing_s * rate).round() as usize).max(1);
+    let fine = spec.spike_rows(rate);
     pulse_table(bank, rate, cutoff, fine).map(|_| ())
 }
 
@@ -208,7 +215,7 @@ pub fn wheel_forces(
         fit_rail(&cols, &residual, m, spec).map(|(beta, noise)| (residual, beta, noise))
     };
     let (left, right) = rayon::join(|| fit(0), || fit(1));
-    let fine = ((spec.spike_knot_spacing_s * rate).round() as usize).max(1);
+    let fine = spec.spike_rows(rate);
     let table = pulse_table(bank, rate, cutoff, fine)?;
     let chain = chain_at(cutoff, rate)?;
     let dir = if up { 1.0 } else { -1.0 };

@@ -120,27 +120,19 @@ pub fn report(
 fn clipped(w: &WheelForceEstimate, rec: &PassRecording) -> Vec<WheelFlag> {
     let mut out: Vec<WheelFlag> = Vec::new();
     let t0 = rec.train.first_axle_time_ns as i128;
-    let rail = if rec.train.direction == crate::pass::Direction::Up {
-        w.side
+    // The point the wheel meets first, and which way it runs from there.
+    let positions = rec.channels.iter().map(|c| c.position_m);
+    let (rail, first, dir) = if rec.train.direction == crate::pass::Direction::Up {
+        (w.side, positions.fold(f64::INFINITY, f64::min), 1.0)
     } else {
-        w.side.opposite()
+        (
+            w.side.opposite(),
+            positions.fold(f64::NEG_INFINITY, f64::max),
+            -1.0,
+        )
     };
-    let first = rec
-        .channels
-        .iter()
-        .map(|c| c.position_m)
-        .fold(f64::INFINITY, f64::min);
     for imp in &w.impacts {
-        let at = first + imp.past_first_point_m;
-        let at = if rec.train.direction == crate::pass::Direction::Up {
-            at
-        } else {
-            rec.channels
-                .iter()
-                .map(|c| c.position_m)
-                .fold(f64::NEG_INFINITY, f64::max)
-                - imp.past_first_point_m
-        };
+        let at = first + dir * imp.past_first_point_m;
         let Some(ch) = rec
             .channels
             .iter()

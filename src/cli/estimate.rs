@@ -59,6 +59,11 @@ pub struct EstimateArgs {
     /// dynamic ratio and force history.
     #[arg(long, conflicts_with_all = ["axles_from_strain", "check_detector"])]
     wheel_forces: bool,
+    /// With --wheel-forces: the flat map to measure flats on (`[flat_map]` of the
+    /// configuration, on its track); built and written there when the file is missing or
+    /// was built for other settings (about 20 s on 2 cores).
+    #[arg(long, requires = "wheel_forces")]
+    flat_map: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -145,6 +150,10 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     } else if a.check_detector {
         weigh_checked(&bank, &pass, &config.estimator)
     } else if a.wheel_forces {
+        if let Some(path) = &a.flat_map {
+            let map = super::serve::flat_map_at(path, &config.flat_map, &bank.params)?;
+            bank.flats.set(std::sync::Arc::new(map));
+        }
         assessable(&pass, config.estimator.cutoff_hz)
             .with_context(|| format!("{}: no wheel forces", a.pass.display()))?;
         estimate_wheel_forces(&bank, &pass, &config.estimator, &WheelForceSpec::default()).map(

@@ -90,6 +90,42 @@ pub fn station_bank(
     Ok((bank, format!("{} (built at start)", path.display())))
 }
 
+/// A wheel-condition site's flat map, from the data directory when it matches the
+/// configuration, else built and kept there; set in `bank`.
+pub fn station_flat_map(config: &StationConfig, data_dir: &Path, bank: &BasisBank) -> Result<()> {
+    if !config.wheel_forces.enabled {
+        return Ok(());
+    }
+    let path = data_dir.join("flat.map");
+    let map = flat_map_at(&path, &config.flat_map, &config.basis)?;
+    bank.flats.set(std::sync::Arc::new(map));
+    Ok(())
+}
+
+/// The flat map at `path` when it matches `spec` on the bank's track, else built and
+/// written there.
+pub fn flat_map_at(
+    path: &Path,
+    spec: &crate::estimate::flat_map::FlatMapSpec,
+    basis: &crate::estimate::basis::BasisParams,
+) -> Result<crate::estimate::flat_map::FlatMap> {
+    use crate::estimate::flat_map::FlatMap;
+    match FlatMap::load(path, spec, &basis.track, &basis.mesh) {
+        Ok(map) => return Ok(map),
+        Err(e) if path.exists() => tracing::warn!("{e}; rebuilding it"),
+        Err(_) => tracing::info!(map = %path.display(), "no flat map yet; building it"),
+    }
+    let started = std::time::Instant::now();
+    let map = FlatMap::build(spec, &basis.track, &basis.mesh)?;
+    tracing::info!(
+        cells = spec.lengths_mm.len() * spec.speeds.len() * spec.static_loads_kn.len(),
+        seconds = started.elapsed().as_secs_f64(),
+        "flat map built"
+    );
+    map.save(path)?;
+    Ok(map)
+}
+
 /// Keeps the station's resident memory from creeping up over a long run: glibc raises its
 /// mmap threshold each time a large block is freed, after which the per-pass windows
 /// (tens of MB at 10 kHz) come from the heap arenas and stay resident once freed. A fixed
@@ -113,6 +149,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
     std::fs::create_dir_all(&data_dir)
         .with_context(|| format!("data directory {} (data.dir)", data_dir.display()))?;
     let (bank, bank_source) = station_bank(&config, &data_dir, a.bank.as_deref())?;
+    station_flat_map(&config, &data_dir, &bank)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

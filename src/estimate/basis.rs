@@ -153,6 +153,10 @@ pub struct BasisBank {
     /// The track's answers to force pulses, made as wheel-force fits need them.
     #[serde(skip)]
     pub pulses: super::pulse::PulseCache,
+    /// The flat map of a wheel-condition site, built or loaded beside the bank
+    /// ([`super::flat_map`]); the wheel-force fit measures flats with it.
+    #[serde(skip)]
+    pub flats: super::flat_map::FlatMapSlot,
 }
 
 /// Distance run before the first stored position, so that the start-up transient has
@@ -273,6 +277,7 @@ impl BasisBank {
             hash: parameter_hash(params, points),
             chain: ChainCache::default(),
             pulses: Default::default(),
+            flats: Default::default(),
         })
     }
 
@@ -295,6 +300,7 @@ impl BasisBank {
             hash,
             chain: ChainCache::default(),
             pulses: Default::default(),
+            flats: Default::default(),
         }
     }
 
@@ -608,6 +614,7 @@ impl BasisBank {
             hash: h.hash,
             chain: ChainCache::default(),
             pulses: Default::default(),
+            flats: Default::default(),
         })
     }
 

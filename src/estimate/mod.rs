@@ -19,6 +19,8 @@ pub mod chain;
 pub mod crosscheck;
 pub mod detector;
 pub mod fit;
+pub mod flat;
+pub mod flat_map;
 pub mod grouping;
 pub mod normal;
 pub mod paper;
@@ -100,6 +102,8 @@ pub enum EstimateError {
     Basis(#[from] BasisError),
     #[error("the track's answer to a force pulse: {0}")]
     Pulse(#[source] crate::model::ModelError),
+    #[error("the flat map: {why}")]
+    FlatMap { why: String },
 }
 
 /// Estimation method.
@@ -220,6 +224,7 @@ pub struct EstimationConfig {
     pub estimator: EstimatorConfig,
     pub basis: basis::BasisParams,
     pub wheel_forces: wheel_force::WheelForceSpec,
+    pub flat_map: flat_map::FlatMapSpec,
     /// A station layout's channel calibration (µε = gain · (raw − zero) per point and
     /// side), applied to a recording's samples by point id: a station's recordings hold
     /// the raw samples. Absent: the samples are µε already.

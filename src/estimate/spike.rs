@@ -14,6 +14,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::assembly::{Columns, PointSignal};
+use super::flat_map::FlatMap;
 use super::pulse::PulseTable;
 use super::trajectory::AxleTrajectory;
 use super::wheel_force::{most_smoothing, WheelForceSpec};
@@ -26,6 +27,10 @@ pub const SPIKE_BEFORE_S: f64 = 0.006;
 pub const SPIKE_AFTER_S: f64 = 0.010;
 /// Peaks of Q − static above this share of the static load are refitted...
 pub const SPIKE_SHARE: f64 = 0.1;
+/// With a flat map, peaks above this share of the static load are tried...
+pub const FLAT_SHARE: f64 = 0.03;
+/// ... that stand this many robust standard deviations (1.4826 × MAD) out of the history.
+pub const FLAT_SIGMAS: f64 = 4.0;
 /// ... the highest first, at most this many per wheel.
 pub const MAX_SPIKES: usize = 4;
 
@@ -36,6 +41,8 @@ pub struct Spike {
     pub first_sample: usize,
     /// Q / N_f at each sample of the window, through the chain.
     pub seen: Vec<f64>,
+    /// The flat the window's impact fits, where the flat map explains it.
+    pub flat: Option<super::flat::FlatFit>,
 }
 
 impl Spike {
@@ -60,6 +67,18 @@ impl Spike {
     }
 }
 
+/// The normal equations of one wheel's force on the fine knots of a window: N·γ = rhs
+/// over `rows` rows of Σy² = `yy`, knot `qa` first (knot q at row q·fine), the force
+/// replaced over rows `span`.
+pub(super) struct Window {
+    pub n: DMatrix<f64>,
+    pub rhs: DVector<f64>,
+    pub yy: f64,
+    pub rows: usize,
+    pub qa: usize,
+    pub span: std::ops::RangeInclusive<usize>,
+}
+
 /// One rail's first fit: what the refit of a spike needs.
 pub(super) struct RailFit<'a> {
     pub signals: &'a [PointSignal<'a>],
@@ -82,6 +101,8 @@ pub(super) struct RailFit<'a> {
     pub dir: f64,
     /// The fictitious load N_f, N.
     pub nf: f64,
+    /// The flat map, where the site has one.
+    pub map: Option<&'a FlatMap>,
 }
 
 impl RailFit<'_> {
@@ -106,9 +127,17 @@ impl RailFit<'_> {
             inside.start.max(1),
             inside.end.min(forces.len().saturating_sub(1)),
         );
+        // With a flat map, fainter peaks are tried too: a flat's strike is told from the
+        // noise by the map's fit, not by its height in the smoothed history.
+        let level = match self.map {
+            Some(_) => {
+                (FLAT_SHARE * static_n).max(FLAT_SIGMAS * robust_sigma(&forces[lo..hi], static_n))
+            }
+            None => SPIKE_SHARE * static_n,
+        };
         let mut peaks: Vec<usize> = (lo..hi)
             .filter(|&k| {
-                forces[k] - static_n > SPIKE_SHARE * static_n
+                forces[k] - static_n > level
                     && forces[k] >= forces[k - 1]
                     && forces[k] >= forces[k + 1]
             })
@@ -129,8 +158,11 @@ impl RailFit<'_> {
             taken.push(k);
             // A refit the pulse answers cannot carry (no point within their reach, no
             // rows) leaves the first fit there.
-            if let Ok(Some(refit)) = self.refit(i, traj, (first + k) * self.m, alpha, spec) {
-                out.push(refit);
+            let row = (first + k) * self.m;
+            if let Ok(Some(refit)) = self.refit(i, traj, row, alpha, spec) {
+                // Where the flat map explains the impact, its force stands for the window.
+                let flat = self.map.and_then(|map| self.flat(i, traj, row, alpha, map));
+                out.push(flat.unwrap_or(refit));
             }
         }
         Ok(out)
@@ -155,16 +187,62 @@ impl RailFit<'_> {
         alpha: f64,
         spec: &WheelForceSpec,
     ) -> Result<Option<Spike>, EstimateError> {
-        let Some((k0, own)) = &self.beta[i] else {
+        let (before, after) = self.reach();
+        let Some(w) = self.window(i, traj, peak, before, after) else {
             return Ok(None);
         };
+        let gamma = smoothed(
+            &w.n,
+            &w.rhs,
+            w.yy,
+            (w.rows, self.noise_var),
+            spec.spike_smoothing,
+        )?;
+        let fine = self.fine;
+        let at = |q: usize| q.checked_sub(w.qa).and_then(|k| gamma.get(k)).copied();
+        Ok(Some(self.seen(w.span.clone(), |b| {
+            let (q, f) = (b / fine, (b % fine) as f64 / fine as f64);
+            alpha + (1.0 - f) * at(q).unwrap_or(0.0) + f * at(q + 1).unwrap_or(0.0)
+        })))
+    }
+
+    /// A force over rows `span` (in N_f, by row) as the site's chain passes it.
+    pub(super) fn seen(
+        &self,
+        span: std::ops::RangeInclusive<usize>,
+        force: impl Fn(usize) -> f64,
+    ) -> Spike {
+        let first_sample = *span.start();
+        let mut seen: Vec<f64> = span.map(force).collect();
+        if let Some(chain) = self.chain {
+            chain.apply_in_place(&mut seen, FilterStart::SteadyState);
+        }
+        Spike {
+            first_sample,
+            seen,
+            flat: None,
+        }
+    }
+
+    /// The normal equations of axle `i`'s force from `before` rows before row `peak` to
+    /// `after` rows after it on knots every `fine` rows of the pulse answers, on the rows
+    /// less every other load's first fit and this axle's outside the window. None where
+    /// no point's answers reach the window.
+    pub(super) fn window(
+        &self,
+        i: usize,
+        traj: &AxleTrajectory,
+        peak: usize,
+        before: usize,
+        after: usize,
+    ) -> Option<Window> {
+        let (k0, own) = self.beta[i].as_ref()?;
         let (m, fine) = (self.m, self.fine);
-        let (before, after) = self.reach();
         // The first fit's knots given up, and the fine knots over their hats' span.
         let ja = peak.saturating_sub(before).div_ceil(m).max(*k0).max(1);
         let jb = ((peak + after) / m).min(k0 + own.len() - 1);
         if ja > jb {
-            return Ok(None);
+            return None;
         }
         let (span_lo, span_hi) = ((ja - 1) * m, (jb + 1) * m);
         let (qa, qb) = ((span_lo / fine).max(1), span_hi.div_ceil(fine));
@@ -211,24 +289,16 @@ impl RailFit<'_> {
             }
         }
         if rows == 0 || n.diagonal().iter().all(|&d| d <= 0.0) {
-            return Ok(None);
+            return None;
         }
-        let gamma = smoothed(&n, &rhs, yy, (rows, self.noise_var), spec.spike_smoothing)?;
-        // The force at every row of the span, and through the chain.
-        let mut seen: Vec<f64> = (span_lo..=span_hi)
-            .map(|b| {
-                let (q, f) = (b / fine, (b % fine) as f64 / fine as f64);
-                let at = |q: usize| q.checked_sub(qa).and_then(|k| gamma.get(k)).copied();
-                alpha + (1.0 - f) * at(q).unwrap_or(0.0) + f * at(q + 1).unwrap_or(0.0)
-            })
-            .collect();
-        if let Some(chain) = self.chain {
-            chain.apply_in_place(&mut seen, FilterStart::SteadyState);
-        }
-        Ok(Some(Spike {
-            first_sample: span_lo,
-            seen,
-        }))
+        Some(Window {
+            n,
+            rhs,
+            yy,
+            rows,
+            qa,
+            span: span_lo..=span_hi,
+        })
     }
 
     /// The first fit's strain at row `b` of point `p`, less axle `skip`'s knots `window`.
@@ -261,6 +331,13 @@ impl RailFit<'_> {
         }
         sum
     }
+}
+
+/// The robust standard deviation (1.4826 × MAD) of `forces` about `centre`.
+fn robust_sigma(forces: &[f64], centre: f64) -> f64 {
+    let mut dev: Vec<f64> = forces.iter().map(|q| (q - centre).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    1.4826 * dev.get(dev.len() / 2).copied().unwrap_or(0.0)
 }
 
 /// The knot values of the normal equations `n`·γ = `rhs` (data Σy² = `yy` over `rows`

@@ -146,6 +146,60 @@ pub struct WheelForceEstimate {
     /// (1.9 to 4.4 m: wheels of 0.3–0.7 m radius), m: the wheel's circumference, as a
     /// flat strikes once a turn.
     pub repeat_m: Option<f64>,
+    /// The flat its impacts fit on the site's flat map, where it has one and a flat
+    /// explains them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flat: Option<FlatEstimate>,
+}
+
+/// A wheel's flat, as the flat map measures it from its impacts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct FlatEstimate {
+    /// The flat's length, mm.
+    pub length_mm: f64,
+    /// Its standard uncertainty, mm.
+    pub length_u_mm: f64,
+    /// The impacts it was measured on.
+    pub impacts: usize,
+    /// Whether the wheel's speed or static load lay outside the map's grid (its nearest
+    /// edge was taken).
+    pub outside_map: bool,
+}
+
+impl FlatEstimate {
+    /// The flats of a wheel's refitted impacts, combined by their uncertainties (widened
+    /// by their scatter where it exceeds them), with the map's own added.
+    fn of(spikes: &[super::spike::Spike]) -> Option<FlatEstimate> {
+        let fits: Vec<_> = spikes.iter().filter_map(|s| s.flat).collect();
+        if fits.is_empty() {
+            return None;
+        }
+        let w: Vec<f64> = fits
+            .iter()
+            .map(|f| 1.0 / f.length_u_m.max(1e-6).powi(2))
+            .collect();
+        let sw: f64 = w.iter().sum();
+        let mean = fits
+            .iter()
+            .zip(&w)
+            .map(|(f, w)| w * f.length_m)
+            .sum::<f64>()
+            / sw;
+        let chi2: f64 = fits
+            .iter()
+            .zip(&w)
+            .map(|(f, w)| w * (f.length_m - mean).powi(2))
+            .sum();
+        let dof = (fits.len() - 1).max(1) as f64;
+        let noise_u2 = (chi2 / dof).max(1.0) / sw;
+        let u = (noise_u2 + super::flat::MODEL_U_M.powi(2)).sqrt();
+        Some(FlatEstimate {
+            length_mm: mean * 1e3,
+            length_u_mm: u * 1e3,
+            impacts: fits.len(),
+            outside_map: fits.iter().any(|f| f.outside_map),
+        })
+    }
 }
 
 /// One impact of a wheel on the rail.
@@ -219,6 +273,7 @@ pub fn wheel_forces(
     let table = pulse_table(bank, rate, cutoff, fine)?;
     let chain = chain_at(cutoff, rate)?;
     let dir = if up { 1.0 } else { -1.0 };
+    let map = bank.flats.get();
     let mut out = Vec::new();
     for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
         let rail = RailFit {
@@ -233,6 +288,7 @@ pub fn wheel_forces(
             chain: chain.as_ref(),
             dir,
             nf,
+            map: map.as_deref(),
         };
         // Track rail r carries the train's left wheels running up, its right ones down.
         let side = if (r == 0) == up {
@@ -308,6 +364,7 @@ pub fn wheel_forces(
             }
             w.dynamic_ratio = w.peak_n / w.static_n;
             (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
+            w.flat = FlatEstimate::of(&spikes);
             // An impact in a refitted window peaks where the chain's view of it does,
             // within a knot of it (a window may hold a landing and its rebound).
             for imp in &mut w.impacts {
@@ -348,6 +405,7 @@ fn indicators(
         dynamic_rms_n,
         impacts: Vec::new(),
         repeat_m: None,
+        flat: None,
     }
 }
 

@@ -17,6 +17,7 @@ pub use crate::config::ConfigError;
 use crate::config::Layers;
 use crate::estimate::basis::BasisParams;
 use crate::estimate::calibrate::CalibrationRecord;
+use crate::estimate::flat_map::FlatMapSpec;
 use crate::estimate::wheel_force::WheelForceSpec;
 use crate::estimate::{EstimationConfig, EstimatorConfig};
 use crate::layout::{Layout, LayoutSection};
@@ -47,6 +48,7 @@ pub struct StationConfig {
     pub demo: DemoSection,
     pub drift: DriftConfig,
     pub wheel_forces: WheelForceSpec,
+    pub flat_map: FlatMapSpec,
     /// What `railwim calibrate` fitted, when and on which passes (present in the
     /// fragment it writes; the fitted values themselves are in their own sections).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -160,6 +162,7 @@ impl Default for StationConfig {
             demo: DemoSection::default(),
             drift: DriftConfig::default(),
             wheel_forces: WheelForceSpec::default(),
+            flat_map: FlatMapSpec::default(),
             calibration: None,
         }
     }
@@ -290,6 +293,14 @@ impl StationConfig {
                 "alarms.dynamic_ratio_alarm",
                 self.alarms.dynamic_ratio_alarm,
             ),
+            (
+                "alarms.flat_length_warning_mm",
+                self.alarms.flat_length_warning_mm,
+            ),
+            (
+                "alarms.flat_length_alarm_mm",
+                self.alarms.flat_length_alarm_mm,
+            ),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(invalid(key, format!("= {v} must be positive")));
@@ -305,6 +316,11 @@ impl StationConfig {
                 "alarms.dynamic_ratio_alarm",
                 self.alarms.dynamic_ratio_warning,
                 self.alarms.dynamic_ratio_alarm,
+            ),
+            (
+                "alarms.flat_length_alarm_mm",
+                self.alarms.flat_length_warning_mm,
+                self.alarms.flat_length_alarm_mm,
             ),
         ] {
             if alarm < warning {
@@ -325,6 +341,9 @@ impl StationConfig {
             crate::estimate::wheel_force::assessable(rate, cutoff)
                 .map_err(|why| invalid("wheel_forces.enabled", format!("= true, but {why}")))?;
         }
+        self.flat_map
+            .check()
+            .map_err(|(field, why)| invalid(&format!("flat_map.{field}"), why))?;
         self.drift
             .validate()
             .map_err(|(key, message)| invalid(&key, message))?;

@@ -72,6 +72,11 @@ pub struct AlarmConfig {
     pub dynamic_ratio_warning: f64,
     /// ... and an alarm (2.5 × static, above FRA's 90 kips on that wheel).
     pub dynamic_ratio_alarm: f64,
+    /// A flat measured this long on the site's flat map raises a warning, mm (two
+    /// thirds of the removal limit: plan the wheel's turning) ...
+    pub flat_length_warning_mm: f64,
+    /// ... and an alarm, mm (Trafikverket's removal limit, 60 mm).
+    pub flat_length_alarm_mm: f64,
 }
 
 impl Default for AlarmConfig {
@@ -88,6 +93,8 @@ impl Default for AlarmConfig {
             wheel_impact_alarm_kn: 400.0,
             dynamic_ratio_warning: 2.0,
             dynamic_ratio_alarm: 2.5,
+            flat_length_warning_mm: 40.0,
+            flat_length_alarm_mm: 60.0,
         }
     }
 }
@@ -168,6 +175,17 @@ pub enum Alarm {
         ratio: f64,
         level: Level,
         limit: f64,
+    },
+    /// A wheel flat longer than the level (`flat_length_warning_mm`,
+    /// `flat_length_alarm_mm`), as the flat map measures it, with its uncertainty.
+    WheelFlat {
+        axle: usize,
+        side: Side,
+        vehicle: Option<usize>,
+        length_mm: f64,
+        length_u_mm: f64,
+        level: Level,
+        limit_mm: f64,
     },
 }
 
@@ -339,13 +357,26 @@ impl std::fmt::Display for Alarm {
                 "{level}: axle {axle} {side}{} peaks at {ratio:.2} × its static load (limit {limit:.2})",
                 in_vehicle(vehicle)
             ),
+            Alarm::WheelFlat {
+                axle,
+                side,
+                vehicle,
+                length_mm,
+                length_u_mm,
+                level,
+                limit_mm,
+            } => write!(
+                f,
+                "{level}: axle {axle} {side}{} has a flat of {length_mm:.0} ± {length_u_mm:.0} mm (limit {limit_mm:.0} mm)",
+                in_vehicle(vehicle)
+            ),
         }
     }
 }
 
 impl AlarmConfig {
-    /// The wheel alarms of a pass's wheel condition: peak force and dynamic ratio, each
-    /// at its warning or alarm level.
+    /// The wheel alarms of a pass's wheel condition: peak force, dynamic ratio and flat
+    /// length, each at its warning or alarm level.
     pub fn check_wheels(
         &self,
         report: &crate::station::wheels::WheelConditionReport,
@@ -381,6 +412,25 @@ impl AlarmConfig {
                     ratio: w.dynamic_ratio,
                     level,
                     limit,
+                });
+            }
+            let flat = w.flat.and_then(|f| {
+                Level::of(
+                    f.length_mm,
+                    self.flat_length_warning_mm,
+                    self.flat_length_alarm_mm,
+                )
+                .map(|l| (f, l))
+            });
+            if let Some((f, (level, limit_mm))) = flat {
+                out.push(Alarm::WheelFlat {
+                    axle: at.0,
+                    side: at.1,
+                    vehicle: at.2,
+                    length_mm: f.length_mm,
+                    length_u_mm: f.length_u_mm,
+                    level,
+                    limit_mm,
                 });
             }
         }

@@ -119,6 +119,7 @@ impl Alarm {
             Alarm::DetectorFault { .. } => "detector-fault",
             Alarm::WheelImpact { .. } => "wheel-impact",
             Alarm::WheelDynamicRatio { .. } => "wheel-dynamic-ratio",
+            Alarm::WheelFlat { .. } => "wheel-flat",
         }
     }
 }

@@ -42,6 +42,9 @@ pub struct WheelCondition {
     /// Travel from the highest impact to the highest other one a turn away, m: the
     /// wheel's circumference, as a flat strikes once a turn.
     pub repeat_m: Option<f64>,
+    /// The flat its impacts fit on the site's flat map, with its uncertainty.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flat: Option<crate::estimate::wheel_force::FlatEstimate>,
     /// What limits this wheel's figures.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flags: Vec<WheelFlag>,
@@ -105,6 +108,7 @@ pub fn report(
                 })
                 .collect(),
             repeat_m: w.repeat_m,
+            flat: w.flat,
             flags: clipped(w, rec),
         })
         .collect();

@@ -41,7 +41,8 @@ fn problem_wagons_raise_their_alarms_and_the_reference_wagon_none() {
             Alarm::AxleOverload { vehicle, .. }
             | Alarm::WheelImbalance { vehicle, .. }
             | Alarm::WheelImpact { vehicle, .. }
-            | Alarm::WheelDynamicRatio { vehicle, .. } => *vehicle == Some(v),
+            | Alarm::WheelDynamicRatio { vehicle, .. }
+            | Alarm::WheelFlat { vehicle, .. } => *vehicle == Some(v),
             Alarm::BogieImbalance { vehicle, .. } | Alarm::VehicleOverMass { vehicle, .. } => {
                 *vehicle == v
             }

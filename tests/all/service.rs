@@ -1638,8 +1638,8 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
     use railwim::model::simulate::{simulate, SimulationSpec};
     use railwim::model::vehicle::TrainSpec;
     let mut config = wheel_condition_config();
-    // The estimator finds this flat's peak at 1.8–1.9 × static under the noise (2.0 noise-
-    // free); the shipped warning is 2.0 × static: this site warns at 1.5.
+    // On the flat map this flat peaks at about 2.0 × static, on the shipped warning: this
+    // site warns at 1.5, so that the test does not hang on the last percent.
     config.alarms.dynamic_ratio_warning = 1.5;
     let train = TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
     let spec = SimulationSpec {
@@ -1654,7 +1654,11 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
     let mut pass = simulate(&train, &layout, &spec, &|_| {}).unwrap().recording;
     pass.station = "demo".into();
     let dir = tempfile::tempdir().unwrap();
-    let station = Station::start(config, dir.path()).await;
+    // The station's bank with the site's flat map (of the test's grid).
+    let bank = bank_10_40().clone();
+    bank.flats.set(crate::wheel_force::flat_map());
+    let station =
+        Station::start_with(config, dir.path(), Arc::new(bank), "test bank, flat map").await;
     let client = station.client().await;
     let alarms = client.declare_subscriber("wim/demo/alarm").await.unwrap();
     let mut clock = 0;
@@ -1667,9 +1671,11 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
         .find(|w| w.axle == 11 && w.side == Side::Left)
         .unwrap();
     println!(
-        "flat wheel: peak {:.1} kN, ratio {:.3}, impacts {:?}, repeat {:?}",
-        flat.peak_kn, flat.dynamic_ratio, flat.impacts, flat.repeat_m
+        "flat wheel: peak {:.1} kN, ratio {:.3}, impacts {:?}, repeat {:?}, flat {:?}",
+        flat.peak_kn, flat.dynamic_ratio, flat.impacts, flat.repeat_m, flat.flat
     );
+    let measured = flat.flat.expect("the flat measured on the map");
+    assert!((measured.length_mm - 60.0).abs() < 5.0, "{measured:?}");
     let repeat = flat.repeat_m.expect("the impacts repeat once a turn");
     assert!(
         (repeat - std::f64::consts::TAU * 0.46).abs() < 0.05,
@@ -1685,8 +1691,19 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
     let wheel_alarms: Vec<&Alarm> = r
         .alarms
         .iter()
-        .filter(|a| matches!(a.kind(), "wheel-impact" | "wheel-dynamic-ratio"))
+        .filter(|a| {
+            matches!(
+                a.kind(),
+                "wheel-impact" | "wheel-dynamic-ratio" | "wheel-flat"
+            )
+        })
         .collect();
+    // At the shipped flat levels (40 mm warning, 60 mm alarm), by the length measured.
+    let (flat_level, flat_limit) = if measured.length_mm >= 60.0 {
+        (railwim::station::alarms::Level::Alarm, 60.0)
+    } else {
+        (railwim::station::alarms::Level::Warning, 40.0)
+    };
     assert!(
         matches!(
             wheel_alarms[..],
@@ -1696,7 +1713,14 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
                 vehicle: Some(3),
                 level: railwim::station::alarms::Level::Warning,
                 ..
-            }]
+            }, Alarm::WheelFlat {
+                axle: 11,
+                side: Side::Left,
+                vehicle: Some(3),
+                level,
+                limit_mm,
+                ..
+            }] if *level == flat_level && *limit_mm == flat_limit
         ),
         "{wheel_alarms:?}"
     );
@@ -1710,6 +1734,19 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
         let v: Value = serde_json::from_slice(&s.payload().to_bytes()).unwrap();
         heard.push(v);
     }
+    let flats: Vec<&Value> = heard
+        .iter()
+        .filter(|v| v["alarm"] == "wheel-flat")
+        .collect();
+    assert_eq!(flats.len(), 1, "{heard:?}");
+    assert_eq!(
+        (&flats[0]["axle"], &flats[0]["side"], &flats[0]["length_mm"]),
+        (
+            &Value::from(11),
+            &Value::from("left"),
+            &Value::from(measured.length_mm)
+        )
+    );
     let wheel: Vec<&Value> = heard
         .iter()
         .filter(|v| v["alarm"] == "wheel-dynamic-ratio")
@@ -1746,6 +1783,10 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
         station
             .metric("railwim_alarms_total", "wheel-dynamic-ratio")
             .await,
+        1.0
+    );
+    assert_eq!(
+        station.metric("railwim_alarms_total", "wheel-flat").await,
         1.0
     );
     // The recording holds the histories, and replays to the same wheel condition.

@@ -7,6 +7,7 @@
 use std::sync::OnceLock;
 
 use railwim::estimate::fit::{estimate, estimate_wheel_forces};
+use railwim::estimate::flat_map::{FlatMap, FlatMapSpec};
 use railwim::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use railwim::estimate::EstimatorConfig;
 use railwim::model::measurement::{Butterworth2, FilterStart};
@@ -408,4 +409,91 @@ fn the_pulse_answers_of_a_rolling_load_sum_to_its_elementary_function() {
     println!("largest difference {worst:.3} µε against a peak of {peak:.3} µε");
     // Measured: 1.13 µε against 146.2 µε (0.78 %).
     assert!(worst < 0.02 * peak, "{worst} µε against {peak} µε");
+}
+
+/// A flat map over the speeds and loads of the flat-wagon tests (the shipped grid's
+/// lengths at 10 mm, its speeds from 12.5 to 22.5 m/s, loaded wheels), on the test
+/// bank's track: 75 runs of the model.
+pub fn flat_map() -> std::sync::Arc<FlatMap> {
+    static MAP: OnceLock<std::sync::Arc<FlatMap>> = OnceLock::new();
+    MAP.get_or_init(|| {
+        let spec = FlatMapSpec {
+            lengths_mm: (1..=10).map(|k| 10.0 * k as f64).collect(),
+            speeds: vec![12.5, 15.0, 17.5, 20.0, 22.5],
+            static_loads_kn: vec![70.0, 95.0, 120.0],
+            ..FlatMapSpec::default()
+        };
+        let p = &bank_10_40().params;
+        std::sync::Arc::new(FlatMap::build(&spec, &p.track, &p.mesh).expect("flat map"))
+    })
+    .clone()
+}
+
+/// The demo's flat wagon (Sgns wheelsets, as the map's reference wagon) at 20 m/s with
+/// a 60 mm flat on axle 11 left and a 40 mm one on axle 6 right, under the Table 6
+/// noise.
+fn flat_wagon_pass(seed: u64) -> SimulatedPass {
+    let mut train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    let mut forty = train.vehicles[2].defects[0].clone();
+    (forty.axle, forty.side) = (2, Side::Right);
+    forty.flats[0].length_m = 0.04;
+    train.vehicles[1].defects = vec![forty];
+    let spec = SimulationSpec {
+        speed: 20.0,
+        rate: 10_000.0,
+        cutoff: Some(1500.0),
+        noise: Some(Default::default()),
+        seed,
+        ..SimulationSpec::default()
+    };
+    simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
+}
+
+#[test]
+fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
+    // The map's fit in place of the free refit. Measured on seeds 1 and 2: 60 mm came out
+    // at 62.8 and 61.8 mm, 40 mm at 36.2 and 37.5 mm (each ±2.0–2.8 mm with the map's own
+    // 2 mm), the peaks within 5.5 % of the truth through the chain (+5.5, +3.4, −4.4,
+    // −4.1 %), where the free refit was 15–30 % low; no round wheel had a flat.
+    let map = flat_map();
+    let bank = bank_10_40().clone();
+    bank.flats.set(map);
+    for seed in [1, 2] {
+        let sim = flat_wagon_pass(seed);
+        let (_, wheels) =
+            estimate_wheel_forces(&bank, &sim.recording, &config(), &WheelForceSpec::default())
+                .unwrap();
+        for w in &wheels {
+            let truth = match (w.axle, w.side) {
+                (11, Side::Left) => Some(60.0),
+                (6, Side::Right) => Some(40.0),
+                _ => None,
+            };
+            let (_, peak) = truth_seen(&sim.recording, w);
+            println!(
+                "seed {seed}, axle {:2} {:5}: flat {:?}, peak {:.1} kN against {:.1} kN ({:+.1} %)",
+                w.axle,
+                format!("{:?}", w.side),
+                w.flat.map(|f| (f.length_mm, f.length_u_mm, f.impacts)),
+                w.peak_n / 1e3,
+                peak / 1e3,
+                100.0 * (w.peak_n / peak - 1.0)
+            );
+            let Some(mm) = truth else {
+                assert!(w.flat.is_none(), "a round wheel has no flat: {w:?}");
+                continue;
+            };
+            let f = w.flat.expect("the flat is measured");
+            assert!((f.length_mm - mm).abs() < 5.0, "{f:?} against {mm} mm");
+            // The uncertainty says how far off it may be.
+            assert!((f.length_mm - mm).abs() < 2.5 * f.length_u_mm, "{f:?}");
+            assert!(!f.outside_map && f.impacts >= 1, "{f:?}");
+            assert!(
+                (w.peak_n / peak - 1.0).abs() < 0.10,
+                "peak {} N against {peak} N",
+                w.peak_n
+            );
+        }
+    }
 }

@@ -14,7 +14,8 @@
 //! quadratic form, the baseline eliminated in closed form; L and t₀ are found by search,
 //! L's uncertainty from the residual's curvature (Δχ² = 1), widened by the fit's own
 //! misfit where it exceeds the noise, and the map's own ([`MODEL_U_M`]) added. A flat is reported where it explains the window
-//! by [`FLAT_SIGNIFICANCE`] over no flat at all.
+//! by [`FLAT_SIGNIFICANCE`] over no flat at all, and is not the echo of a far stronger
+//! flat of another wheel at the same instant ([`echoes`]).
 
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
@@ -46,6 +47,37 @@ pub struct FlatFit {
     pub significance: f64,
     /// Whether the wheel's speed or load lay outside the map's grid.
     pub outside_map: bool,
+    /// When the contact force peaked, s from the rows' first.
+    pub landing_s: f64,
+}
+
+/// A landing and what echoes it last this long, s (the flat's unloading and the strike's
+/// ringing): a wheel's window holds its neighbours' strain, and the other wheels' first
+/// histories, which its fit takes off, do not take a landing off. (The bogie neighbour
+/// of an 80 mm flat at 10 m/s showed a 24 mm flat 5 ms from it, at 1/450 of its
+/// significance: `cargo bench --bench wheels`.)
+pub const ECHO_S: f64 = 0.010;
+/// ... and a flat this many times more significant makes the weaker one its echo.
+pub const ECHO_RATIO: f64 = 10.0;
+
+/// Which wheels' flats only echo a stronger flat of another wheel on the same rail: those
+/// whose every landing is within [`ECHO_S`] of a landing [`ECHO_RATIO`] times as
+/// significant. `flats[w]` holds wheel w's fitted flats.
+pub fn echoes(flats: &[Vec<FlatFit>]) -> Vec<bool> {
+    let stronger = |w: usize, f: &FlatFit| {
+        flats.iter().enumerate().any(|(o, other)| {
+            o != w
+                && other.iter().any(|g| {
+                    (g.landing_s - f.landing_s).abs() < ECHO_S
+                        && g.significance > ECHO_RATIO * f.significance
+                })
+        })
+    };
+    flats
+        .iter()
+        .enumerate()
+        .map(|(w, own)| !own.is_empty() && own.iter().all(|f| stronger(w, f)))
+        .collect()
 }
 
 /// One trial's residual and its baseline.
@@ -229,6 +261,7 @@ impl RailFit<'_> {
             length_u_m,
             significance,
             outside_map: sh.outside,
+            landing_s: first + best.t0,
         };
         let (c, d) = (best.base[0], best.base[1]);
         let mut spike = self.seen(w.span.clone(), |b| {
@@ -261,5 +294,39 @@ fn golden(lo: f64, hi: f64, f: impl Fn(f64) -> Trial) -> (f64, Trial) {
         (x1, f1)
     } else {
         (x2, f2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fit(landing_s: f64, significance: f64) -> FlatFit {
+        FlatFit {
+            length_m: 0.03,
+            length_u_m: 0.001,
+            significance,
+            outside_map: false,
+            landing_s,
+        }
+    }
+
+    #[test]
+    fn a_faint_flat_at_a_strong_one_s_instant_is_its_echo_and_two_real_flats_are_not() {
+        // The bogie neighbour of an 80 mm flat: 5 ms off, 1/450 of its significance.
+        let strong = vec![fit(6.459, 15617.0), fit(6.170, 13353.0)];
+        let echo = vec![fit(6.454, 34.3)];
+        assert_eq!(
+            echoes(&[strong.clone(), echo.clone(), vec![]]),
+            [false, true, false]
+        );
+        // Two flats of like strength at one instant, or a faint one at another: both kept.
+        let twin = vec![fit(6.455, 9000.0)];
+        assert_eq!(echoes(&[strong.clone(), twin]), [false, false]);
+        let elsewhere = vec![fit(6.3, 34.3)];
+        assert_eq!(echoes(&[strong.clone(), elsewhere]), [false, false]);
+        // A wheel with a real landing of its own besides the echo keeps its flat.
+        let both = vec![fit(6.454, 34.3), fit(6.31, 40.0)];
+        assert_eq!(echoes(&[strong, both]), [false, false]);
     }
 }

@@ -276,6 +276,8 @@ pub fn wheel_forces(
     let map = bank.flats.get();
     let mut out = Vec::new();
     for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
+        // Each wheel's index in `out` and its flats, for the echoes among them.
+        let mut rail_flats: Vec<(usize, Vec<super::flat::FlatFit>)> = Vec::new();
         let rail = RailFit {
             signals: &signals,
             cols: &cols,
@@ -373,7 +375,16 @@ pub fn wheel_forces(
                     imp.peak_n = imp.peak_n.max(nf * sp.peak_near(b, m));
                 }
             }
+            rail_flats.push((out.len(), spikes.iter().filter_map(|s| s.flat).collect()));
             out.push(w);
+        }
+        // A flat that only echoes a stronger one of another wheel at the same instant is
+        // that wheel's landing seen through its neighbour's window.
+        let fits: Vec<_> = rail_flats.iter().map(|(_, f)| f.clone()).collect();
+        for ((k, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits)) {
+            if echo {
+                out[*k].flat = None;
+            }
         }
     }
     out.sort_by_key(|w| (w.axle, w.side));

@@ -280,15 +280,7 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
     let mut train = benchmark_train();
     train.vehicles[2].defects = pass_defects();
     for seed in [3, 4] {
-        let spec = SimulationSpec {
-            speed: 20.0,
-            rate: 10_000.0,
-            cutoff: Some(1500.0),
-            noise: Some(Default::default()),
-            seed,
-            ..SimulationSpec::default()
-        };
-        let sim = simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).unwrap();
+        let sim = noisy_pass(&train, seed);
         let (_, wheels) = estimate_wheel_forces(
             bank_10_40(),
             &sim.recording,
@@ -439,6 +431,11 @@ fn flat_wagon_pass(seed: u64) -> SimulatedPass {
     (forty.axle, forty.side) = (2, Side::Right);
     forty.flats[0].length_m = 0.04;
     train.vehicles[1].defects = vec![forty];
+    noisy_pass(&train, seed)
+}
+
+/// `train` at 20 m/s over the wheel-condition site with the Table 6 noise of `seed`.
+fn noisy_pass(train: &railwim::model::vehicle::TrainSpec, seed: u64) -> SimulatedPass {
     let spec = SimulationSpec {
         speed: 20.0,
         rate: 10_000.0,
@@ -447,7 +444,7 @@ fn flat_wagon_pass(seed: u64) -> SimulatedPass {
         seed,
         ..SimulationSpec::default()
     };
-    simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
+    simulate(train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
 }
 
 #[test]

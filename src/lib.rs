@@ -10,7 +10,7 @@
 //!    the commissioning calibration;
 //! 4. [`station`]: the station's pure, synchronous logic (ingest, pass assembly, health,
 //!    weighing one pass, alarms, drift, results), and beside it [`campaign`], the
-//!    simulation campaign of section 5.2;
+//!    simulation campaign of section 5.2, and [`wheel_campaign`], wheel condition's;
 //! 5. [`io`]: formats and storage (the pass recording in MCAP, CSV, the SQLite store,
 //!    plots);
 //! 6. [`service`]: the daemon `railwim serve` (its configuration, tasks, Zenoh bus, HTTP,
@@ -27,3 +27,4 @@ pub mod model;
 pub mod pass;
 pub mod service;
 pub mod station;
+pub mod wheel_campaign;

@@ -8,6 +8,7 @@ mod replay;
 mod schemas;
 mod serve;
 mod simulate;
+mod wheel_campaign;
 
 use std::process::ExitCode;
 
@@ -34,6 +35,10 @@ enum Command {
     /// The simulation campaign (paper section 5.2): e_max over a grid of speeds and
     /// cut-offs with the Table 6 disturbances, CSV and SVG/PNG heatmaps.
     Campaign(campaign::CampaignArgs),
+    /// The wheel-condition campaign (#17): flats of each length × speed × wagon load with
+    /// the Table 6 noise at a wheel-condition site, found and measured on the flat map;
+    /// false alarms on the defect-free wheels; CSV and a summary.
+    WheelCampaign(wheel_campaign::WheelCampaignArgs),
     /// Run the station: strain and axle messages in over Zenoh, loads and alarms out over
     /// Zenoh, recordings, a durable store and HTTP (`--demo` for simulated traffic).
     Serve(serve::ServeArgs),
@@ -170,6 +175,7 @@ pub fn main() -> ExitCode {
         Command::Basis(cmd) => basis::run(cmd),
         Command::Estimate(args) => estimate::run(args),
         Command::Campaign(args) => campaign::run(args),
+        Command::WheelCampaign(args) => wheel_campaign::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Calibrate(args) => calibrate::run(args),
         Command::Replay(args) => replay::run(args),

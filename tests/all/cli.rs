@@ -459,3 +459,73 @@ fn serve_and_replay_name_what_is_wrong() {
     ]);
     assert_fails_naming(&out, &["--speed", "fast"]);
 }
+
+/// `railwim wheel-campaign` on a small grid (a flat map of the test's speeds and loads
+/// from its `--config`): the 60 mm flat found within 5 mm, the round wheels without a
+/// flat or an alarm, every file written; a train without a flat to vary is refused by
+/// name.
+#[test]
+fn the_wheel_campaign_finds_the_flat_and_writes_its_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("map.toml");
+    std::fs::write(
+        &config,
+        "[flat_map]\nlengths_mm = [20.0, 40.0, 60.0, 80.0, 100.0]\nspeeds = [17.5, 20.0, 22.5]\n\
+         static_loads_kn = [70.0, 95.0, 120.0]\n",
+    )
+    .unwrap();
+    let out = dir.path().join("wc");
+    let o = railwim(&[
+        "wheel-campaign",
+        "--out",
+        out.to_str().unwrap(),
+        "--flats",
+        "0,60",
+        "--speeds",
+        "20",
+        "--payloads",
+        "60",
+        "--seeds",
+        "1",
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    println!("{summary:#}");
+    assert_eq!(summary["passes"], 2);
+    assert_eq!(summary["flats_found"], 1);
+    assert_eq!(summary["found_within_5_mm"], 1);
+    // 24 round wheels on the round train, 23 beside the flat one.
+    assert_eq!(summary["round_wheels"], 47);
+    assert_eq!(summary["round_wheels_with_a_flat"], 0);
+    assert_eq!(summary["round_wheels_with_a_wheel_alarm"], 0);
+    let passes = std::fs::read_to_string(out.join("passes.csv")).unwrap();
+    assert_eq!(passes.lines().count(), 3, "{passes}");
+    let cells = std::fs::read_to_string(out.join("cells.csv")).unwrap();
+    assert!(cells
+        .lines()
+        .next()
+        .unwrap()
+        .contains("detection_probability"));
+    assert!(out.join("flat.map").exists());
+    let o = railwim(&[
+        "wheel-campaign",
+        "--out",
+        out.to_str().unwrap(),
+        "--vehicle",
+        "0",
+        "--flats",
+        "60",
+        "--speeds",
+        "20",
+        "--config",
+        config.to_str().unwrap(),
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("vehicle 0 (0-based) of the train has no flat"),
+        "{e}"
+    );
+}

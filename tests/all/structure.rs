@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The layer of each top-level module (`src/lib.rs`), bottom first.
-const LAYERS: [(&str, u8); 10] = [
+const LAYERS: [(&str, u8); 11] = [
     ("pass", 1),
     ("layout", 1),
     ("config", 1),
@@ -13,6 +13,7 @@ const LAYERS: [(&str, u8); 10] = [
     ("estimate", 3),
     ("station", 4),
     ("campaign", 4),
+    ("wheel_campaign", 4),
     ("io", 5),
     ("service", 6),
     ("cli", 7),
@@ -20,7 +21,11 @@ const LAYERS: [(&str, u8); 10] = [
 
 /// Imports refused although the layers would allow them: the formats and storage of
 /// `io` know nothing of the station's logic (the service makes their rows).
-const REFUSED: [(&str, &str); 2] = [("io", "station"), ("io", "campaign")];
+const REFUSED: [(&str, &str); 3] = [
+    ("io", "station"),
+    ("io", "campaign"),
+    ("io", "wheel_campaign"),
+];
 
 fn src() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("src")

@@ -94,8 +94,8 @@ pub fn run(
             vehicle: spec.vehicle,
         });
     }
-    // The flat wheel in the train's running order.
-    let (axle, side) = flat_wheel(train)?;
+    // The flat wheel must be in the train.
+    flat_wheel(train, spec.vehicle)?;
     let config = EstimatorConfig {
         cutoff_hz: Some(spec.cutoff),
         ..EstimatorConfig::default()
@@ -106,7 +106,6 @@ pub fn run(
             for &t in &spec.payloads_t {
                 for &seed in &spec.seeds {
                     let p = one(bank, layout, train, spec, &config, alarms, (mm, v, t, seed))?;
-                    debug_assert_eq!((p.axle, p.side), (axle, side));
                     progress(&p);
                     out.push(p);
                 }
@@ -129,20 +128,47 @@ pub enum WheelCampaignError {
     Estimate(#[from] EstimateError),
 }
 
-/// The train's flat wheel: its axle (1-based, running order) and side.
-fn flat_wheel(train: &TrainSpec) -> Result<(usize, Side), WheelCampaignError> {
+/// A wheel (axle, side), and a train's defective wheels.
+type Wheels = ((usize, Side), Vec<(usize, Side)>);
+
+/// The wheel of `vehicle`'s first defect: its axle (1-based, running order) and side;
+/// and every wheel of the train with a defect of any kind.
+fn flat_wheel(train: &TrainSpec, vehicle: usize) -> Result<Wheels, WheelCampaignError> {
     let built = Train::build(train).map_err(|e| WheelCampaignError::Train(e.to_string()))?;
-    built
+    let d = train.vehicles[vehicle]
+        .defects
+        .first()
+        .ok_or(WheelCampaignError::NoFlat { vehicle })?;
+    // The vehicle's index among the built ones (entries of `count` > 1 are expanded).
+    let index: usize = train.vehicles[..vehicle].iter().map(|v| v.count).sum();
+    let axle = built
         .axles
         .iter()
         .enumerate()
-        .find_map(|(k, a)| {
-            Side::BOTH
-                .into_iter()
-                .find(|&s| !a.tread(s).is_round())
-                .map(|s| (k + 1, s))
-        })
-        .ok_or_else(|| WheelCampaignError::Train("no wheel has a defect".into()))
+        .filter(|(_, a)| a.vehicle == index)
+        .nth(d.axle.saturating_sub(1))
+        .map(|(k, _)| k + 1)
+        .ok_or_else(|| {
+            WheelCampaignError::Train(format!("vehicle {vehicle} has no axle {}", d.axle))
+        })?;
+    Ok(((axle, d.side), flat_wheel_defects(train)))
+}
+
+/// Every wheel of `train` with a defect of any kind.
+fn flat_wheel_defects(train: &TrainSpec) -> Vec<(usize, Side)> {
+    Train::build(train).map_or(Vec::new(), |built| {
+        built
+            .axles
+            .iter()
+            .enumerate()
+            .flat_map(|(k, a)| {
+                Side::BOTH
+                    .into_iter()
+                    .filter(|&s| !a.tread(s).is_round())
+                    .map(move |s| (k + 1, s))
+            })
+            .collect()
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -181,10 +207,15 @@ fn one(
     let (_, wheels) =
         estimate_wheel_forces(bank, &pass.recording, config, &WheelForceSpec::default())?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
-    let (axle, side) = flat_wheel(base)?;
+    let ((axle, side), _) = flat_wheel(base, spec.vehicle)?;
     let is_flat = |w: &WheelForceEstimate| w.axle == axle && w.side == side;
-    let round: Vec<&WheelForceEstimate> =
-        wheels.iter().filter(|w| mm <= 0.0 || !is_flat(w)).collect();
+    // The train's other defects, as this pass has them, are not defect-free wheels; nor is
+    // the flat wheel, round in the 0 mm passes only.
+    let defective = flat_wheel_defects(&train);
+    let round: Vec<&WheelForceEstimate> = wheels
+        .iter()
+        .filter(|w| (mm <= 0.0 || !is_flat(w)) && !defective.contains(&(w.axle, w.side)))
+        .collect();
     let alarmed = |w: &WheelForceEstimate| {
         w.peak_n >= alarms.impact_kn * 1e3
             || w.dynamic_ratio >= alarms.dynamic_ratio

@@ -62,14 +62,17 @@ pub const ECHO_RATIO: f64 = 10.0;
 
 /// Which wheels' flats only echo a stronger flat of another wheel on the same rail: those
 /// whose every landing is within [`ECHO_S`] of a landing [`ECHO_RATIO`] times as
-/// significant. `flats[w]` holds wheel w's fitted flats.
-pub fn echoes(flats: &[Vec<FlatFit>]) -> Vec<bool> {
+/// significant, of a wheel `near` it then (`near(w, o, t)`: wheels w and o within the
+/// pulse answers' reach of each other at time t). `flats[w]` holds wheel w's fitted
+/// flats.
+pub fn echoes(flats: &[Vec<FlatFit>], near: impl Fn(usize, usize, f64) -> bool) -> Vec<bool> {
     let stronger = |w: usize, f: &FlatFit| {
         flats.iter().enumerate().any(|(o, other)| {
             o != w
                 && other.iter().any(|g| {
                     (g.landing_s - f.landing_s).abs() < ECHO_S
                         && g.significance > ECHO_RATIO * f.significance
+                        && near(w, o, g.landing_s)
                 })
         })
     };
@@ -243,24 +246,37 @@ impl RailFit<'_> {
             lengths[(k + 1).min(lengths.len() - 1)],
         );
         let at = |l: f64| search.best(&shape(l), around);
-        let (length, best) = golden(lo, hi, at);
+        let (mut length, mut best) = golden(lo, hi, at);
+        if trials[k].rss < best.rss {
+            (length, best) = (lengths[k], trials[k]);
+        }
         let sigma2 = self.noise_var.max(f64::MIN_POSITIVE);
         let significance = (none.rss - best.rss) / sigma2;
         if significance < FLAT_SIGNIFICANCE || length <= 0.0 {
             return None;
         }
-        // L's uncertainty from the residual's curvature, Δχ² = 1, widened by the misfit.
-        let h = 2e-3_f64.min(0.5 * length);
+        // L's uncertainty from the residual's curvature: rss ≈ rss* + ½·rss''·δ², and
+        // Δχ² = Δrss/σ² = 1 at δ = √(2σ²/rss''); widened by the misfit. Where the profile
+        // is not convex there (the landing's search is discrete), the grid's step.
+        let longest = map.longest_m();
+        let h = 2e-3_f64
+            .min(0.5 * length)
+            .min(0.5 * (longest - length).max(1e-4));
         let (rp, rm) = (at(length + h).rss, at(length - h).rss);
-        let curv = ((rp + rm - 2.0 * best.rss) / (h * h)).max(f64::MIN_POSITIVE);
+        let curv = (rp + rm - 2.0 * best.rss) / (h * h);
         let birge = (best.rss / (w.rows as f64 * sigma2)).max(1.0).sqrt();
-        let length_u_m = (sigma2 / curv).sqrt() * birge;
+        let step = (hi - lo).max(1e-3);
+        let length_u_m = match (2.0 * sigma2 / curv).sqrt() * birge {
+            u if curv > 0.0 && u.is_finite() => u.min(step),
+            _ => step,
+        };
         let sh = shape(length);
         let fit = FlatFit {
             length_m: length,
             length_u_m,
             significance,
-            outside_map: sh.outside,
+            // A flat at the grid's longest may be longer: the map cannot tell.
+            outside_map: sh.outside || length >= longest - 1e-4,
             landing_s: first + best.t0,
         };
         let (c, d) = (best.base[0], best.base[1]);
@@ -316,17 +332,18 @@ mod tests {
         // The bogie neighbour of an 80 mm flat: 5 ms off, 1/450 of its significance.
         let strong = vec![fit(6.459, 15617.0), fit(6.170, 13353.0)];
         let echo = vec![fit(6.454, 34.3)];
-        assert_eq!(
-            echoes(&[strong.clone(), echo.clone(), vec![]]),
-            [false, true, false]
-        );
+        let near = |_: usize, _: usize, _: f64| true;
+        let flats = [strong.clone(), echo.clone(), vec![]];
+        assert_eq!(echoes(&flats, near), [false, true, false]);
+        // Far from it (another bogie, beyond the answers' reach), the same flat is its own.
+        assert_eq!(echoes(&flats, |_, _, _| false), [false, false, false]);
         // Two flats of like strength at one instant, or a faint one at another: both kept.
         let twin = vec![fit(6.455, 9000.0)];
-        assert_eq!(echoes(&[strong.clone(), twin]), [false, false]);
+        assert_eq!(echoes(&[strong.clone(), twin], near), [false, false]);
         let elsewhere = vec![fit(6.3, 34.3)];
-        assert_eq!(echoes(&[strong.clone(), elsewhere]), [false, false]);
+        assert_eq!(echoes(&[strong.clone(), elsewhere], near), [false, false]);
         // A wheel with a real landing of its own besides the echo keeps its flat.
         let both = vec![fit(6.454, 34.3), fit(6.31, 40.0)];
-        assert_eq!(echoes(&[strong, both]), [false, false]);
+        assert_eq!(echoes(&[strong, both], near), [false, false]);
     }
 }

@@ -29,6 +29,8 @@ pub const REFERENCE_WAGON: &str = include_str!("../../config/flat-map-wagon.toml
 
 /// Gravity, as the model's statics use it, m/s².
 const G: f64 = 9.81;
+/// The cells' form; a map of another is rebuilt.
+pub const MAP_VERSION: u32 = 1;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
 /// ... and this long before the flat first faces the rail, s.
@@ -165,8 +167,14 @@ impl ImpactShape {
 
 /// What the map depends on, hashed.
 pub fn map_hash(spec: &FlatMapSpec, track: &TrackParams, mesh: &MeshParams) -> u64 {
-    let text = serde_json::to_string(&(spec, track, mesh, REFERENCE_WAGON))
-        .expect("the map's parameters serialise");
+    let text = serde_json::to_string(&(
+        spec,
+        track,
+        mesh,
+        REFERENCE_WAGON,
+        (MAP_VERSION, AFTER_S, LEAD_S),
+    ))
+    .expect("the map's parameters serialise");
     fnv1a(text.as_bytes())
 }
 
@@ -174,6 +182,9 @@ pub fn map_hash(spec: &FlatMapSpec, track: &TrackParams, mesh: &MeshParams) -> u
 /// and whether `x` lay outside.
 fn bracket(grid: &[f64], x: f64) -> (usize, f64, bool) {
     let n = grid.len();
+    if x.is_nan() {
+        return (0, 0.0, true);
+    }
     if n == 1 || x <= grid[0] {
         return (0, 0.0, n > 1 && x < grid[0] || n == 1 && x != grid[0]);
     }
@@ -450,6 +461,8 @@ impl FlatMap {
         if map.cells.len() != nl * nv * np
             || map.statics_n.len() != np
             || map.cells.iter().any(|c| c.before >= c.dq.len())
+            || map.cells.iter().flat_map(|c| &c.dq).any(|v| !v.is_finite())
+            || map.statics_n.iter().any(|v| !v.is_finite())
         {
             return Err(fail(
                 "its cells do not match its grid (a damaged file)".into(),

@@ -127,6 +127,9 @@ impl RailFit<'_> {
             inside.start.max(1),
             inside.end.min(forces.len().saturating_sub(1)),
         );
+        if lo >= hi {
+            return Ok(Vec::new());
+        }
         // With a flat map, fainter peaks are tried too: a flat's strike is told from the
         // noise by the map's fit, not by its height in the smoothed history.
         let level = match self.map {

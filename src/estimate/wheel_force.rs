@@ -277,7 +277,7 @@ pub fn wheel_forces(
     let mut out = Vec::new();
     for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
         // Each wheel's index in `out` and its flats, for the echoes among them.
-        let mut rail_flats: Vec<(usize, Vec<super::flat::FlatFit>)> = Vec::new();
+        let mut rail_flats: Vec<(usize, usize, Vec<super::flat::FlatFit>)> = Vec::new();
         let rail = RailFit {
             signals: &signals,
             cols: &cols,
@@ -375,13 +375,19 @@ pub fn wheel_forces(
                     imp.peak_n = imp.peak_n.max(nf * sp.peak_near(b, m));
                 }
             }
-            rail_flats.push((out.len(), spikes.iter().filter_map(|s| s.flat).collect()));
+            rail_flats.push((out.len(), i, spikes.iter().filter_map(|s| s.flat).collect()));
             out.push(w);
         }
         // A flat that only echoes a stronger one of another wheel at the same instant is
         // that wheel's landing seen through its neighbour's window.
-        let fits: Vec<_> = rail_flats.iter().map(|(_, f)| f.clone()).collect();
-        for ((k, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits)) {
+        let fits: Vec<_> = rail_flats.iter().map(|(_, _, f)| f.clone()).collect();
+        // Within the pulse answers' reach of each other at the landing.
+        let near = |a: usize, b: usize, t: f64| {
+            let (ia, ib) = (rail_flats[a].1, rail_flats[b].1);
+            let t = start + t;
+            (traj[ia].travel(t) - traj[ib].travel(t)).abs() < super::pulse::REACH_M
+        };
+        for ((k, _, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits, near)) {
             if echo {
                 out[*k].flat = None;
             }

@@ -94,8 +94,8 @@ pub fn run(
             vehicle: spec.vehicle,
         });
     }
-    // The flat wheel must be in the train.
-    flat_wheel(train, spec.vehicle)?;
+    // The flat wheel, in the train's running order.
+    let wheel = flat_wheel(train, spec.vehicle)?;
     let config = EstimatorConfig {
         cutoff_hz: Some(spec.cutoff),
         ..EstimatorConfig::default()
@@ -105,7 +105,8 @@ pub fn run(
         for &v in &spec.speeds {
             for &t in &spec.payloads_t {
                 for &seed in &spec.seeds {
-                    let p = one(bank, layout, train, spec, &config, alarms, (mm, v, t, seed))?;
+                    let case = (mm, v, t, seed);
+                    let p = one(bank, layout, train, spec, &config, alarms, wheel, case)?;
                     progress(&p);
                     out.push(p);
                 }
@@ -128,12 +129,8 @@ pub enum WheelCampaignError {
     Estimate(#[from] EstimateError),
 }
 
-/// A wheel (axle, side), and a train's defective wheels.
-type Wheels = ((usize, Side), Vec<(usize, Side)>);
-
-/// The wheel of `vehicle`'s first defect: its axle (1-based, running order) and side;
-/// and every wheel of the train with a defect of any kind.
-fn flat_wheel(train: &TrainSpec, vehicle: usize) -> Result<Wheels, WheelCampaignError> {
+/// The wheel of `vehicle`'s first defect: its axle (1-based, running order) and side.
+fn flat_wheel(train: &TrainSpec, vehicle: usize) -> Result<(usize, Side), WheelCampaignError> {
     let built = Train::build(train).map_err(|e| WheelCampaignError::Train(e.to_string()))?;
     let d = train.vehicles[vehicle]
         .defects
@@ -151,7 +148,7 @@ fn flat_wheel(train: &TrainSpec, vehicle: usize) -> Result<Wheels, WheelCampaign
         .ok_or_else(|| {
             WheelCampaignError::Train(format!("vehicle {vehicle} has no axle {}", d.axle))
         })?;
-    Ok(((axle, d.side), flat_wheel_defects(train)))
+    Ok((axle, d.side))
 }
 
 /// Every wheel of `train` with a defect of any kind.
@@ -179,6 +176,7 @@ fn one(
     spec: &WheelCampaignSpec,
     config: &EstimatorConfig,
     alarms: &WarningLevels,
+    (axle, side): (usize, Side),
     (mm, v, t, seed): (f64, f64, f64, u64),
 ) -> Result<WheelPass, WheelCampaignError> {
     let mut train = base.clone();
@@ -207,7 +205,6 @@ fn one(
     let (_, wheels) =
         estimate_wheel_forces(bank, &pass.recording, config, &WheelForceSpec::default())?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
-    let ((axle, side), _) = flat_wheel(base, spec.vehicle)?;
     let is_flat = |w: &WheelForceEstimate| w.axle == axle && w.side == side;
     // The train's other defects, as this pass has them, are not defect-free wheels; nor is
     // the flat wheel, round in the 0 mm passes only.

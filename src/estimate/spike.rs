@@ -337,7 +337,7 @@ impl RailFit<'_> {
 }
 
 /// The robust standard deviation (1.4826 × MAD) of `forces` about `centre`.
-fn robust_sigma(forces: &[f64], centre: f64) -> f64 {
+pub(super) fn robust_sigma(forces: &[f64], centre: f64) -> f64 {
     let mut dev: Vec<f64> = forces.iter().map(|q| (q - centre).abs()).collect();
     dev.sort_by(f64::total_cmp);
     1.4826 * dev.get(dev.len() / 2).copied().unwrap_or(0.0)

@@ -430,10 +430,8 @@ fn indicators(
 /// their repeat distance when they repeat once a turn.
 fn impacts(w: &WheelForceEstimate, tr: &AxleTrajectory, first: f64) -> (Vec<Impact>, Option<f64>) {
     let dynamic: Vec<f64> = w.forces_n.iter().map(|q| q - w.static_n).collect();
-    let mut dev: Vec<f64> = dynamic.iter().map(|d| d.abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    let mad = dev.get(dev.len() / 2).copied().unwrap_or(0.0);
-    let level = (IMPACT_SHARE * w.static_n).max(IMPACT_SIGMAS * 1.4826 * mad);
+    let sigma = super::spike::robust_sigma(&w.forces_n, w.static_n);
+    let level = (IMPACT_SHARE * w.static_n).max(IMPACT_SIGMAS * sigma);
     let time = |k: usize| w.start_s + k as f64 * w.step_s;
     // Local maxima over the level, the highest kept where two are closer than the spacing.
     let mut found: Vec<Impact> = Vec::new();

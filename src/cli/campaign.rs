@@ -12,7 +12,7 @@ use serde::Serialize;
 use crate::campaign::{grid, run as run_campaign, union_layout, CampaignResult, CampaignSpec};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::Method;
-use crate::io::plot::{Heatmaps, Panel};
+use crate::io::plot::{Heatmaps, Panel, Scale};
 use crate::layout::Layout;
 use crate::model::measurement::Disturbances;
 use crate::model::simulate::SimulationSpec;
@@ -179,8 +179,12 @@ pub fn run(a: CampaignArgs) -> Result<()> {
         if nv >= 2 && nf >= 2 {
             let fig = Heatmaps {
                 title: format!("E_MAX(V, F_N), LAYOUT {layout}, 10 % CONTOUR"),
-                speeds: result.speeds.clone(),
-                cutoffs: result.cutoffs.clone(),
+                xs: result.speeds.clone(),
+                ys: result.cutoffs.clone(),
+                x_label: "V (M/S)".into(),
+                y_label: "F_N (HZ)".into(),
+                bar_label: "E_MAX".into(),
+                scale: Scale::LogPercent,
                 panels,
                 contour: 0.1,
             };

@@ -1,6 +1,6 @@
 //! `railwim wheel-campaign`: the wheel-condition campaign (#17), a flat of each length ×
 //! speed × wagon load with the Table 6 noise at a wheel-condition site, written as CSV
-//! (every pass, every cell) and a summary.
+//! (every pass, every cell), a plot of the detection probability and a summary.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -12,6 +12,7 @@ use serde::Serialize;
 
 use crate::estimate::basis::BasisBank;
 use crate::estimate::EstimationConfig;
+use crate::io::plot::{Heatmaps, Panel, Scale};
 use crate::layout::Layout;
 use crate::model::vehicle::TrainSpec;
 use crate::station::alarms::AlarmConfig;
@@ -24,7 +25,8 @@ const SITE: &str = include_str!("../../fixtures/layouts/wheel-condition.toml");
 
 #[derive(Debug, Args)]
 pub struct WheelCampaignArgs {
-    /// Directory for `passes.csv`, `cells.csv`, `summary.json` (and the flat map).
+    /// Directory for `passes.csv`, `cells.csv`, `detection.svg` and `.png`, `summary.json`
+    /// (and the flat map).
     #[arg(long)]
     out: PathBuf,
     /// Train (TOML) with a flat on one wheel; default: the demo's flat wagon.
@@ -148,6 +150,7 @@ pub fn run(a: WheelCampaignArgs) -> Result<()> {
     write_csv(&a.out.join("passes.csv"), &passes)?;
     let cells = cells(&spec, &passes);
     write_csv(&a.out.join("cells.csv"), &cells)?;
+    write_plots(&a.out, &spec, &cells)?;
     let summary = summary(&passes);
     let path = a.out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
@@ -210,6 +213,58 @@ fn cells(spec: &WheelCampaignSpec, passes: &[WheelPass]) -> Vec<CellRow> {
     out
 }
 
+/// The detection probability over speed × flat length, a panel per wagon load, as
+/// `detection.svg` and `detection.png`, with the 90 % contour. A grid of one speed or one
+/// length has no surface to draw: said, not written.
+fn write_plots(out: &Path, spec: &WheelCampaignSpec, cells: &[CellRow]) -> Result<()> {
+    if spec.speeds.len() < 2 || spec.flats_mm.len() < 2 {
+        eprintln!("no detection plot: it takes two speeds and two flat lengths or more");
+        return Ok(());
+    }
+    let panels = spec
+        .payloads_t
+        .iter()
+        .map(|&t| Panel {
+            title: if t > 0.0 {
+                format!("LOADED, {t} T")
+            } else {
+                "EMPTY".into()
+            },
+            values: spec
+                .speeds
+                .iter()
+                .flat_map(|&v| {
+                    spec.flats_mm.iter().map(move |&mm| {
+                        cells
+                            .iter()
+                            .find(|c| c.flat_mm == mm && c.speed_mps == v && c.payload_t == t)
+                            .map_or(f64::NAN, |c| c.detection_probability)
+                    })
+                })
+                .collect(),
+        })
+        .collect();
+    let fig = Heatmaps {
+        title: "FLATS DETECTED, TABLE 6 NOISE, 90 % CONTOUR".into(),
+        xs: spec.speeds.clone(),
+        ys: spec.flats_mm.clone(),
+        x_label: "V (M/S)".into(),
+        y_label: "FLAT (MM)".into(),
+        bar_label: "P(FOUND)".into(),
+        scale: Scale::Linear { lo: 0.0, hi: 1.0 },
+        panels,
+        contour: 0.9,
+    };
+    for (name, bytes) in [
+        ("detection.svg", fig.svg()?.into_bytes()),
+        ("detection.png", fig.png()?),
+    ] {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn summary(passes: &[WheelPass]) -> Summary {
     let flats: Vec<&WheelPass> = passes.iter().filter(|p| p.flat_mm > 0.0).collect();
     let found: Vec<&&WheelPass> = flats.iter().filter(|p| p.found).collect();
@@ -255,4 +310,47 @@ fn write_csv<T: Serialize>(path: &Path, rows: &[T]) -> Result<()> {
     }
     f.flush()
         .with_context(|| format!("cannot write {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_detection_plot_has_a_panel_per_load_over_speed_and_length() {
+        let spec = WheelCampaignSpec {
+            flats_mm: vec![0.0, 30.0, 60.0],
+            speeds: vec![10.0, 20.0],
+            payloads_t: vec![60.0, 0.0],
+            seeds: vec![1],
+            rate: 10_000.0,
+            cutoff: 1500.0,
+            vehicle: 2,
+        };
+        let mut cells = Vec::new();
+        for &flat_mm in &spec.flats_mm {
+            for &speed_mps in &spec.speeds {
+                for &payload_t in &spec.payloads_t {
+                    cells.push(CellRow {
+                        flat_mm,
+                        speed_mps,
+                        payload_t,
+                        passes: 1,
+                        detection_probability: if flat_mm > 0.0 { 1.0 } else { 0.0 },
+                        mean_length_error_mm: None,
+                        worst_length_error_mm: None,
+                        worst_peak_error_pct: None,
+                    });
+                }
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_plots(dir.path(), &spec, &cells).unwrap();
+        let svg = std::fs::read_to_string(dir.path().join("detection.svg")).unwrap();
+        assert!(svg.contains("LOADED, 60 T") && svg.contains("EMPTY"));
+        assert!(svg.contains("FLAT (MM)") && svg.contains("P(FOUND)"));
+        // A cell per speed × length on each panel, and the bar.
+        assert!(svg.matches("<rect").count() >= 1 + 2 * 6 + 100);
+        assert!(dir.path().join("detection.png").exists());
+    }
 }

@@ -13,9 +13,12 @@
 //! equations (the pulse answers of the fine knots) the residual of a trial (L, t₀) is a
 //! quadratic form, the baseline eliminated in closed form; L and t₀ are found by search,
 //! L's uncertainty from the residual's curvature (Δχ² = 1), widened by the fit's own
-//! misfit where it exceeds the noise, and the map's own ([`MODEL_U_M`]) added. A flat is reported where it explains the window
-//! by [`FLAT_SIGNIFICANCE`] over no flat at all, and is not the echo of a far stronger
-//! flat of another wheel at the same instant ([`echoes`]).
+//! misfit where it exceeds the noise, and the map's own ([`MODEL_U_M`]) added. The
+//! landings tried are those the matched filter of [`super::flat_scan`] finds. A landing
+//! counts where it explains its window by [`LANDING_SIGNIFICANCE`] over no flat; a flat
+//! is reported where its landings, the strongest and the strongest of one length a turn
+//! from it, together explain [`FLAT_SIGNIFICANCE`] ([`landings_of_a_flat`]), and is not the
+//! echo of a far stronger flat of another wheel at the same instant ([`echoes`]).
 
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
@@ -24,10 +27,25 @@ use super::flat_map::{FlatMap, ImpactShape, AFTER_S, LEAD_S};
 use super::spike::{RailFit, Spike, Window};
 use super::trajectory::AxleTrajectory;
 
-/// The landing is searched this far either side of the first history's peak, s.
+/// The landing is searched this far either side of the scan's, s.
 pub const SEARCH_S: f64 = 0.0015;
-/// A flat is reported where it lowers χ² by this much against none (5σ).
+/// A length's landing is searched this many of the map's steps either side of its
+/// neighbour length's (then walked on), and fully at every this many grid lengths.
+const NEAR_STEPS: i64 = 3;
+const FULL_EVERY: usize = 4;
+
+/// A flat is reported where its landings together lower χ² by this much against none
+/// (5σ)...
 pub const FLAT_SIGNIFICANCE: f64 = 25.0;
+/// ... each of them by at least this much (3σ)...
+pub const LANDING_SIGNIFICANCE: f64 = 9.0;
+/// ... and two a turn apart together by this much: each is the best of many places along
+/// the zone the noise could have put it (on the campaign's round wheels at 30 m/s a
+/// noise pair reached 26.9).
+pub const PAIR_SIGNIFICANCE: f64 = 30.0;
+/// A wheel's turn lies between these, m (wheels of 0.3–0.7 m radius).
+pub const TURN_MIN_M: f64 = 1.9;
+pub const TURN_MAX_M: f64 = 4.4;
 /// The map's own standard uncertainty on a flat's length, m, added in quadrature to the
 /// fit's of a wheel's impacts together: the reference wagon is not the wagon that passed (its bogie, its primary
 /// suspension), and the grid is interpolated. On the demo's flat wagon under the Table 6
@@ -61,7 +79,7 @@ pub const ECHO_S: f64 = 0.010;
 pub const ECHO_RATIO: f64 = 10.0;
 
 /// Which wheels' flats only echo a stronger flat of another wheel on the same rail: those
-/// whose every landing is within [`ECHO_S`] of a landing [`ECHO_RATIO`] times as
+/// whose strongest landing is within [`ECHO_S`] of a landing [`ECHO_RATIO`] times as
 /// significant, of a wheel `near` it then (`near(w, o, t)`: wheels w and o within the
 /// pulse answers' reach of each other at time t). `flats[w]` holds wheel w's fitted
 /// flats.
@@ -76,11 +94,52 @@ pub fn echoes(flats: &[Vec<FlatFit>], near: impl Fn(usize, usize, f64) -> bool) 
                 })
         })
     };
+    // A flat stands or falls with its strongest landing (alone, or with its partner a
+    // turn away): where that one echoes, so does the flat.
     flats
         .iter()
         .enumerate()
-        .map(|(w, own)| !own.is_empty() && own.iter().all(|f| stronger(w, f)))
+        .map(|(w, own)| {
+            own.iter()
+                .max_by(|a, b| a.significance.total_cmp(&b.significance))
+                .is_some_and(|f| stronger(w, f))
+        })
         .collect()
+}
+
+/// Which of a wheel's fitted landings `fits` are its flat's (`travel(t)`: the wheel's
+/// travel at the landing time t). The strongest, and those of its length (within 3σ) a
+/// turn ([`TURN_MIN_M`]–[`TURN_MAX_M`]) from one of them: a flat strikes once a turn with
+/// the same length; a rebound, an echo or the noise does not. They are a flat where the
+/// strongest alone lowers χ² by [`FLAT_SIGNIFICANCE`], or the strongest and its strongest
+/// partner a turn away together by [`PAIR_SIGNIFICANCE`]; otherwise none is.
+pub fn landings_of_a_flat(fits: &[FlatFit], travel: impl Fn(f64) -> f64) -> Vec<bool> {
+    let mut order: Vec<usize> = (0..fits.len()).collect();
+    order.sort_by(|&a, &b| fits[b].significance.total_cmp(&fits[a].significance));
+    let Some(&top) = order.first() else {
+        return Vec::new();
+    };
+    let f = &fits[top];
+    let agrees = |g: &FlatFit, h: &FlatFit| {
+        let d = (travel(g.landing_s) - travel(h.landing_s)).abs();
+        let u = (f.length_u_m.powi(2) + g.length_u_m.powi(2) + MODEL_U_M.powi(2)).sqrt();
+        (TURN_MIN_M..=TURN_MAX_M).contains(&d) && (g.length_m - f.length_m).abs() <= 3.0 * u
+    };
+    let mut kept = vec![false; fits.len()];
+    kept[top] = true;
+    // The strongest first: each joins where it is a turn from one already in.
+    for &k in &order[1..] {
+        if (0..fits.len()).any(|m| kept[m] && agrees(&fits[k], &fits[m])) {
+            kept[k] = true;
+        }
+    }
+    let partner = order[1..].iter().find(|&&k| kept[k]);
+    let shown = f.significance >= FLAT_SIGNIFICANCE
+        || partner.is_some_and(|&k| f.significance + fits[k].significance >= PAIR_SIGNIFICANCE);
+    if !shown {
+        kept.iter_mut().for_each(|x| *x = false);
+    }
+    kept
 }
 
 /// One trial's residual and its baseline.
@@ -132,22 +191,9 @@ impl<'a> Search<'a> {
     /// The knots of ΔQ landing at `t0` (s from the window's first knot), in N_f: each the
     /// hat-weighted mean of the shape over the knot's hat.
     fn knots(&self, shape: &ImpactShape, t0: f64) -> Vec<f64> {
-        let step = 1.0 / shape.rate;
-        let n = (self.half / step).round().max(1.0) as i64;
         self.times
             .iter()
-            .map(|&t| {
-                let (mut s, mut wsum) = (0.0, 0.0);
-                for j in -n..=n {
-                    let u = j as f64 * step;
-                    let wt = 1.0 - (u / self.half).abs();
-                    if wt > 0.0 {
-                        s += wt * shape.at(t + u - t0);
-                        wsum += wt;
-                    }
-                }
-                s / (wsum * self.nf)
-            })
+            .map(|&t| hat_mean(shape, t - t0, self.half) / self.nf)
             .collect()
     }
 
@@ -173,6 +219,36 @@ impl<'a> Search<'a> {
         }
     }
 
+    /// The best landing time for `shape` near `from`, within `around` ± [`SEARCH_S`]: the
+    /// least of the steps within [`NEAR_STEPS`] of it, walked on while the edge is least.
+    fn near(&self, shape: &ImpactShape, from: f64, around: f64) -> Trial {
+        let step = 1.0 / shape.rate;
+        let n = (SEARCH_S / step).round() as i64;
+        let at = |j: i64| {
+            let t0 = around + j as f64 * step;
+            self.trial(&self.knots(shape, t0), t0)
+        };
+        let j0 = (((from - around) / step).round() as i64).clamp(-n, n);
+        let (mut lo, mut hi) = ((j0 - NEAR_STEPS).max(-n), (j0 + NEAR_STEPS).min(n));
+        let mut tried: Vec<(i64, Trial)> = (lo..=hi).map(|j| (j, at(j))).collect();
+        loop {
+            let (j, _) = *tried
+                .iter()
+                .min_by(|a, b| a.1.rss.total_cmp(&b.1.rss))
+                .expect("a trial");
+            if j == lo && lo > -n {
+                lo -= 1;
+                tried.push((lo, at(lo)));
+            } else if j == hi && hi < n {
+                hi += 1;
+                tried.push((hi, at(hi)));
+            } else {
+                let best = tried.iter().find(|t| t.0 == j).expect("the least");
+                return best.1;
+            }
+        }
+    }
+
     /// The best landing time for `shape` within `around` ± [`SEARCH_S`], coarse to fine.
     fn best(&self, shape: &ImpactShape, around: f64) -> Trial {
         let step = 1.0 / shape.rate;
@@ -191,6 +267,22 @@ impl<'a> Search<'a> {
             .min_by(|a, b| a.rss.total_cmp(&b.rss))
             .expect("a trial")
     }
+}
+
+/// The mean of `shape` (N) under a hat of half-width `half` s centred `t` s from its peak.
+pub(super) fn hat_mean(shape: &ImpactShape, t: f64, half: f64) -> f64 {
+    let step = 1.0 / shape.rate;
+    let n = (half / step).round().max(1.0) as i64;
+    let (mut s, mut wsum) = (0.0, 0.0);
+    for j in -n..=n {
+        let u = j as f64 * step;
+        let wt = 1.0 - (u / half).abs();
+        if wt > 0.0 {
+            s += wt * shape.at(t + u);
+            wsum += wt;
+        }
+    }
+    s / wsum
 }
 
 fn mat_vec(w: &Window, x: &[f64]) -> Vec<f64> {
@@ -222,7 +314,8 @@ impl RailFit<'_> {
         let static_n = alpha * self.nf;
         let before = ((map.longest_m() / speed + LEAD_S + SEARCH_S) * rate).ceil() as usize;
         let after = ((AFTER_S + SEARCH_S) * rate).ceil() as usize;
-        let w = self.window(i, traj, peak, before, after)?;
+        let taken = (super::spike::WINDOW_REACH_M, super::spike::WINDOW_ANSWER_S);
+        let w = self.window(i, traj, peak, (before, after), taken)?;
         let fine = self.fine as f64;
         let t_knot = |q: usize| q as f64 * fine / rate;
         let first = t_knot(w.qa);
@@ -234,10 +327,16 @@ impl RailFit<'_> {
         // The grid's lengths, then the best's neighbourhood by golden section.
         let mut lengths = vec![0.0];
         lengths.extend(map.spec.lengths_mm.iter().map(|mm| mm * 1e-3));
-        let trials: Vec<Trial> = lengths
-            .iter()
-            .map(|&l| search.best(&shape(l), around))
-            .collect();
+        // The landing hardly moves with the length (the shapes are aligned at their
+        // peaks): searched fully at every few lengths, near the last one's between.
+        let mut trials: Vec<Trial> = Vec::with_capacity(lengths.len());
+        for (k, &l) in lengths.iter().enumerate() {
+            let t = match trials.last() {
+                Some(last) if k % FULL_EVERY != 0 => search.near(&shape(l), last.t0, around),
+                _ => search.best(&shape(l), around),
+            };
+            trials.push(t);
+        }
         let k = (0..trials.len())
             .min_by(|&a, &b| trials[a].rss.total_cmp(&trials[b].rss))
             .expect("a length");
@@ -245,14 +344,15 @@ impl RailFit<'_> {
             lengths[k.saturating_sub(1)],
             lengths[(k + 1).min(lengths.len() - 1)],
         );
-        let at = |l: f64| search.best(&shape(l), around);
+        let from = trials[k].t0;
+        let at = |l: f64| search.near(&shape(l), from, around);
         let (mut length, mut best) = golden(lo, hi, at);
         if trials[k].rss < best.rss {
             (length, best) = (lengths[k], trials[k]);
         }
         let sigma2 = self.noise_var.max(f64::MIN_POSITIVE);
         let significance = (none.rss - best.rss) / sigma2;
-        if significance < FLAT_SIGNIFICANCE || length <= 0.0 {
+        if significance < LANDING_SIGNIFICANCE || length <= 0.0 {
             return None;
         }
         // L's uncertainty from the residual's curvature: rss ≈ rss* + ½·rss''·δ², and
@@ -327,6 +427,47 @@ mod tests {
         }
     }
 
+    fn landing(landing_s: f64, significance: f64, length_mm: f64) -> FlatFit {
+        FlatFit {
+            length_m: length_mm * 1e-3,
+            length_u_m: 0.002,
+            ..fit(landing_s, significance)
+        }
+    }
+
+    #[test]
+    fn two_faint_landings_a_turn_apart_of_one_length_are_a_flat_and_noise_is_not() {
+        // At 20 m/s: 0.1445 s is a 2.89 m turn of a 0.46 m wheel.
+        let travel = |t: f64| 20.0 * t;
+        let (a, b) = (landing(2.0, 16.5, 30.0), landing(2.1445, 14.0, 32.0));
+        assert_eq!(landings_of_a_flat(&[a, b], travel), [true, true]);
+        // Either alone is not enough, nor the two 1 m apart, nor of lengths 20 mm apart.
+        assert_eq!(landings_of_a_flat(&[a], travel), [false]);
+        let near = landing(2.05, 14.0, 32.0);
+        assert_eq!(landings_of_a_flat(&[a, near], travel), [false, false]);
+        let longer = landing(2.1445, 14.0, 52.0);
+        assert_eq!(landings_of_a_flat(&[a, longer], travel), [false, false]);
+        // Together short of the pair's threshold: none.
+        let faint = landing(2.1445, 12.0, 30.0);
+        assert_eq!(landings_of_a_flat(&[a, faint], travel), [false, false]);
+        // A landing of 5σ alone is a flat. Its rebound 0.2 m on, however strong, and a
+        // faint fit 1 m off are not its landings; a third a turn from its partner is.
+        let strong = landing(2.0, 4000.0, 60.0);
+        let rebound = landing(2.01, 1500.0, 45.0);
+        let next = landing(2.1445, 3000.0, 61.0);
+        let third = landing(2.289, 2500.0, 59.0);
+        let faint_near = landing(2.05, 12.0, 60.0);
+        assert_eq!(
+            landings_of_a_flat(&[rebound, strong, faint_near, third, next], travel),
+            [false, true, false, true, true]
+        );
+        assert_eq!(
+            landings_of_a_flat(&[strong, rebound], travel),
+            [true, false]
+        );
+        assert!(landings_of_a_flat(&[], travel).is_empty());
+    }
+
     #[test]
     fn a_faint_flat_at_a_strong_one_s_instant_is_its_echo_and_two_real_flats_are_not() {
         // The bogie neighbour of an 80 mm flat: 5 ms off, 1/450 of its significance.
@@ -342,8 +483,11 @@ mod tests {
         assert_eq!(echoes(&[strong.clone(), twin], near), [false, false]);
         let elsewhere = vec![fit(6.3, 34.3)];
         assert_eq!(echoes(&[strong.clone(), elsewhere], near), [false, false]);
-        // A wheel with a real landing of its own besides the echo keeps its flat.
+        // A wheel whose strongest landing is its own keeps its flat; one whose strongest
+        // echoes loses it, whatever fainter landing it has elsewhere.
         let both = vec![fit(6.454, 34.3), fit(6.31, 40.0)];
-        assert_eq!(echoes(&[strong, both], near), [false, false]);
+        assert_eq!(echoes(&[strong.clone(), both], near), [false, false]);
+        let partnered = vec![fit(6.454, 34.3), fit(6.31, 12.0)];
+        assert_eq!(echoes(&[strong, partnered], near), [false, true]);
     }
 }

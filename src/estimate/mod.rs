@@ -21,6 +21,7 @@ pub mod detector;
 pub mod fit;
 pub mod flat;
 pub mod flat_map;
+pub mod flat_scan;
 pub mod grouping;
 pub mod normal;
 pub mod paper;

@@ -38,14 +38,26 @@ impl PulseTable {
     /// (track coordinates: positive towards increasing position), sample `k` after the
     /// hat's start, linear between the tabulated offsets; 0 beyond the reach.
     pub fn at(&self, point: usize, offset: f64, k: usize) -> f64 {
+        match self.answers(point, offset) {
+            Some((a, b, w)) if k < self.len => (1.0 - w) * a[k] + w * b[k],
+            _ => 0.0,
+        }
+    }
+
+    /// The two tabulated answers at bank point `point` either side of `offset`, and the
+    /// weight of the second: [`PulseTable::at`] for a whole answer. None beyond the reach.
+    pub fn answers(&self, point: usize, offset: f64) -> Option<(&[f64], &[f64], f64)> {
         let f = (offset + REACH_M) / OFFSET_STEP_M;
-        if f.is_nan() || f < 0.0 || f >= (self.offsets - 1) as f64 || k >= self.len {
-            return 0.0;
+        if f.is_nan() || f < 0.0 || f >= (self.offsets - 1) as f64 {
+            return None;
         }
         let j = f.floor() as usize;
-        let w = f - j as f64;
         let t = &self.points[point];
-        (1.0 - w) * t[j * self.len + k] + w * t[(j + 1) * self.len + k]
+        Some((
+            &t[j * self.len..(j + 1) * self.len],
+            &t[(j + 1) * self.len..(j + 2) * self.len],
+            f - j as f64,
+        ))
     }
 }
 

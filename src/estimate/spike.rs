@@ -14,7 +14,8 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::assembly::{Columns, PointSignal};
-use super::flat_map::FlatMap;
+use super::flat::{FlatFit, TURN_MAX_M, TURN_MIN_M};
+use super::flat_map::{self, FlatMap};
 use super::pulse::PulseTable;
 use super::trajectory::AxleTrajectory;
 use super::wheel_force::{most_smoothing, WheelForceSpec};
@@ -27,12 +28,23 @@ pub const SPIKE_BEFORE_S: f64 = 0.006;
 pub const SPIKE_AFTER_S: f64 = 0.010;
 /// Peaks of Q − static above this share of the static load are refitted...
 pub const SPIKE_SHARE: f64 = 0.1;
-/// With a flat map, peaks above this share of the static load are tried...
-pub const FLAT_SHARE: f64 = 0.03;
-/// ... that stand this many robust standard deviations (1.4826 × MAD) out of the history.
-pub const FLAT_SIGMAS: f64 = 4.0;
+/// ... and this many robust standard deviations (1.4826 × MAD) of the history...
+pub const SPIKE_SIGMAS: f64 = 4.0;
 /// ... the highest first, at most this many per wheel.
 pub const MAX_SPIKES: usize = 4;
+/// A flat's fit is moved on at most this many times to the landing it finds.
+const RECENTRE: usize = 3;
+
+/// A flat's window on the map takes each pulse answer this far from its point, m, and
+/// this long, s. At the wheel-condition site an answer beyond 2 m holds under 0.5 % of
+/// the energy of one over its point, and its first 12 ms hold 99.8 % of its own; the
+/// campaign's lengths moved by under 0.2 mm against the whole answers (3 m, 25 ms), at a
+/// third of the cost. A free refit, with no form to hold it, takes them whole: noise-free,
+/// it would follow what the cut leaves out.
+pub const WINDOW_REACH_M: f64 = 2.0;
+pub const WINDOW_ANSWER_S: f64 = 0.012;
+/// The answers whole: as far and as long as the table holds them.
+const WHOLE: (f64, f64) = (f64::INFINITY, f64::INFINITY);
 
 /// One impact refitted: the wheel's force over the window, as the chain passes it.
 #[derive(Debug, Clone, PartialEq)]
@@ -85,6 +97,8 @@ pub(super) struct RailFit<'a> {
     pub cols: &'a Columns,
     /// Each point's rows less the static fit.
     pub residual: &'a [Vec<f64>],
+    /// ... and less every wheel's first fit ([`misfit`]).
+    pub misfit: &'a [Vec<f64>],
     /// Each axle's first knot and knot values (in N_f), None where no point sees it.
     pub beta: &'a [Option<(usize, Vec<f64>)>],
     /// Rows per knot of the first fit.
@@ -108,8 +122,9 @@ pub(super) struct RailFit<'a> {
 impl RailFit<'_> {
     /// The spikes of axle `i` (static load `alpha`, in N_f) in its first history `forces`
     /// (N, knot `first` at index 0) while it is between the first and the last point
-    /// (indices `inside`: a peak beyond them is seen by one point's flank only), each
-    /// refitted.
+    /// (indices `inside`: a peak beyond them is seen by one point's flank only): with a
+    /// flat map, its flat's landings; and the peaks of the history that stand out,
+    /// refitted freely.
     #[allow(clippy::too_many_arguments)]
     pub fn spikes(
         &self,
@@ -130,14 +145,10 @@ impl RailFit<'_> {
         if lo >= hi {
             return Ok(Vec::new());
         }
-        // With a flat map, fainter peaks are tried too: a flat's strike is told from the
-        // noise by the map's fit, not by its height in the smoothed history.
-        let level = match self.map {
-            Some(_) => {
-                (FLAT_SHARE * static_n).max(FLAT_SIGMAS * robust_sigma(&forces[lo..hi], static_n))
-            }
-            None => SPIKE_SHARE * static_n,
-        };
+        // Peaks that stand out of the history's own spread as well: a noise window's free
+        // refit follows the noise.
+        let level =
+            (SPIKE_SHARE * static_n).max(SPIKE_SIGMAS * robust_sigma(&forces[lo..hi], static_n));
         let mut peaks: Vec<usize> = (lo..hi)
             .filter(|&k| {
                 forces[k] - static_n > level
@@ -146,29 +157,123 @@ impl RailFit<'_> {
             })
             .collect();
         peaks.sort_by(|&a, &b| forces[b].total_cmp(&forces[a]));
+        // With a flat map, the flat's landings the scan finds, where together they show a
+        // flat: a small flat's strike is told from the noise by the map, not by its height
+        // in the smoothed history.
+        let zone = (first + lo) * self.m..(first + hi) * self.m;
+        let flats = match self.map {
+            Some(map) => self.flats(i, traj, zone, alpha, map),
+            None => Vec::new(),
+        };
+        // The other impacts, refitted freely where no flat's window holds them; the flats
+        // last, so that their force stands where windows overlap.
         let mut taken: Vec<usize> = Vec::new();
-        let mut out = Vec::new();
+        let mut out: Vec<Spike> = Vec::new();
         for k in peaks {
             if taken.len() == MAX_SPIKES {
                 break;
             }
-            if taken
-                .iter()
-                .any(|&t| k.abs_diff(t) <= (before + after) / self.m)
+            let row = (first + k) * self.m;
+            if flats.iter().any(|f| f.covers(row))
+                || taken
+                    .iter()
+                    .any(|&t| k.abs_diff(t) <= (before + after) / self.m)
             {
                 continue;
             }
             taken.push(k);
             // A refit the pulse answers cannot carry (no point within their reach, no
             // rows) leaves the first fit there.
-            let row = (first + k) * self.m;
             if let Ok(Some(refit)) = self.refit(i, traj, row, alpha, spec) {
-                // Where the flat map explains the impact, its force stands for the window.
-                let flat = self.map.and_then(|map| self.flat(i, traj, row, alpha, map));
-                out.push(flat.unwrap_or(refit));
+                out.push(refit);
             }
         }
+        // The strongest flat last (`flats` is strongest first).
+        out.extend(flats.into_iter().rev());
         Ok(out)
+    }
+
+    /// Axle `i`'s flat landings within rows `zone` (static load `alpha`, in N_f) on the
+    /// flat map, fitted where the scan finds them and where the strongest's next turn
+    /// lands, and kept where together they show a flat.
+    fn flats(
+        &self,
+        i: usize,
+        traj: &AxleTrajectory,
+        zone: std::ops::Range<usize>,
+        alpha: f64,
+        map: &FlatMap,
+    ) -> Vec<Spike> {
+        let Some(scan) = self.scan(traj, zone, alpha, map) else {
+            return Vec::new();
+        };
+        let mut fits: Vec<Spike> = scan
+            .landings()
+            .into_iter()
+            .filter_map(|row| self.flat_near(i, traj, row, alpha, map))
+            .collect();
+        // A landing within a stronger one's window (its rebound) is that landing's.
+        strongest_apart(&mut fits);
+        let (start, rate) = (self.signals[0].start, self.signals[0].rate);
+        let travel = |t: f64| traj.travel(start + t);
+        // A flat strikes once a turn: the strongest landing's next is tried however faint
+        // the scan found it, unless a landing a turn away is already fitted.
+        let top = fits
+            .iter()
+            .filter_map(|s| s.flat)
+            .max_by(|a, b| a.significance.total_cmp(&b.significance));
+        if let Some(top) = top {
+            let turned = |f: &FlatFit| {
+                let d = (travel(f.landing_s) - travel(top.landing_s)).abs();
+                (TURN_MIN_M..=TURN_MAX_M).contains(&d)
+            };
+            let row = (top.landing_s * rate).round() as usize;
+            if !fits.iter().filter_map(|s| s.flat).any(|f| turned(&f)) {
+                let next = scan.a_turn_from(row, |r| travel(r as f64 / rate));
+                fits.extend(
+                    next.into_iter()
+                        .filter_map(|r| self.flat_near(i, traj, r, alpha, map)),
+                );
+                strongest_apart(&mut fits);
+            }
+        }
+        let found: Vec<FlatFit> = fits.iter().filter_map(|s| s.flat).collect();
+        let keep = super::flat::landings_of_a_flat(&found, travel);
+        fits.into_iter()
+            .zip(keep)
+            .filter_map(|(s, k)| k.then_some(s))
+            .collect()
+    }
+
+    /// The map's fit about row `row`, moved on to where its landing is found while that
+    /// lies at the edge of the search (a long flat's strike can peak further from where
+    /// the scan's short trial matched it), the most significant kept.
+    fn flat_near(
+        &self,
+        i: usize,
+        traj: &AxleTrajectory,
+        row: usize,
+        alpha: f64,
+        map: &FlatMap,
+    ) -> Option<Spike> {
+        let rate = self.signals[0].rate;
+        let edge = ((super::flat::SEARCH_S * rate) as usize).saturating_sub(self.fine);
+        let mut best = self.flat(i, traj, row, alpha, map)?;
+        let mut from = row;
+        for _ in 0..RECENTRE {
+            let f = best.flat?;
+            let at = (f.landing_s * rate).round() as usize;
+            if at.abs_diff(from) < edge {
+                break;
+            }
+            match self.flat(i, traj, at, alpha, map) {
+                Some(s) if s.flat.is_some_and(|g| g.significance > f.significance) => {
+                    (best, from) = (s, at);
+                }
+                _ => break,
+            }
+        }
+        Some(best)
     }
 
     /// Rows refitted before and after a peak.
@@ -191,7 +296,7 @@ impl RailFit<'_> {
         spec: &WheelForceSpec,
     ) -> Result<Option<Spike>, EstimateError> {
         let (before, after) = self.reach();
-        let Some(w) = self.window(i, traj, peak, before, after) else {
+        let Some(w) = self.window(i, traj, peak, (before, after), WHOLE) else {
             return Ok(None);
         };
         let gamma = smoothed(
@@ -228,7 +333,8 @@ impl RailFit<'_> {
     }
 
     /// The normal equations of axle `i`'s force from `before` rows before row `peak` to
-    /// `after` rows after it on knots every `fine` rows of the pulse answers, on the rows
+    /// `after` rows after it on knots every `fine` rows of the pulse answers (`taken`: each
+    /// within this reach, m, and cut to this long, s), on the rows
     /// less every other load's first fit and this axle's outside the window. None where
     /// no point's answers reach the window.
     pub(super) fn window(
@@ -236,8 +342,8 @@ impl RailFit<'_> {
         i: usize,
         traj: &AxleTrajectory,
         peak: usize,
-        before: usize,
-        after: usize,
+        (before, after): (usize, usize),
+        taken: (f64, f64),
     ) -> Option<Window> {
         let (k0, own) = self.beta[i].as_ref()?;
         let (m, fine) = (self.m, self.fine);
@@ -252,38 +358,49 @@ impl RailFit<'_> {
         let nq = qb - qa + 1;
         let (mut n, mut rhs) = (DMatrix::zeros(nq, nq), DVector::zeros(nq));
         let (mut yy, mut rows) = (0.0, 0usize);
+        let used = self.rows_of(taken.1);
         let mut d = vec![0.0; nq];
         for (p, s) in self.signals.iter().enumerate() {
             let res = &self.residual[p];
-            let (lo, hi) = (
-                (qa - 1) * fine,
-                (span_hi + fine + self.table.len).min(res.len()),
-            );
-            // The force's offset from the point at each knot, track coordinates.
-            let offsets: Vec<f64> = (qa..=qb)
-                .map(|q| self.dir * traj.past(s.position, s.start + (q * fine) as f64 / s.rate))
+            let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
+            // Each knot's answers at the point, from the force's offset from it then.
+            let answers: Vec<_> = (qa..=qb)
+                .map(|q| {
+                    let t = s.start + (q * fine) as f64 / s.rate;
+                    let offset = self.dir * traj.past(s.position, t);
+                    self.answers(s.bank_point, offset, taken)
+                })
                 .collect();
             for (b, r) in res.iter().enumerate().take(hi).skip(lo) {
                 let y = r - self.first_fit(p, b, i, ja..=jb);
-                for (c, (q, off)) in d.iter_mut().zip((qa..=qb).zip(&offsets)) {
-                    let s0 = (q - 1) * fine;
-                    *c = if b >= s0 {
-                        self.table.at(s.bank_point, *off, b - s0)
-                    } else {
-                        0.0
-                    };
+                yy += y * y;
+                rows += 1;
+                // The knots whose hat's answer covers row b: (q − 1)·fine ≤ b < that + used.
+                let q_lo = if b + fine >= used {
+                    ((b + fine - used) / fine + 1).max(qa)
+                } else {
+                    qa
+                };
+                let q_hi = (b / fine + 1).min(qb);
+                if q_lo > q_hi {
+                    continue;
                 }
-                for a in 0..nq {
+                let (ca, cb) = (q_lo - qa, q_hi - qa);
+                for (c, q) in (ca..=cb).zip(q_lo..) {
+                    d[c] = answers[c].map_or(0.0, |(x, z, w)| {
+                        let k = b - (q - 1) * fine;
+                        (1.0 - w) * x[k] + w * z[k]
+                    });
+                }
+                for a in ca..=cb {
                     if d[a] == 0.0 {
                         continue;
                     }
                     rhs[a] += d[a] * y;
-                    for c in 0..=a {
+                    for c in ca..=a {
                         n[(a, c)] += d[a] * d[c];
                     }
                 }
-                yy += y * y;
-                rows += 1;
             }
         }
         for a in 0..nq {
@@ -302,6 +419,28 @@ impl RailFit<'_> {
             qa,
             span: span_lo..=span_hi,
         })
+    }
+
+    /// Rows of an answer `secs` long, at most the table's.
+    pub(super) fn rows_of(&self, secs: f64) -> usize {
+        ((secs * self.signals[0].rate).ceil() as usize).clamp(1, self.table.len)
+    }
+
+    /// The answers at bank point `point` to a hat whose force stands `offset` m from it,
+    /// within `reach` m and cut to `secs` s: [`PulseTable::answers`].
+    pub(super) fn answers(
+        &self,
+        point: usize,
+        offset: f64,
+        (reach, secs): (f64, f64),
+    ) -> Option<(&[f64], &[f64], f64)> {
+        if offset.abs() > reach {
+            return None;
+        }
+        let rows = self.rows_of(secs);
+        self.table
+            .answers(point, offset)
+            .map(|(a, b, w)| (&a[..rows], &b[..rows], w))
     }
 
     /// The first fit's strain at row `b` of point `p`, less axle `skip`'s knots `window`.
@@ -334,6 +473,53 @@ impl RailFit<'_> {
         }
         sum
     }
+}
+
+/// `fits` (flat fits), strongest first, less those whose landing lies within a stronger
+/// one's window ([`flat_map::AFTER_S`] and the landing's search).
+fn strongest_apart(fits: &mut Vec<Spike>) {
+    let reach = flat_map::AFTER_S + super::flat::SEARCH_S;
+    let sig = |s: &Spike| s.flat.map_or(0.0, |f| f.significance);
+    let at = |s: &Spike| s.flat.map_or(f64::NAN, |f| f.landing_s);
+    fits.sort_by(|a, b| sig(b).total_cmp(&sig(a)));
+    let mut kept: Vec<Spike> = Vec::new();
+    for f in fits.drain(..) {
+        if kept.iter().all(|k| (at(k) - at(&f)).abs() > reach) {
+            kept.push(f);
+        }
+    }
+    *fits = kept;
+}
+
+/// Each point's rows `residual` less every wheel's first fit (`beta`, knots every `m`
+/// rows, on the columns `cols`): what no wheel's smooth force explains.
+pub(super) fn misfit(
+    cols: &Columns,
+    residual: &[Vec<f64>],
+    beta: &[Option<(usize, Vec<f64>)>],
+    m: usize,
+) -> Vec<Vec<f64>> {
+    residual
+        .iter()
+        .zip(&cols.segments)
+        .map(|(res, segments)| {
+            let mut r = res.clone();
+            for (seg, b) in segments.iter().zip(beta) {
+                let (Some(seg), Some((k0, beta))) = (seg, b) else {
+                    continue;
+                };
+                let knot = |j: usize| j.checked_sub(*k0).and_then(|k| beta.get(k)).copied();
+                for (b, c) in (seg.first..seg.end()).zip(&seg.values) {
+                    let (j, f) = (b / m, (b % m) as f64 / m as f64);
+                    let v = (1.0 - f) * knot(j).unwrap_or(0.0) + f * knot(j + 1).unwrap_or(0.0);
+                    if let Some(x) = r.get_mut(b) {
+                        *x -= c * v;
+                    }
+                }
+            }
+            r
+        })
+        .collect()
 }
 
 /// The robust standard deviation (1.4826 × MAD) of `forces` about `centre`.

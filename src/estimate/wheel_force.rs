@@ -27,6 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
+use super::flat::{TURN_MAX_M, TURN_MIN_M};
 use super::pulse::pulse_table;
 use super::spike::RailFit;
 use super::trajectory::AxleTrajectory;
@@ -275,13 +276,29 @@ pub fn wheel_forces(
     let dir = if up { 1.0 } else { -1.0 };
     let map = bank.flats.get();
     let mut out = Vec::new();
+    let zone = Zone {
+        first,
+        last,
+        margin,
+        start,
+        rate,
+        m,
+        nf,
+        lag,
+    };
     for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
         // Each wheel's index in `out` and its flats, for the echoes among them.
         let mut rail_flats: Vec<(usize, usize, Vec<super::flat::FlatFit>)> = Vec::new();
+        // What the first fit leaves, for the scan of a flat's landings.
+        let misfit = match map {
+            Some(_) => super::spike::misfit(&cols, &residual, &beta, m),
+            None => Vec::new(),
+        };
         let rail = RailFit {
             signals: &signals,
             cols: &cols,
             residual: &residual,
+            misfit: &misfit,
             beta: &beta,
             m,
             noise_var,
@@ -298,51 +315,39 @@ pub fn wheel_forces(
         } else {
             Side::Right
         };
-        for (i, b) in beta.iter().enumerate() {
-            let Some((k0, beta)) = b else { continue };
-            let k0 = *k0;
-            let a = loads[r][i];
-            if a.is_nan() || a <= 0.0 {
-                // A wheel without load (flagged by the weighing) has no dynamic ratio.
-                continue;
-            }
-            // The knots at which the wheel is over the points.
-            let at = |x: f64| traj[i].time_past(x, 0.0);
-            let (Some(t0), Some(t1)) = (at(first - margin), at(last + margin)) else {
-                continue;
-            };
-            let knot = |t: f64| (t - start) * rate / m as f64;
-            // A wheel that left the zone before the first knot it has: none.
-            let last_knot = knot(t1).floor();
-            if last_knot < k0 as f64 {
-                continue;
-            }
-            let lo = (knot(t0).ceil().max(k0 as f64) as usize).saturating_sub(k0);
-            let hi = ((last_knot as usize + 1).saturating_sub(k0)).min(beta.len());
-            if lo >= hi {
-                continue;
-            }
-            // The rail answers a force through the lag of its Rayleigh damping,
-            // u + β_r·u̇ = K⁻¹f (Eq. 2): what the columns find is the lagged force, which
-            // β + β_r·β̇ undoes.
-            let h = m as f64 / rate;
-            let rate_of = |k: usize| {
-                let (a, b) = (k.saturating_sub(1), (k + 1).min(beta.len() - 1));
-                (beta[b] - beta[a]) / ((b - a).max(1) as f64 * h)
-            };
-            let mut forces_n: Vec<f64> = (lo..hi)
-                .map(|k| nf * (a + beta[k] + lag * rate_of(k)))
-                .collect();
-            // The impacts, refitted on the track's pulse answers: the history there is
-            // the force as the chain passes it.
-            let inside = match (at(first), at(last)) {
-                (Some(ta), Some(tb)) => {
-                    let k = |t: f64| (knot(t).max(0.0) as usize).saturating_sub(k0 + lo);
-                    k(ta)..k(tb) + 1
-                }
-                _ => 0..0,
-            };
-            let spikes = rail.spikes(i, &traj[i], k0 + lo, &forces_n, inside, a, spec)?;
+        // Each wheel's first history over the points, and its impacts refitted: the
+        // wheels are independent, one on each core.
+        let histories: Vec<WheelHistory> = (0..beta.len())
+            .filter_map(|i| zone.history(i, &beta[i], &traj[i], loads[r][i]))
+            .collect();
+        let refits: Vec<Result<Vec<super::spike::Spike>, EstimateError>> = {
+            use rayon::prelude::*;
+            histories
+                .par_iter()
+                .map(|h| {
+                    let (i, first) = (h.axle, h.k0 + h.lo);
+                    rail.spikes(
+                        i,
+                        &traj[i],
+                        first,
+                        &h.forces_n,
+                        h.inside.clone(),
+                        h.alpha,
+                        spec,
+                    )
+                })
+                .collect()
+        };
+        for (h, spikes) in histories.into_iter().zip(refits) {
+            let spikes = spikes?;
+            let WheelHistory {
+                axle: i,
+                k0,
+                lo,
+                alpha: a,
+                mut forces_n,
+                ..
+            } = h;
             for sp in &spikes {
                 for (k, q) in forces_n.iter_mut().enumerate() {
                     if let Some(v) = ((k0 + lo + k) * m)
@@ -395,6 +400,97 @@ pub fn wheel_forces(
     }
     out.sort_by_key(|w| (w.axle, w.side));
     Ok(out)
+}
+
+/// Where a rail's wheels are over the points, and how their first histories are made.
+struct Zone {
+    /// The points a wheel reaches first and last, and the margin past them (signed).
+    first: f64,
+    last: f64,
+    margin: f64,
+    /// The rows' first time and rate, rows per first-fit knot.
+    start: f64,
+    rate: f64,
+    m: usize,
+    /// N_f, and the rail's Rayleigh lag β_r.
+    nf: f64,
+    lag: f64,
+}
+
+/// One wheel's first history while it is over the points.
+struct WheelHistory {
+    /// The axle's index.
+    axle: usize,
+    /// Its first knot, and the history's first knot past it.
+    k0: usize,
+    lo: usize,
+    /// Its static load, in N_f.
+    alpha: f64,
+    /// Q at each knot, N.
+    forces_n: Vec<f64>,
+    /// The history's indices while the wheel is between the first and the last point.
+    inside: std::ops::Range<usize>,
+}
+
+impl Zone {
+    /// Axle `i`'s history from its first-fit knots `b` on trajectory `tr` under static
+    /// load `a` (in N_f); None where it has none over the points.
+    fn history(
+        &self,
+        i: usize,
+        b: &Option<(usize, Vec<f64>)>,
+        tr: &AxleTrajectory,
+        a: f64,
+    ) -> Option<WheelHistory> {
+        let (k0, beta) = b.as_ref()?;
+        let k0 = *k0;
+        // A wheel without load (flagged by the weighing) has no dynamic ratio.
+        if a.is_nan() || a <= 0.0 {
+            return None;
+        }
+        // The knots at which the wheel is over the points.
+        let at = |x: f64| tr.time_past(x, 0.0);
+        let (t0, t1) = (at(self.first - self.margin)?, at(self.last + self.margin)?);
+        let knot = |t: f64| (t - self.start) * self.rate / self.m as f64;
+        // A wheel that left the zone before the first knot it has: none.
+        let last_knot = knot(t1).floor();
+        if last_knot < k0 as f64 {
+            return None;
+        }
+        let lo = (knot(t0).ceil().max(k0 as f64) as usize).saturating_sub(k0);
+        let hi = ((last_knot as usize + 1).saturating_sub(k0)).min(beta.len());
+        if lo >= hi {
+            return None;
+        }
+        // The rail answers a force through the lag of its Rayleigh damping,
+        // u + β_r·u̇ = K⁻¹f (Eq. 2): what the columns find is the lagged force, which
+        // β + β_r·β̇ undoes.
+        let h = self.m as f64 / self.rate;
+        let rate_of = |k: usize| {
+            let (a, b) = (k.saturating_sub(1), (k + 1).min(beta.len() - 1));
+            (beta[b] - beta[a]) / ((b - a).max(1) as f64 * h)
+        };
+        let forces_n: Vec<f64> = (lo..hi)
+            .map(|k| self.nf * (a + beta[k] + self.lag * rate_of(k)))
+            .collect();
+        // The impacts are refitted on the track's pulse answers while the wheel is
+        // between the first and the last point.
+        let inside = match (at(self.first), at(self.last)) {
+            (Some(ta), Some(tb)) => {
+                let k = |t: f64| (knot(t).max(0.0) as usize).saturating_sub(k0 + lo);
+                k(ta)..k(tb) + 1
+            }
+            _ => 0..0,
+        };
+        Some(WheelHistory {
+            axle: i,
+            k0,
+            lo,
+            alpha: a,
+            forces_n,
+            inside,
+        })
+    }
 }
 
 /// A wheel's history and what it shows: peak, dynamic ratio, RMS of the dynamic part.
@@ -466,14 +562,10 @@ fn repeat(found: &[Impact]) -> Option<f64> {
     found
         .iter()
         .map(|o| (o, (o.past_first_point_m - top.past_first_point_m).abs()))
-        .filter(|(_, d)| (REPEAT_MIN_M..=REPEAT_MAX_M).contains(d))
+        .filter(|(_, d)| (TURN_MIN_M..=TURN_MAX_M).contains(d))
         .max_by(|a, b| a.0.peak_n.total_cmp(&b.0.peak_n))
         .map(|(_, d)| d)
 }
-
-/// A wheel's circumference lies between these, m (wheels of 0.3–0.7 m radius).
-const REPEAT_MIN_M: f64 = 1.9;
-const REPEAT_MAX_M: f64 = 4.4;
 
 /// One channel's samples less its static fit: the loads `alpha` on the point's columns,
 /// and the channel's zero (`terms` Legendre terms over its rows) fitted to what is left.

@@ -510,6 +510,9 @@ fn the_wheel_campaign_finds_the_flat_and_writes_its_tables() {
         .unwrap()
         .contains("detection_probability"));
     assert!(out.join("flat.map").exists());
+    // One speed is no surface: said, and no plot written.
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no detection plot"));
+    assert!(!out.join("detection.svg").exists());
     let o = railwim(&[
         "wheel-campaign",
         "--out",

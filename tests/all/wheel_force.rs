@@ -422,15 +422,21 @@ pub fn flat_map() -> std::sync::Arc<FlatMap> {
 }
 
 /// The demo's flat wagon (Sgns wheelsets, as the map's reference wagon) at 20 m/s with
-/// a 60 mm flat on axle 11 left and a 40 mm one on axle 6 right, under the Table 6
-/// noise.
+/// a 60 mm flat on axle 11 left, a 40 mm one on axle 6 right and a 30 mm one on axle 8
+/// right, under the Table 6 noise. (On the left rail, beside the 60 mm flat, the 30 mm one
+/// is missed: there the first fit follows part of its strike and the scan finds z 4.8 at
+/// its landing; docs/estimator.md.)
 fn flat_wagon_pass(seed: u64) -> SimulatedPass {
     let mut train =
         railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
     let mut forty = train.vehicles[2].defects[0].clone();
     (forty.axle, forty.side) = (2, Side::Right);
     forty.flats[0].length_m = 0.04;
-    train.vehicles[1].defects = vec![forty];
+    let mut thirty = forty.clone();
+    (thirty.axle, thirty.side) = (4, Side::Right);
+    thirty.flats[0].length_m = 0.03;
+    thirty.flats[0].angle_deg = 340.0;
+    train.vehicles[1].defects = vec![forty, thirty];
     noisy_pass(&train, seed)
 }
 
@@ -449,10 +455,11 @@ fn noisy_pass(train: &railwim::model::vehicle::TrainSpec, seed: u64) -> Simulate
 
 #[test]
 fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
-    // The map's fit in place of the free refit. Measured on seeds 1 and 2: 60 mm came out
-    // at 62.8 and 61.8 mm, 40 mm at 36.2 and 37.5 mm (each ±2.0–2.8 mm with the map's own
-    // 2 mm), the peaks within 5.5 % of the truth through the chain (+5.5, +3.4, −4.4,
-    // −4.1 %), where the free refit was 15–30 % low; no round wheel had a flat.
+    // The map's fit at the landings the scan finds. Measured on seeds 1 and 2: 60 mm came
+    // out at 61.2 and 60.0 mm, 40 mm at 39.8 and 39.7 mm, 30 mm at 28.9 and 32.0 mm (each
+    // ±2.0–3.1 mm with the map's own 2 mm), the peaks within 4.5 % of the truth through
+    // the chain (+4.4, +2.8, −0.2, −3.0, −2.6, +4.5 %), where the free refit was 15–30 %
+    // low; no round wheel had a flat.
     let map = flat_map();
     let bank = bank_10_40().clone();
     bank.flats.set(map);
@@ -465,6 +472,7 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
             let truth = match (w.axle, w.side) {
                 (11, Side::Left) => Some(60.0),
                 (6, Side::Right) => Some(40.0),
+                (8, Side::Right) => Some(30.0),
                 _ => None,
             };
             let (_, peak) = truth_seen(&sim.recording, w);

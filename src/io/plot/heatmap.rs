@@ -1,26 +1,77 @@
-//! Error-surface heatmaps (paper Figs. 20–21): each panel is one method's e_max(V, f_n)
-//! on a shared logarithmic colour scale, with the contour of the accuracy zone
-//! (e_max = 10 %).
+//! Heatmaps over a campaign's grid: the error surfaces of paper Figs. 20–21 (each panel
+//! one method's e_max(V, f_n) on a shared logarithmic colour scale, with the contour of
+//! the accuracy zone, e_max = 10 %), and the wheel campaign's detection probability over
+//! speed × flat length (a linear scale).
 
 use super::figure::{Figure, Rgb, Shape, BLACK, WHITE};
 use super::PlotError;
 
-/// One panel: values on the grid, `values[i_speed * cutoffs + i_cutoff]`, as fractions.
+/// One panel: values on the grid, `values[i_x * ys.len() + i_y]`, as fractions.
 #[derive(Debug, Clone)]
 pub struct Panel {
     pub title: String,
     pub values: Vec<f64>,
 }
 
-/// A figure of side-by-side panels over the same (speed, cut-off) grid.
+/// A figure of side-by-side panels over the same grid (x across, y up).
 #[derive(Debug, Clone)]
 pub struct Heatmaps {
     pub title: String,
-    pub speeds: Vec<f64>,
-    pub cutoffs: Vec<f64>,
+    pub xs: Vec<f64>,
+    pub ys: Vec<f64>,
+    /// The axes' and the colour bar's labels.
+    pub x_label: String,
+    pub y_label: String,
+    pub bar_label: String,
+    pub scale: Scale,
     pub panels: Vec<Panel>,
     /// Level of the contour line (0.1: the paper's accuracy zone).
     pub contour: f64,
+}
+
+/// How values map to colours.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Scale {
+    /// log10 of the value in per cent, from 0.1 % to 100 % (an error surface).
+    LogPercent,
+    /// The value itself, from `lo` to `hi` (a probability: 0 to 1).
+    Linear { lo: f64, hi: f64 },
+}
+
+impl Scale {
+    /// Where `value` falls on the bar, 0 to 1.
+    fn position(self, value: f64) -> f64 {
+        let t = match self {
+            Scale::LogPercent => {
+                ((100.0 * value).max(1e-9).log10() - LOG_MIN) / (LOG_MAX - LOG_MIN)
+            }
+            Scale::Linear { lo, hi } => (value - lo) / (hi - lo),
+        };
+        t.clamp(0.0, 1.0)
+    }
+
+    /// The value at bar position `t`.
+    fn value(self, t: f64) -> f64 {
+        match self {
+            Scale::LogPercent => 10f64.powf(LOG_MIN + t * (LOG_MAX - LOG_MIN)) / 100.0,
+            Scale::Linear { lo, hi } => lo + t * (hi - lo),
+        }
+    }
+
+    /// The bar's labels and their positions.
+    fn labels(self) -> Vec<(String, f64)> {
+        match self {
+            Scale::LogPercent => [("0.1 %", -1.0), ("1 %", 0.0), ("10 %", 1.0), ("100 %", 2.0)]
+                .map(|(s, l)| (s.to_string(), (l - LOG_MIN) / (LOG_MAX - LOG_MIN)))
+                .to_vec(),
+            Scale::Linear { lo, hi } => (0..=4)
+                .map(|k| {
+                    let t = k as f64 / 4.0;
+                    (round_label(lo + t * (hi - lo)), t)
+                })
+                .collect(),
+        }
+    }
 }
 
 const PANEL: f64 = 400.0;
@@ -47,12 +98,11 @@ const VIRIDIS: [Rgb; 9] = [
     [253, 231, 37],
 ];
 
-fn colour(value: f64) -> Rgb {
+fn colour(scale: Scale, value: f64) -> Rgb {
     if !value.is_finite() {
         return [200, 200, 200];
     }
-    let l = (100.0 * value).max(1e-9).log10();
-    let t = ((l - LOG_MIN) / (LOG_MAX - LOG_MIN)).clamp(0.0, 1.0) * (VIRIDIS.len() - 1) as f64;
+    let t = scale.position(value) * (VIRIDIS.len() - 1) as f64;
     let i = (t as usize).min(VIRIDIS.len() - 2);
     let w = t - i as f64;
     let (a, b) = (VIRIDIS[i], VIRIDIS[i + 1]);
@@ -69,7 +119,7 @@ impl Heatmaps {
     }
 
     fn shapes(&self) -> Result<Vec<Shape>, PlotError> {
-        let (ns, nf) = (self.speeds.len(), self.cutoffs.len());
+        let (ns, nf) = (self.xs.len(), self.ys.len());
         if ns < 2 || nf < 2 {
             return Err(PlotError::Grid(ns, nf));
         }
@@ -92,8 +142,6 @@ impl Heatmaps {
             fill: BLACK,
         });
         let (cw, ch) = (PANEL / ns as f64, PANEL / nf as f64);
-        let (v0, v1) = (self.speeds[0], self.speeds[ns - 1]);
-        let (f0, f1) = (self.cutoffs[0], self.cutoffs[nf - 1]);
         for (p, panel) in self.panels.iter().enumerate() {
             let x0 = LEFT + p as f64 * (PANEL + GAP);
             out.push(Shape::Text {
@@ -109,11 +157,11 @@ impl Heatmaps {
                 for j in 0..nf {
                     out.push(Shape::Rect {
                         x: x0 + i as f64 * cw,
-                        // Cut-off increases upwards.
+                        // y increases upwards.
                         y: TOP + PANEL - (j + 1) as f64 * ch,
                         w: cw,
                         h: ch,
-                        fill: colour(panel.values[i * nf + j]),
+                        fill: colour(self.scale, panel.values[i * nf + j]),
                         mark: None,
                     });
                 }
@@ -150,61 +198,36 @@ impl Heatmaps {
                     dash: None,
                 });
             }
-            // Ticks at the cell centres of five evenly spaced grid values.
-            for k in 0..=4 {
-                let t = k as f64 / 4.0;
-                let x = x0 + (0.5 + t * (ns - 1) as f64) * cw;
-                let y = TOP + PANEL - (0.5 + t * (nf - 1) as f64) * ch;
-                out.push(Shape::Line {
-                    x1: x,
-                    y1: TOP + PANEL,
-                    x2: x,
-                    y2: TOP + PANEL + 5.0,
-                    stroke: BLACK,
-                    width: 1.0,
-                    dash: None,
-                });
-                out.push(Shape::Text {
+            // Ticks at the centres of up to five cells evenly spaced in index, labelled
+            // with their grid values (a grid need not be even).
+            for (i, v) in ticks(&self.xs) {
+                let x = x0 + (0.5 + i as f64) * cw;
+                out.push(Shape::line(
                     x,
-                    y: TOP + PANEL + 10.0,
-                    text: round_label(v0 + t * (v1 - v0)),
-                    scale: 2,
-                    anchor: 0,
-                    vertical: false,
-                    fill: BLACK,
-                });
-                out.push(Shape::Line {
-                    x1: x0 - 5.0,
-                    y1: y,
-                    x2: x0,
-                    y2: y,
-                    stroke: BLACK,
-                    width: 1.0,
-                    dash: None,
-                });
-                out.push(Shape::Text {
-                    x: x0 - 8.0,
-                    y: y - 7.0,
-                    text: round_label(f0 + t * (f1 - f0)),
-                    scale: 2,
-                    anchor: 1,
-                    vertical: false,
-                    fill: BLACK,
-                });
+                    TOP + PANEL,
+                    x,
+                    TOP + PANEL + 5.0,
+                    BLACK,
+                    1.0,
+                ));
+                out.push(Shape::text(x, TOP + PANEL + 10.0, round_label(v), 2, 0));
             }
-            out.push(Shape::Text {
-                x: x0 + PANEL / 2.0,
-                y: TOP + PANEL + 36.0,
-                text: "V (M/S)".into(),
-                scale: 2,
-                anchor: 0,
-                vertical: false,
-                fill: BLACK,
-            });
+            for (j, v) in ticks(&self.ys) {
+                let y = TOP + PANEL - (0.5 + j as f64) * ch;
+                out.push(Shape::line(x0 - 5.0, y, x0, y, BLACK, 1.0));
+                out.push(Shape::text(x0 - 8.0, y - 7.0, round_label(v), 2, 1));
+            }
+            out.push(Shape::text(
+                x0 + PANEL / 2.0,
+                TOP + PANEL + 36.0,
+                self.x_label.clone(),
+                2,
+                0,
+            ));
             out.push(Shape::Text {
                 x: x0 - 62.0,
                 y: TOP + PANEL / 2.0,
-                text: "F_N (HZ)".into(),
+                text: self.y_label.clone(),
                 scale: 2,
                 anchor: 0,
                 vertical: true,
@@ -216,46 +239,27 @@ impl Heatmaps {
         let steps = 100;
         for k in 0..steps {
             let t = k as f64 / steps as f64;
-            let value = 10f64.powf(LOG_MIN + t * (LOG_MAX - LOG_MIN)) / 100.0;
             out.push(Shape::Rect {
                 x: bx,
                 y: TOP + PANEL - (k + 1) as f64 * PANEL / steps as f64,
                 w: BAR,
                 h: PANEL / steps as f64 + 0.5,
-                fill: colour(value),
+                fill: colour(self.scale, self.scale.value(t)),
                 mark: None,
             });
         }
-        for (label, l) in [("0.1 %", -1.0), ("1 %", 0.0), ("10 %", 1.0), ("100 %", 2.0)] {
-            let y = TOP + PANEL - (l - LOG_MIN) / (LOG_MAX - LOG_MIN) * PANEL;
-            out.push(Shape::Line {
-                x1: bx + BAR,
-                y1: y,
-                x2: bx + BAR + 5.0,
-                y2: y,
-                stroke: BLACK,
-                width: 1.0,
-                dash: None,
-            });
-            out.push(Shape::Text {
-                x: bx + BAR + 8.0,
-                y: y - 7.0,
-                text: label.into(),
-                scale: 2,
-                anchor: -1,
-                vertical: false,
-                fill: BLACK,
-            });
+        for (label, t) in self.scale.labels() {
+            let y = TOP + PANEL - t * PANEL;
+            out.push(Shape::line(bx + BAR, y, bx + BAR + 5.0, y, BLACK, 1.0));
+            out.push(Shape::text(bx + BAR + 8.0, y - 7.0, label, 2, -1));
         }
-        out.push(Shape::Text {
-            x: bx,
-            y: TOP + PANEL + 20.0,
-            text: "E_MAX".into(),
-            scale: 2,
-            anchor: -1,
-            vertical: false,
-            fill: BLACK,
-        });
+        out.push(Shape::text(
+            bx,
+            TOP + PANEL + 20.0,
+            self.bar_label.clone(),
+            2,
+            -1,
+        ));
         Ok(out)
     }
 }
@@ -278,6 +282,21 @@ impl Heatmaps {
     pub fn png(&self) -> Result<Vec<u8>, PlotError> {
         self.figure()?.png()
     }
+}
+
+/// Every index of a grid of up to eight values, else five evenly spaced, with their
+/// values.
+fn ticks(grid: &[f64]) -> Vec<(usize, f64)> {
+    let n = grid.len();
+    if n <= 8 {
+        return grid.iter().copied().enumerate().collect();
+    }
+    let mut out: Vec<(usize, f64)> = (0..=4)
+        .map(|k| (k * (n - 1) + 2) / 4)
+        .map(|i| (i, grid[i]))
+        .collect();
+    out.dedup_by_key(|t| t.0);
+    out
 }
 
 /// Short tick labels: integers when whole.
@@ -347,8 +366,12 @@ mod tests {
             .collect();
         Heatmaps {
             title: "test".into(),
-            speeds,
-            cutoffs,
+            xs: speeds,
+            ys: cutoffs,
+            x_label: "V (M/S)".into(),
+            y_label: "F_N (HZ)".into(),
+            bar_label: "E_MAX".into(),
+            scale: Scale::LogPercent,
             panels: vec![
                 Panel {
                     title: "paper".into(),
@@ -382,6 +405,31 @@ mod tests {
     }
 
     #[test]
+    fn an_uneven_grid_is_ticked_at_its_own_values_and_a_probability_on_a_linear_bar() {
+        let flats = [0.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0];
+        assert_eq!(ticks(&flats).len(), 7);
+        assert_eq!(ticks(&flats)[1], (1, 20.0));
+        let speeds: Vec<f64> = (0..25).map(|k| 8.0 + k as f64).collect();
+        assert_eq!(
+            ticks(&speeds),
+            [(0, 8.0), (6, 14.0), (12, 20.0), (18, 26.0), (24, 32.0)]
+        );
+        let uneven = [0.0, 1.0, 2.0, 3.0, 5.0, 8.0, 13.0, 21.0, 34.0, 55.0];
+        assert_eq!(ticks(&uneven)[1], (2, 2.0));
+        let p = Scale::Linear { lo: 0.0, hi: 1.0 };
+        assert_eq!(p.position(0.5), 0.5);
+        assert_eq!(p.position(2.0), 1.0);
+        assert_eq!(p.value(0.25), 0.25);
+        assert_eq!(p.labels()[4], ("1".to_string(), 1.0));
+        // The log scale keeps the paper's: 10 % two thirds up the bar.
+        assert!((Scale::LogPercent.position(0.1) - 2.0 / 3.0).abs() < 1e-12);
+        let mut f = figure();
+        (f.ys, f.scale, f.y_label) = (flats[..4].to_vec(), p, "FLAT (MM)".into());
+        let svg = f.svg().unwrap();
+        assert!(svg.contains("FLAT (MM)") && svg.contains(">30<"), "{svg}");
+    }
+
+    #[test]
     fn svg_and_png_are_written() {
         let f = figure();
         let svg = f.svg().unwrap();
@@ -400,7 +448,7 @@ mod tests {
     #[test]
     fn a_grid_of_one_row_is_refused() {
         let mut f = figure();
-        f.speeds.truncate(1);
+        f.xs.truncate(1);
         assert!(matches!(f.svg(), Err(PlotError::Grid(1, 4))));
     }
 }

@@ -8,7 +8,7 @@ pub mod pass;
 
 use thiserror::Error;
 
-pub use heatmap::{Heatmaps, Panel};
+pub use heatmap::{Heatmaps, Panel, Scale};
 
 #[derive(Debug, Error)]
 pub enum PlotError {

@@ -16,9 +16,10 @@
 //! misfit where it exceeds the noise, and the map's own ([`MODEL_U_M`]) added. The
 //! landings tried are those the matched filter of [`super::flat_scan`] finds. A landing
 //! counts where it explains its window by [`LANDING_SIGNIFICANCE`] over no flat; a flat
-//! is reported where its landings, the strongest and the strongest of one length a turn
-//! from it, together explain [`FLAT_SIGNIFICANCE`] ([`landings_of_a_flat`]), and is not the
-//! echo of a far stronger flat of another wheel at the same instant ([`echoes`]).
+//! is reported where its strongest landing alone explains [`FLAT_SIGNIFICANCE`], or with
+//! the strongest of its length a turn from it [`PAIR_SIGNIFICANCE`] ([`landings_of_a_flat`]),
+//! and is not the echo of a far stronger flat of another wheel at the same instant
+//! ([`echoes`]).
 
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
@@ -120,11 +121,7 @@ pub fn landings_of_a_flat(fits: &[FlatFit], travel: impl Fn(f64) -> f64) -> Vec<
         return Vec::new();
     };
     let f = &fits[top];
-    let agrees = |g: &FlatFit, h: &FlatFit| {
-        let d = (travel(g.landing_s) - travel(h.landing_s)).abs();
-        let u = (f.length_u_m.powi(2) + g.length_u_m.powi(2) + MODEL_U_M.powi(2)).sqrt();
-        (TURN_MIN_M..=TURN_MAX_M).contains(&d) && (g.length_m - f.length_m).abs() <= 3.0 * u
-    };
+    let agrees = |g: &FlatFit, h: &FlatFit| a_turn_on(f, g, h, &travel);
     let mut kept = vec![false; fits.len()];
     kept[top] = true;
     // The strongest first: each joins where it is a turn from one already in.
@@ -140,6 +137,14 @@ pub fn landings_of_a_flat(fits: &[FlatFit], travel: impl Fn(f64) -> f64) -> Vec<
         kept.iter_mut().for_each(|x| *x = false);
     }
     kept
+}
+
+/// Whether landing `g` lies a turn from landing `h` with the length of the flat's
+/// strongest landing `f` (within 3σ): the same flat landing again.
+pub fn a_turn_on(f: &FlatFit, g: &FlatFit, h: &FlatFit, travel: impl Fn(f64) -> f64) -> bool {
+    let d = (travel(g.landing_s) - travel(h.landing_s)).abs();
+    let u = (f.length_u_m.powi(2) + g.length_u_m.powi(2) + MODEL_U_M.powi(2)).sqrt();
+    (TURN_MIN_M..=TURN_MAX_M).contains(&d) && (g.length_m - f.length_m).abs() <= 3.0 * u
 }
 
 /// One trial's residual and its baseline.
@@ -332,7 +337,10 @@ impl RailFit<'_> {
         let mut trials: Vec<Trial> = Vec::with_capacity(lengths.len());
         for (k, &l) in lengths.iter().enumerate() {
             let t = match trials.last() {
-                Some(last) if k % FULL_EVERY != 0 => search.near(&shape(l), last.t0, around),
+                // Not from no flat's: every landing fits it alike.
+                Some(last) if k % FULL_EVERY != 0 && k > 1 => {
+                    search.near(&shape(l), last.t0, around)
+                }
                 _ => search.best(&shape(l), around),
             };
             trials.push(t);

@@ -14,7 +14,7 @@
 use nalgebra::{DMatrix, DVector};
 
 use super::assembly::{Columns, PointSignal};
-use super::flat::{FlatFit, TURN_MAX_M, TURN_MIN_M};
+use super::flat::FlatFit;
 use super::flat_map::{self, FlatMap};
 use super::pulse::PulseTable;
 use super::trajectory::AxleTrajectory;
@@ -217,16 +217,13 @@ impl RailFit<'_> {
         let (start, rate) = (self.signals[0].start, self.signals[0].rate);
         let travel = |t: f64| traj.travel(start + t);
         // A flat strikes once a turn: the strongest landing's next is tried however faint
-        // the scan found it, unless a landing a turn away is already fitted.
+        // the scan found it, unless a landing of its length a turn away is already fitted.
         let top = fits
             .iter()
             .filter_map(|s| s.flat)
             .max_by(|a, b| a.significance.total_cmp(&b.significance));
         if let Some(top) = top {
-            let turned = |f: &FlatFit| {
-                let d = (travel(f.landing_s) - travel(top.landing_s)).abs();
-                (TURN_MIN_M..=TURN_MAX_M).contains(&d)
-            };
+            let turned = |f: &FlatFit| super::flat::a_turn_on(&top, f, &top, travel);
             let row = (top.landing_s * rate).round() as usize;
             if !fits.iter().filter_map(|s| s.flat).any(|f| turned(&f)) {
                 let next = scan.a_turn_from(row, |r| travel(r as f64 / rate));

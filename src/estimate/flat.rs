@@ -202,6 +202,11 @@ impl<'a> Search<'a> {
             .collect()
     }
 
+    /// The trial of `shape` landing at `t0`.
+    fn landing_at(&self, shape: &ImpactShape, t0: f64) -> Trial {
+        self.trial(&self.knots(shape, t0), t0)
+    }
+
     /// The residual of knots `g` with the best baseline.
     fn trial(&self, g: &[f64], t0: f64) -> Trial {
         let b = self.w.rhs.as_slice();
@@ -229,10 +234,7 @@ impl<'a> Search<'a> {
     fn near(&self, shape: &ImpactShape, from: f64, around: f64) -> Trial {
         let step = 1.0 / shape.rate;
         let n = (SEARCH_S / step).round() as i64;
-        let at = |j: i64| {
-            let t0 = around + j as f64 * step;
-            self.trial(&self.knots(shape, t0), t0)
-        };
+        let at = |j: i64| self.landing_at(shape, around + j as f64 * step);
         let j0 = (((from - around) / step).round() as i64).clamp(-n, n);
         let (mut lo, mut hi) = ((j0 - NEAR_STEPS).max(-n), (j0 + NEAR_STEPS).min(n));
         let mut tried: Vec<(i64, Trial)> = (lo..=hi).map(|j| (j, at(j))).collect();
@@ -258,10 +260,7 @@ impl<'a> Search<'a> {
     fn best(&self, shape: &ImpactShape, around: f64) -> Trial {
         let step = 1.0 / shape.rate;
         let n = (SEARCH_S / step).round() as i64;
-        let at = |j: i64| {
-            let t0 = around + j as f64 * step;
-            self.trial(&self.knots(shape, t0), t0)
-        };
+        let at = |j: i64| self.landing_at(shape, around + j as f64 * step);
         let coarse = (-n..=n)
             .step_by(4)
             .map(|j| (j, at(j)))

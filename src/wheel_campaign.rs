@@ -63,10 +63,12 @@ pub struct WheelPass {
     pub peak_kn: f64,
     /// The wheel's true contact force through the chain, largest over the estimate's span.
     pub true_peak_kn: f64,
-    /// Defect-free wheels assessed, and those given a flat or a wheel alarm.
+    /// Defect-free wheels assessed, and those given a flat, a wheel alarm or an
+    /// out-of-round line.
     pub round_wheels: usize,
     pub round_with_flat: usize,
     pub round_with_alarm: usize,
+    pub round_out_of_round: usize,
     /// The estimate's wall time, ms.
     pub estimate_ms: f64,
 }
@@ -237,6 +239,7 @@ fn one(
         round_wheels: round.len(),
         round_with_flat: round.iter().filter(|w| w.flat.is_some()).count(),
         round_with_alarm: round.iter().filter(|w| alarmed(w)).count(),
+        round_out_of_round: round.iter().filter(|w| w.out_of_round.is_some()).count(),
         estimate_ms,
     })
 }

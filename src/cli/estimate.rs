@@ -230,10 +230,23 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         );
     }
     if a.wheel_forces {
-        println!("wheel  side   static kN  peak kN  ratio  dynamic RMS kN  impacts  repeat m");
+        println!(
+            "wheel  side   static kN  peak kN  ratio  dynamic RMS kN  impacts  repeat m  \
+             out of round"
+        );
         for w in &wheels {
+            let line = w.out_of_round.map_or("-".into(), |o| {
+                format!(
+                    "order {} ({:.3} m, {:.0} Hz) {:.2} ± {:.2} kN",
+                    o.order,
+                    o.wavelength_m,
+                    o.frequency_hz,
+                    o.amplitude_n / 1e3,
+                    o.amplitude_u_n / 1e3
+                )
+            });
             println!(
-                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}  {:7}  {}",
+                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}  {:7}  {:8}  {line}",
                 w.axle,
                 w.side.as_str(),
                 w.static_n / 1e3,

@@ -87,6 +87,7 @@ struct Summary {
     round_wheels: usize,
     round_wheels_with_a_flat: usize,
     round_wheels_with_a_wheel_alarm: usize,
+    round_wheels_out_of_round: usize,
 }
 
 pub fn run(a: WheelCampaignArgs) -> Result<()> {
@@ -282,6 +283,7 @@ fn summary(passes: &[WheelPass]) -> Summary {
         round_wheels: passes.iter().map(|p| p.round_wheels).sum(),
         round_wheels_with_a_flat: passes.iter().map(|p| p.round_with_flat).sum(),
         round_wheels_with_a_wheel_alarm: passes.iter().map(|p| p.round_with_alarm).sum(),
+        round_wheels_out_of_round: passes.iter().map(|p| p.round_out_of_round).sum(),
     }
 }
 

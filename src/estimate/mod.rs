@@ -24,6 +24,7 @@ pub mod flat_map;
 pub mod flat_scan;
 pub mod grouping;
 pub mod normal;
+pub mod out_of_round;
 pub mod paper;
 pub mod pulse;
 pub mod spike;

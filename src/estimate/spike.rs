@@ -91,6 +91,17 @@ pub(super) struct Window {
     pub span: std::ops::RangeInclusive<usize>,
 }
 
+/// A wheel's force on the fine knots of a refit: axle `axle` on `traj`, knots `fine`
+/// (knot q at row q·fine) in place of its first-fit knots `given_up`, on pulse answers
+/// within `taken` (reach, m; length, s).
+pub(super) struct Knots<'t> {
+    pub axle: usize,
+    pub traj: &'t AxleTrajectory,
+    pub fine: std::ops::RangeInclusive<usize>,
+    pub given_up: std::ops::RangeInclusive<usize>,
+    pub taken: (f64, f64),
+}
+
 /// One rail's first fit: what the refit of a spike needs.
 pub(super) struct RailFit<'a> {
     pub signals: &'a [PointSignal<'a>],
@@ -355,51 +366,26 @@ impl RailFit<'_> {
         let nq = qb - qa + 1;
         let (mut n, mut rhs) = (DMatrix::zeros(nq, nq), DVector::zeros(nq));
         let (mut yy, mut rows) = (0.0, 0usize);
-        let used = self.rows_of(taken.1);
-        let mut d = vec![0.0; nq];
-        for (p, s) in self.signals.iter().enumerate() {
-            let res = &self.residual[p];
-            let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
-            // Each knot's answers at the point, from the force's offset from it then.
-            let answers: Vec<_> = (qa..=qb)
-                .map(|q| {
-                    let t = s.start + (q * fine) as f64 / s.rate;
-                    let offset = self.dir * traj.past(s.position, t);
-                    self.answers(s.bank_point, offset, taken)
-                })
-                .collect();
-            for (b, r) in res.iter().enumerate().take(hi).skip(lo) {
-                let y = r - self.first_fit(p, b, i, ja..=jb);
-                yy += y * y;
-                rows += 1;
-                // The knots whose hat's answer covers row b: (q − 1)·fine ≤ b < that + used.
-                let q_lo = if b + fine >= used {
-                    ((b + fine - used) / fine + 1).max(qa)
-                } else {
-                    qa
-                };
-                let q_hi = (b / fine + 1).min(qb);
-                if q_lo > q_hi {
+        let knots = Knots {
+            axle: i,
+            traj,
+            fine: qa..=qb,
+            given_up: ja..=jb,
+            taken,
+        };
+        self.each_row(&knots, |y, ca, d| {
+            yy += y * y;
+            rows += 1;
+            for (a, &da) in d.iter().enumerate() {
+                if da == 0.0 {
                     continue;
                 }
-                let (ca, cb) = (q_lo - qa, q_hi - qa);
-                for (c, q) in (ca..=cb).zip(q_lo..) {
-                    d[c] = answers[c].map_or(0.0, |(x, z, w)| {
-                        let k = b - (q - 1) * fine;
-                        (1.0 - w) * x[k] + w * z[k]
-                    });
-                }
-                for a in ca..=cb {
-                    if d[a] == 0.0 {
-                        continue;
-                    }
-                    rhs[a] += d[a] * y;
-                    for c in ca..=a {
-                        n[(a, c)] += d[a] * d[c];
-                    }
+                rhs[ca + a] += da * y;
+                for (c, &dc) in d[..=a].iter().enumerate() {
+                    n[(ca + a, ca + c)] += da * dc;
                 }
             }
-        }
+        });
         for a in 0..nq {
             for c in 0..a {
                 n[(c, a)] = n[(a, c)];
@@ -416,6 +402,53 @@ impl RailFit<'_> {
             qa,
             span: span_lo..=span_hi,
         })
+    }
+
+    /// Visits every row the fine knots `k.fine` answer, at every point, with what it
+    /// holds less every other load's first fit and axle `k.axle`'s outside its first-fit
+    /// knots `k.given_up` (y), and the answers there of the knots that reach it: `d[c]`
+    /// for the knot `k.fine.start() + ca + c`. A row no knot reaches is visited with no
+    /// answers (its y still counts).
+    pub(super) fn each_row(&self, k: &Knots, mut visit: impl FnMut(f64, usize, &[f64])) {
+        let (qa, qb) = (*k.fine.start(), *k.fine.end());
+        let fine = self.fine;
+        let used = self.rows_of(k.taken.1);
+        let span_hi = (*k.given_up.end() + 1) * self.m;
+        let mut d = vec![0.0; qb - qa + 1];
+        for (p, s) in self.signals.iter().enumerate() {
+            let res = &self.residual[p];
+            let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
+            // Each knot's answers at the point, from the force's offset from it then.
+            let answers: Vec<_> = (qa..=qb)
+                .map(|q| {
+                    let t = s.start + (q * fine) as f64 / s.rate;
+                    let offset = self.dir * k.traj.past(s.position, t);
+                    self.answers(s.bank_point, offset, k.taken)
+                })
+                .collect();
+            for (b, r) in res.iter().enumerate().take(hi).skip(lo) {
+                let y = r - self.first_fit(p, b, k.axle, k.given_up.clone());
+                // The knots whose hat's answer covers row b: (q − 1)·fine ≤ b < that + used.
+                let q_lo = if b + fine >= used {
+                    ((b + fine - used) / fine + 1).max(qa)
+                } else {
+                    qa
+                };
+                let q_hi = (b / fine + 1).min(qb);
+                if q_lo > q_hi {
+                    visit(y, 0, &[]);
+                    continue;
+                }
+                let (ca, cb) = (q_lo - qa, q_hi - qa);
+                for (c, q) in (ca..=cb).zip(q_lo..) {
+                    d[c] = answers[c].map_or(0.0, |(x, z, w)| {
+                        let k = b - (q - 1) * fine;
+                        (1.0 - w) * x[k] + w * z[k]
+                    });
+                }
+                visit(y, ca, &d[ca..=cb]);
+            }
+        }
     }
 
     /// Rows of an answer `secs` long, at most the table's.

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
 use super::flat::{TURN_MAX_M, TURN_MIN_M};
+use super::out_of_round::{Line, OutOfRound};
 use super::pulse::pulse_table;
 use super::spike::RailFit;
 use super::trajectory::AxleTrajectory;
@@ -151,6 +152,10 @@ pub struct WheelForceEstimate {
     /// explains them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flat: Option<FlatEstimate>,
+    /// The dominant line of an out-of-round wheel's force, where one stands out and the
+    /// zone holds two of its periods ([`super::out_of_round`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_of_round: Option<OutOfRound>,
 }
 
 /// A wheel's flat, as the flat map measures it from its impacts.
@@ -320,13 +325,15 @@ pub fn wheel_forces(
         let histories: Vec<WheelHistory> = (0..beta.len())
             .filter_map(|i| zone.history(i, &beta[i], &traj[i], loads[r][i]))
             .collect();
-        let refits: Vec<Result<Vec<super::spike::Spike>, EstimateError>> = {
+        // A wheel with a flat strikes at every order of its turn: no out-of-round line.
+        type Refit = (Vec<super::spike::Spike>, Option<OutOfRound>);
+        let refits: Vec<Result<Refit, EstimateError>> = {
             use rayon::prelude::*;
             histories
                 .par_iter()
                 .map(|h| {
                     let (i, first) = (h.axle, h.k0 + h.lo);
-                    rail.spikes(
+                    let spikes = rail.spikes(
                         i,
                         &traj[i],
                         first,
@@ -334,12 +341,24 @@ pub fn wheel_forces(
                         h.inside.clone(),
                         h.alpha,
                         spec,
-                    )
+                    )?;
+                    let line = match spikes.iter().any(|s| s.flat.is_some()) {
+                        true => None,
+                        false => rail.out_of_round(
+                            i,
+                            &traj[i],
+                            first,
+                            &h.forces_n,
+                            nf * h.alpha,
+                            spec.turn_m,
+                        ),
+                    };
+                    Ok((spikes, line))
                 })
                 .collect()
         };
-        for (h, spikes) in histories.into_iter().zip(refits) {
-            let spikes = spikes?;
+        for (h, refit) in histories.into_iter().zip(refits) {
+            let (spikes, out_of_round) = refit?;
             let WheelHistory {
                 axle: i,
                 k0,
@@ -372,6 +391,7 @@ pub fn wheel_forces(
             w.dynamic_ratio = w.peak_n / w.static_n;
             (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
             w.flat = FlatEstimate::of(&spikes);
+            w.out_of_round = out_of_round;
             // An impact in a refitted window peaks where the chain's view of it does,
             // within a knot of it (a window may hold a landing and its rebound).
             for imp in &mut w.impacts {
@@ -390,16 +410,45 @@ pub fn wheel_forces(
         let near = |a: usize, b: usize, t: f64| {
             let (ia, ib) = (rail_flats[a].1, rail_flats[b].1);
             let t = start + t;
-            (traj[ia].travel(t) - traj[ib].travel(t)).abs() < super::pulse::REACH_M
+            apart(&traj[ia], &traj[ib], t) < super::pulse::REACH_M
         };
         for ((k, _, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits, near)) {
             if echo {
                 out[*k].flat = None;
             }
         }
+        // A line that only echoes a stronger one of its wavelength, on a wheel within the
+        // zone's length of it (both over the points at once).
+        let lines: Vec<_> = rail_flats
+            .iter()
+            .map(|(k, _, _)| {
+                out[*k].out_of_round.map(|o| Line {
+                    wavelength_m: o.wavelength_m,
+                    amplitude: o.amplitude_n,
+                })
+            })
+            .collect();
+        let zone_m = (last - first).abs() + 2.0 * margin.abs();
+        let together = |a: usize, b: usize| {
+            apart(&traj[rail_flats[a].1], &traj[rail_flats[b].1], start) < zone_m
+        };
+        for ((k, _, _), echo) in rail_flats
+            .iter()
+            .zip(super::out_of_round::echoes(&lines, together))
+        {
+            if echo {
+                out[*k].out_of_round = None;
+            }
+        }
     }
     out.sort_by_key(|w| (w.axle, w.side));
     Ok(out)
+}
+
+/// How far apart axles `a` and `b` are at time `t`, m.
+fn apart(a: &AxleTrajectory, b: &AxleTrajectory, t: f64) -> f64 {
+    // past(0, t) = travel + dir·x_ref: the axle's position along its direction.
+    (a.past(0.0, t) - b.past(0.0, t)).abs()
 }
 
 /// Where a rail's wheels are over the points, and how their first histories are made.
@@ -519,6 +568,7 @@ fn indicators(
         impacts: Vec::new(),
         repeat_m: None,
         flat: None,
+        out_of_round: None,
     }
 }
 

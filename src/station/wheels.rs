@@ -45,6 +45,10 @@ pub struct WheelCondition {
     /// The flat its impacts fit on the site's flat map, with its uncertainty.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flat: Option<crate::estimate::wheel_force::FlatEstimate>,
+    /// An out-of-round wheel's dominant line: order, wavelength, frequency and the
+    /// force's amplitude there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub out_of_round: Option<crate::estimate::out_of_round::OutOfRound>,
     /// What limits this wheel's figures.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub flags: Vec<WheelFlag>,
@@ -109,6 +113,7 @@ pub fn report(
                 .collect(),
             repeat_m: w.repeat_m,
             flat: w.flat,
+            out_of_round: w.out_of_round,
             flags: clipped(w, rec),
         })
         .collect();

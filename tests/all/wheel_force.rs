@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 
 use railwim::estimate::fit::{estimate, estimate_wheel_forces};
 use railwim::estimate::flat_map::{FlatMap, FlatMapSpec};
+use railwim::estimate::out_of_round::line_at;
 use railwim::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use railwim::estimate::EstimatorConfig;
 use railwim::model::measurement::{Butterworth2, FilterStart};
@@ -55,6 +56,14 @@ fn pass_defects() -> Vec<WheelDefects> {
     }]
 }
 
+/// The pass weighed and every wheel's force fitted, on `bank` with the site's chain.
+fn wheel_forces(
+    bank: &railwim::estimate::basis::BasisBank,
+    rec: &PassRecording,
+) -> (railwim::estimate::PassEstimate, Vec<WheelForceEstimate>) {
+    estimate_wheel_forces(bank, rec, &config(), &WheelForceSpec::default()).expect("wheel forces")
+}
+
 fn config() -> EstimatorConfig {
     EstimatorConfig {
         cutoff_hz: Some(1500.0),
@@ -92,13 +101,7 @@ fn truth_seen(p: &PassRecording, w: &WheelForceEstimate) -> (Vec<f64>, f64) {
 #[test]
 fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
     let (flat, round) = (pass(true), pass(false));
-    let (est, wheels) = estimate_wheel_forces(
-        bank_10_40(),
-        &flat.recording,
-        &config(),
-        &WheelForceSpec::default(),
-    )
-    .expect("wheel forces");
+    let (est, wheels) = wheel_forces(bank_10_40(), &flat.recording);
     assert_eq!(wheels.len(), 24);
     let mut ratios = Vec::new();
     for w in &wheels {
@@ -188,13 +191,7 @@ fn the_wheels_forces_follow_the_truth_and_the_flat_wheel_stands_out() {
     );
     assert!(d.abs() < 0.01);
     // Without a flat, no wheel hammers.
-    let (_, quiet) = estimate_wheel_forces(
-        bank_10_40(),
-        &round.recording,
-        &config(),
-        &WheelForceSpec::default(),
-    )
-    .unwrap();
+    let (_, quiet) = wheel_forces(bank_10_40(), &round.recording);
     let worst = quiet.iter().map(|w| w.dynamic_ratio).fold(0.0, f64::max);
     println!("round twin: largest dynamic ratio {worst:.3}");
     assert!(worst < 1.01);
@@ -281,13 +278,7 @@ fn under_the_table_6_noise_the_smoothing_rises_and_the_flat_wheel_still_stands_o
     train.vehicles[2].defects = pass_defects();
     for seed in [3, 4] {
         let sim = noisy_pass(&train, seed);
-        let (_, wheels) = estimate_wheel_forces(
-            bank_10_40(),
-            &sim.recording,
-            &config(),
-            &WheelForceSpec::default(),
-        )
-        .unwrap();
+        let (_, wheels) = wheel_forces(bank_10_40(), &sim.recording);
         let is_flat = |w: &&WheelForceEstimate| w.axle == 10 && w.side == Side::Left;
         let flat = wheels.iter().find(is_flat).unwrap();
         let others = wheels
@@ -340,13 +331,7 @@ fn a_train_running_down_has_its_flat_wheel_found_on_the_train_s_own_side() {
         ..SimulationSpec::default()
     };
     let sim = simulate(&train, &site, &spec, &|_| {}).expect("simulation");
-    let (_, wheels) = estimate_wheel_forces(
-        bank_10_40(),
-        &sim.recording,
-        &config(),
-        &WheelForceSpec::default(),
-    )
-    .expect("wheel forces");
+    let (_, wheels) = wheel_forces(bank_10_40(), &sim.recording);
     assert_eq!(wheels.len(), 24);
     let hammering: Vec<(usize, Side)> = wheels
         .iter()
@@ -465,9 +450,7 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
     bank.flats.set(map);
     for seed in [1, 2] {
         let sim = flat_wagon_pass(seed);
-        let (_, wheels) =
-            estimate_wheel_forces(&bank, &sim.recording, &config(), &WheelForceSpec::default())
-                .unwrap();
+        let (_, wheels) = wheel_forces(&bank, &sim.recording);
         for w in &wheels {
             let truth = match (w.axle, w.side) {
                 (11, Side::Left) => Some(60.0),
@@ -500,5 +483,85 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
                 w.peak_n
             );
         }
+    }
+}
+
+/// The out-of-round fixture's pass at 20 m/s on the wheel-condition site: noise-free, or
+/// under the Table 6 noise of `seed`.
+fn out_of_round_pass(seed: Option<u64>) -> SimulatedPass {
+    let train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/out-of-round.toml")).unwrap();
+    match seed {
+        Some(seed) => noisy_pass(&train, seed),
+        None => {
+            let spec = SimulationSpec {
+                speed: 20.0,
+                rate: 10_000.0,
+                cutoff: Some(1500.0),
+                ..SimulationSpec::default()
+            };
+            simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
+        }
+    }
+}
+
+#[test]
+fn an_out_of_round_wheel_has_its_order_wavelength_and_amplitude_and_round_ones_none() {
+    // The polygonal wagon's first wheelset, right: order 8 at 0.1 mm (and order 2 at
+    // 0.05 mm, whose force is a few hundred N) on a 0.46 m wheel. Measured: the line at
+    // 0.362 and 0.361 m, 11.69 kN noise-free and 11.63 kN under noise, against 11.82 kN in
+    // the true force through the chain fitted alike (−1.1 %, −1.6 %); the history alone
+    // gave 11.09 and 10.52 kN. No other wheel has a line (the bogie neighbour's echo of
+    // the line, about 1 kN, is under the 2 % share).
+    for seed in [None, Some(1)] {
+        let sim = out_of_round_pass(seed);
+        let (_, wheels) = wheel_forces(bank_10_40(), &sim.recording);
+        assert_eq!(wheels.len(), 24);
+        let truth = sim.recording.truth.as_ref().unwrap();
+        for w in &wheels {
+            let polygonal = w.axle == 9 && w.side == Side::Right;
+            let Some(o) = w.out_of_round else {
+                assert!(
+                    !polygonal,
+                    "seed {seed:?}: the polygonal wheel has no line: {w:?}"
+                );
+                continue;
+            };
+            assert!(
+                polygonal,
+                "seed {seed:?}: a round wheel has a line: {o:?} on {w:?}"
+            );
+            let radius = truth.axles[w.axle - 1]
+                .wheel_radius_m
+                .expect("the wheel radius");
+            let wavelength = std::f64::consts::TAU * radius / 8.0;
+            // The truth's line at the estimate's knots, fitted on the wheel's travel.
+            let (seen, _) = truth_seen(&sim.recording, w);
+            let xs: Vec<f64> = (0..seen.len())
+                .map(|k| 20.0 * k as f64 * w.step_s)
+                .collect();
+            let true_n = line_at(&xs, &seen, o.wavelength_m).unwrap();
+            println!(
+                "seed {seed:?}: order {} at {:.4} m ({:.4} m), {:.0} Hz, {:.2} ± {:.2} kN against {:.2} kN ({:+.2} %), Δχ² {:.0}",
+                o.order,
+                o.wavelength_m,
+                wavelength,
+                o.frequency_hz,
+                o.amplitude_n / 1e3,
+                o.amplitude_u_n / 1e3,
+                true_n / 1e3,
+                100.0 * (o.amplitude_n / true_n - 1.0),
+                o.significance
+            );
+            assert_eq!(o.order, 8, "{o:?}");
+            assert!((o.wavelength_m / wavelength - 1.0).abs() < 0.01, "{o:?}");
+            assert!((o.frequency_hz - 20.0 / wavelength).abs() < 0.6, "{o:?}");
+            assert!(
+                (o.amplitude_n / true_n - 1.0).abs() < 0.04,
+                "{o:?} against {true_n} N"
+            );
+        }
+        let found = wheels.iter().filter(|w| w.out_of_round.is_some()).count();
+        assert_eq!(found, 1, "seed {seed:?}: the polygonal wheel's line");
     }
 }

@@ -21,8 +21,10 @@ use serde::{Deserialize, Serialize};
 
 use super::axles::{detect, weigh_from_strain, DetectedAxles, StrainWeighing};
 use super::basis::BasisBank;
+use super::fit::{estimate_with_fits_and_forces, Weighed, WheelForces};
 use super::trajectory::{trajectories, Timing};
-use super::{estimate_with_fits, ChannelFit, EstimateError, EstimatorConfig, PassEstimate};
+use super::wheel_force::WheelForceSpec;
+use super::{ChannelFit, EstimateError, EstimatorConfig, PassEstimate};
 use crate::pass::{PassRecording, TrainMessage};
 
 /// How closely the message must agree with the strain (`[estimator.detector]`).
@@ -204,31 +206,55 @@ pub fn weigh_checked(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
-    weigh_checked_on(bank, pass, config).map(|(e, f, _)| (e, f))
+    weigh_checked_on(bank, pass, config, None).map(|c| (c.estimate, c.fits))
 }
 
-/// [`weigh_checked`], with the axle list the pass was weighed on, as a message: the
-/// pass's own, or the strain's.
+/// A pass weighed on the axle list the evidence supports ([`weigh_checked_on`]).
+pub struct Checked {
+    pub estimate: PassEstimate,
+    pub fits: Vec<ChannelFit>,
+    /// The axles it was weighed on, as a message: the pass's own, or the strain's.
+    pub train: TrainMessage,
+    /// Every wheel's force history where asked and fitted on the same weighing: on the
+    /// pass's own message. None where the strain's axles were weighed (fit them on
+    /// `train`).
+    pub wheels: Option<WheelForces>,
+}
+
+/// [`weigh_checked`], with the axle list the pass was weighed on, and with `forces`, the
+/// wheels' force histories where that list is the pass's own.
 pub fn weigh_checked_on(
     bank: &BasisBank,
     pass: &PassRecording,
     config: &EstimatorConfig,
-) -> Result<(PassEstimate, Vec<ChannelFit>, TrainMessage), EstimateError> {
+    forces: Option<&WheelForceSpec>,
+) -> Result<Checked, EstimateError> {
     super::fit::validate(config)?;
-    let on_pass = |(e, f): (PassEstimate, Vec<ChannelFit>)| (e, f, pass.train.clone());
+    let on_pass = |(estimate, fits, wheels): Weighed| Checked {
+        estimate,
+        fits,
+        train: pass.train.clone(),
+        wheels,
+    };
+    let own = || estimate_with_fits_and_forces(bank, pass, config, forces);
     if pass.train.axle_distances_m.is_empty() {
-        let (est, fits, found) = weigh_from_strain(bank, pass, config)?;
-        return Ok((est, fits, found.message));
+        let (estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
+        return Ok(Checked {
+            estimate,
+            fits,
+            train: found.message,
+            wheels: None,
+        });
     }
     if !config.detector.enabled {
-        return estimate_with_fits(bank, pass, config).map(on_pass);
+        return own().map(on_pass);
     }
     // A strain the detection cannot read (a quiet or short window): the message stands.
     let Ok(found) = detect(bank, pass, config.cutoff_hz, &config.detection) else {
-        return estimate_with_fits(bank, pass, config).map(on_pass);
+        return own().map(on_pass);
     };
     if compare(&pass.train, &found, &config.detector)?.is_empty() {
-        return estimate_with_fits(bank, pass, config).map(on_pass);
+        return own().map(on_pass);
     }
     // Peaks the message does not have may be side lobes of heavy axles: the fit on the
     // strain's axles, which drops the loadless, has the last word.
@@ -241,23 +267,29 @@ pub fn weigh_checked_on(
         .iter()
         .any(|f| matches!(f, DetectorFault::PhantomAxle { .. }))
     {
-        let (est, fits) = estimate_with_fits(bank, pass, config)?;
+        let weighed = own()?;
         faults.retain(|f| match f {
-            DetectorFault::PhantomAxle { axle } => est
+            DetectorFault::PhantomAxle { axle } => weighed
+                .0
                 .axles
                 .get(axle - 1)
                 .is_none_or(|a| a.wheel_load_n < config.min_wheel_load_n),
             _ => true,
         });
-        on_message = Some((est, fits));
+        on_message = Some(weighed);
     }
     if faults.is_empty() {
         return match on_message {
             Some(weighed) => Ok(on_pass(weighed)),
-            None => estimate_with_fits(bank, pass, config).map(on_pass),
+            None => own().map(on_pass),
         };
     }
-    let (mut est, fits, found) = weighing.finish(bank, pass)?;
-    est.detector_faults = faults;
-    Ok((est, fits, found.message))
+    let (mut estimate, fits, found) = weighing.finish(bank, pass)?;
+    estimate.detector_faults = faults;
+    Ok(Checked {
+        estimate,
+        fits,
+        train: found.message,
+        wheels: None,
+    })
 }

@@ -499,12 +499,28 @@ pub fn estimate_wheel_forces(
     config: &EstimatorConfig,
     spec: &WheelForceSpec,
 ) -> Result<(PassEstimate, Vec<WheelForceEstimate>), EstimateError> {
-    weigh_pass(bank, pass, config, false, Some(spec)).map(|(e, _, w)| (e, w))
+    let (e, _, w) = weigh_pass(bank, pass, config, false, Some(spec))?;
+    Ok((e, w.unwrap_or_else(|| Ok(Vec::new()))?))
+}
+
+/// Every wheel's force histories, fitted on a weighing: their own result, as a weighing
+/// stands where they fail.
+pub type WheelForces = Result<Vec<WheelForceEstimate>, EstimateError>;
+
+/// [`estimate_with_fits`], and with `forces`, every wheel's force history on the same
+/// weighing ([`estimate_wheel_forces`] without weighing the pass twice).
+pub fn estimate_with_fits_and_forces(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    forces: Option<&WheelForceSpec>,
+) -> Result<Weighed, EstimateError> {
+    weigh_pass(bank, pass, config, true, forces)
 }
 
 /// What a weighing gives: the estimate, the channels' fits when asked for, the wheels'
 /// force histories when asked for.
-type Weighed = (PassEstimate, Vec<ChannelFit>, Vec<WheelForceEstimate>);
+pub type Weighed = (PassEstimate, Vec<ChannelFit>, Option<WheelForces>);
 
 /// What a weighing is asked for: the bank, the pass and the settings, each channel's fit
 /// (`series`), every wheel's force history (`dynamic`).
@@ -534,7 +550,7 @@ fn weigh_and_hammer(
     } = ask;
     let (est, fits) = weigh(bank, signals, cols, traj, msg, config, series)?;
     let Some(spec) = dynamic else {
-        return Ok((est, fits, Vec::new()));
+        return Ok((est, fits, None));
     };
     let nf = bank.params.fictitious.load;
     let up = msg.direction == crate::pass::Direction::Up;
@@ -557,8 +573,8 @@ fn weigh_and_hammer(
         config.cutoff_hz,
         terms,
         spec,
-    )?;
-    Ok((est, fits, forces))
+    );
+    Ok((est, fits, Some(forces)))
 }
 
 /// Weighs one pass; with `series`, also each channel's rows and fit.

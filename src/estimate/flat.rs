@@ -160,8 +160,6 @@ struct Search<'a> {
     w: &'a Window,
     /// Time of each knot from the window's first, s.
     times: Vec<f64>,
-    /// The hat's half-width, s.
-    half: f64,
     nf: f64,
     /// N·U and UᵀN·U for the baseline U = [1, t].
     nu: [Vec<f64>; 2],
@@ -170,7 +168,7 @@ struct Search<'a> {
 }
 
 impl<'a> Search<'a> {
-    fn new(w: &'a Window, times: Vec<f64>, half: f64, nf: f64) -> Search<'a> {
+    fn new(w: &'a Window, times: Vec<f64>, nf: f64) -> Search<'a> {
         let k = times.len();
         let u: [Vec<f64>; 2] = [vec![1.0; k], times.clone()];
         let nu = [mat_vec(w, &u[0]), mat_vec(w, &u[1])];
@@ -185,7 +183,6 @@ impl<'a> Search<'a> {
         Search {
             w,
             times,
-            half,
             nf,
             nu,
             unu,
@@ -195,27 +192,31 @@ impl<'a> Search<'a> {
 
     /// The knots of ΔQ landing at `t0` (s from the window's first knot), in N_f: each the
     /// hat-weighted mean of the shape over the knot's hat.
-    fn knots(&self, shape: &ImpactShape, t0: f64) -> Vec<f64> {
+    fn knots(&self, shape: &Hatted, t0: f64) -> Vec<f64> {
         self.times
             .iter()
-            .map(|&t| hat_mean(shape, t - t0, self.half) / self.nf)
+            .map(|&t| shape.0.at(t - t0) / self.nf)
             .collect()
     }
 
     /// The trial of `shape` landing at `t0`.
-    fn landing_at(&self, shape: &ImpactShape, t0: f64) -> Trial {
+    fn landing_at(&self, shape: &Hatted, t0: f64) -> Trial {
         self.trial(&self.knots(shape, t0), t0)
     }
 
-    /// The residual of knots `g` with the best baseline.
+    /// The residual of knots `g` with the best baseline, over the knots where g is not
+    /// zero (an impact's span, a part of the window's).
     fn trial(&self, g: &[f64], t0: f64) -> Trial {
-        let b = self.w.rhs.as_slice();
-        let ng = mat_vec(self.w, g);
-        let r = self.w.yy - 2.0 * dot(g, b) + dot(g, &ng);
+        let a = g.iter().position(|&v| v != 0.0).unwrap_or(0);
+        let e = g.iter().rposition(|&v| v != 0.0).map_or(a, |k| k + 1);
+        let gs = &g[a..e];
+        let b = &self.w.rhs.as_slice()[a..e];
+        let ng = self.w.n.view((a, a), (e - a, e - a)) * nalgebra::DVector::from_column_slice(gs);
+        let r = self.w.yy - 2.0 * dot(gs, b) + dot(gs, ng.as_slice());
         // z = Uᵀ(b − N g)
         let z = Vector2::new(
-            self.ub[0] - dot(&self.nu[0], g),
-            self.ub[1] - dot(&self.nu[1], g),
+            self.ub[0] - dot(&self.nu[0][a..e], gs),
+            self.ub[1] - dot(&self.nu[1][a..e], gs),
         );
         let base = self
             .unu
@@ -231,8 +232,8 @@ impl<'a> Search<'a> {
 
     /// The best landing time for `shape` near `from`, within `around` ± [`SEARCH_S`]: the
     /// least of the steps within [`NEAR_STEPS`] of it, walked on while the edge is least.
-    fn near(&self, shape: &ImpactShape, from: f64, around: f64) -> Trial {
-        let step = 1.0 / shape.rate;
+    fn near(&self, shape: &Hatted, from: f64, around: f64) -> Trial {
+        let step = 1.0 / shape.0.rate;
         let n = (SEARCH_S / step).round() as i64;
         let at = |j: i64| self.landing_at(shape, around + j as f64 * step);
         let j0 = (((from - around) / step).round() as i64).clamp(-n, n);
@@ -257,8 +258,8 @@ impl<'a> Search<'a> {
     }
 
     /// The best landing time for `shape` within `around` ± [`SEARCH_S`], coarse to fine.
-    fn best(&self, shape: &ImpactShape, around: f64) -> Trial {
-        let step = 1.0 / shape.rate;
+    fn best(&self, shape: &Hatted, around: f64) -> Trial {
+        let step = 1.0 / shape.0.rate;
         let n = (SEARCH_S / step).round() as i64;
         let at = |j: i64| self.landing_at(shape, around + j as f64 * step);
         let coarse = (-n..=n)
@@ -270,6 +271,30 @@ impl<'a> Search<'a> {
             .map(at)
             .min_by(|a, b| a.rss.total_cmp(&b.rss))
             .expect("a trial")
+    }
+}
+
+/// An impact's shape meaned under a knot's hat at every sample: `Hatted(h).at(t)` is
+/// [`hat_mean`] at t, exactly (both are linear between the samples), at one interpolation
+/// instead of one a sample under the hat.
+struct Hatted(ImpactShape);
+
+impl Hatted {
+    /// `shape` under hats of half-width `half` s, over its samples and the hat's reach
+    /// beyond them.
+    fn new(shape: &ImpactShape, half: f64) -> Hatted {
+        let step = 1.0 / shape.rate;
+        let n = (half / step).round().max(1.0) as usize;
+        let before = shape.before + n;
+        let dq = (0..shape.dq.len() + 2 * n)
+            .map(|k| hat_mean(shape, (k as f64 - before as f64) * step, half))
+            .collect();
+        Hatted(ImpactShape {
+            rate: shape.rate,
+            before,
+            dq,
+            outside: shape.outside,
+        })
     }
 }
 
@@ -324,9 +349,10 @@ impl RailFit<'_> {
         let t_knot = |q: usize| q as f64 * fine / rate;
         let first = t_knot(w.qa);
         let times: Vec<f64> = (0..w.n.nrows()).map(|k| t_knot(w.qa + k) - first).collect();
-        let search = Search::new(&w, times, fine / rate, self.nf);
+        let search = Search::new(&w, times, self.nf);
         let around = peak as f64 / rate - first;
         let shape = |l: f64| map.shape(l, speed, static_n);
+        let hatted = |l: f64| Hatted::new(&shape(l), fine / rate);
         let none = search.trial(&vec![0.0; search.times.len()], around);
         // The grid's lengths, then the best's neighbourhood by golden section.
         let mut lengths = vec![0.0];
@@ -338,9 +364,9 @@ impl RailFit<'_> {
             let t = match trials.last() {
                 // Not from no flat's: every landing fits it alike.
                 Some(last) if k % FULL_EVERY != 0 && k > 1 => {
-                    search.near(&shape(l), last.t0, around)
+                    search.near(&hatted(l), last.t0, around)
                 }
-                _ => search.best(&shape(l), around),
+                _ => search.best(&hatted(l), around),
             };
             trials.push(t);
         }
@@ -352,7 +378,7 @@ impl RailFit<'_> {
             lengths[(k + 1).min(lengths.len() - 1)],
         );
         let from = trials[k].t0;
-        let at = |l: f64| search.near(&shape(l), from, around);
+        let at = |l: f64| search.near(&hatted(l), from, around);
         let (mut length, mut best) = golden(lo, hi, at);
         if trials[k].rss < best.rss {
             (length, best) = (lengths[k], trials[k]);

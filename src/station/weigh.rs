@@ -97,11 +97,13 @@ pub fn weigh_pass(
         if config.drift.enabled && config.drift.apply {
             drift::correct(rec.to_mut(), tracked);
         }
-        match weigh_checked_on(bank, &rec, config.estimator) {
-            Ok((e, f, train)) => {
-                fits = f;
+        let forces = config.wheel_forces.enabled.then_some(config.wheel_forces);
+        match weigh_checked_on(bank, &rec, config.estimator, forces) {
+            Ok(c) => {
+                let e = c.estimate;
+                fits = c.fits;
                 if config.wheel_forces.enabled {
-                    wheels = Some(wheel_forces(config, bank, &rec, train));
+                    wheels = Some(wheel_forces(config, bank, &rec, c.train, c.wheels));
                 }
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
@@ -206,22 +208,26 @@ struct WheelFit {
 }
 
 /// Every wheel's force history on the healthy points of `rec` and the axles the pass was
-/// weighed on (`train`).
+/// weighed on (`train`): `fitted` where the weighing fitted them, else fitted on `train`
+/// (the strain's axles), weighing the pass again.
 fn wheel_forces(
     config: &Weighing,
     bank: &BasisBank,
     rec: &PassRecording,
     train: crate::pass::TrainMessage,
+    fitted: Option<crate::estimate::fit::WheelForces>,
 ) -> WheelFit {
     let on = PassRecording {
         train,
         ..rec.clone()
     };
-    let (wheels, done) =
-        match estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces) {
-            Ok((_, w)) => (w, Ok(())),
-            Err(e) => (Vec::new(), Err(e.to_string())),
-        };
+    let fitted = fitted.unwrap_or_else(|| {
+        estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces).map(|(_, w)| w)
+    });
+    let (wheels, done) = match fitted {
+        Ok(w) => (w, Ok(())),
+        Err(e) => (Vec::new(), Err(e.to_string())),
+    };
     WheelFit { wheels, done, on }
 }
 

@@ -69,6 +69,9 @@ pub struct WheelPass {
     pub round_with_flat: usize,
     pub round_with_alarm: usize,
     pub round_out_of_round: usize,
+    /// The round wheels alarmed, and by what: `axle side: peak P kN / ratio R / I impacts`,
+    /// `; `-separated (no comma: a CSV field).
+    pub round_alarms: String,
     /// The estimate's wall time, ms.
     pub estimate_ms: f64,
 }
@@ -239,6 +242,21 @@ fn one(
         round_wheels: round.len(),
         round_with_flat: round.iter().filter(|w| w.flat.is_some()).count(),
         round_with_alarm: round.iter().filter(|w| alarmed(w)).count(),
+        round_alarms: round
+            .iter()
+            .filter(|w| alarmed(w))
+            .map(|w| {
+                format!(
+                    "{} {}: peak {:.1} kN / ratio {:.2} / {} impacts",
+                    w.axle,
+                    w.side.as_str(),
+                    w.peak_n / 1e3,
+                    w.dynamic_ratio,
+                    w.impacts.len()
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("; "),
         round_out_of_round: round.iter().filter(|w| w.out_of_round.is_some()).count(),
         estimate_ms,
     })

@@ -275,8 +275,10 @@ impl<'a> Search<'a> {
 }
 
 /// An impact's shape meaned under a knot's hat at every sample: `Hatted(h).at(t)` is
-/// [`hat_mean`] at t, exactly (both are linear between the samples), at one interpolation
-/// instead of one a sample under the hat.
+/// [`hat_mean`] at t, at one interpolation instead of one a sample under the hat. Both
+/// are linear between the samples, so they agree everywhere but within a hat of the
+/// shape's ends, where [`ImpactShape::at`] steps to 0 (by at most a hat's weight times
+/// the end sample); on the map's own grid, as the knots of a 10 kHz site fall, exactly.
 struct Hatted(ImpactShape);
 
 impl Hatted {

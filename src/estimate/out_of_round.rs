@@ -48,8 +48,10 @@ pub const LINE_SHARE: f64 = 0.02;
 /// wavelengths tried: a noise line reaches 30 once in 10⁵ wheels).
 pub const LINE_SIGNIFICANCE: f64 = 30.0;
 /// A line is another wheel's echo where that wheel's, of the same wavelength within
-/// [`ECHO_WAVELENGTH`], is this many times stronger.
-pub const ECHO_RATIO: f64 = 4.0;
+/// [`ECHO_WAVELENGTH`], is this many times stronger: the polygon test's bogie neighbour
+/// shows 1 kN of its 11.7 kN (12 times), and a real line a fifth of its neighbour's (two
+/// wheelsets worn alike) must stand.
+pub const ECHO_RATIO: f64 = 8.0;
 pub const ECHO_WAVELENGTH: f64 = 0.05;
 /// The amplitude's own uncertainty, as a share of it: the pulse answers cut to 2 m and
 /// 12 ms lower a line by 1–2 % (taken whole, they give it within +1.3 %).
@@ -248,7 +250,8 @@ impl RailFit<'_> {
             traj.travel(time(span_hi as f64)),
         );
         // Each fine knot's share of the force given up: the first-fit hats' sum, which
-        // ramps over the first and the last knot's half.
+        // ramps up over the first given-up knot's outer half-hat, (ja − 1)·m to ja·m, and
+        // down over the last's, jb·m to (jb + 1)·m.
         let share = |row: f64| {
             let (lo, hi) = ((ja * m) as f64, (jb * m) as f64);
             let ramp = m as f64;
@@ -312,13 +315,14 @@ impl RailFit<'_> {
         let zone_m = (xs.last()? - xs.first()?).abs();
         let allowed = wavelengths(zone_m, zone_m / (xs.len() - 1).max(1) as f64)?;
         let (line, contrast) = dominant_line(&xs, forces_n, allowed)?;
-        if line.amplitude < SCREEN_SHARE * static_n || contrast < SCREEN_CONTRAST {
+        // Written to refuse a NaN as well.
+        if !(line.amplitude >= SCREEN_SHARE * static_n && contrast >= SCREEN_CONTRAST) {
             return None;
         }
         let last = first + forces_n.len() - 1;
         let fit = self.line(i, traj, first..=last, line.wavelength_m)?;
         let amplitude_n = fit.amplitude * self.nf;
-        if amplitude_n < LINE_SHARE * static_n || fit.significance < LINE_SIGNIFICANCE {
+        if !(amplitude_n >= LINE_SHARE * static_n && fit.significance >= LINE_SIGNIFICANCE) {
             return None;
         }
         let speed = traj.speed(time(forces_n.len() / 2));

@@ -325,7 +325,8 @@ pub fn wheel_forces(
         let histories: Vec<WheelHistory> = (0..beta.len())
             .filter_map(|i| zone.history(i, &beta[i], &traj[i], loads[r][i]))
             .collect();
-        // A wheel with a flat strikes at every order of its turn: no out-of-round line.
+        // Every wheel's line; one with a flat (once the echoes are dropped) strikes at
+        // every order of its turn and keeps none.
         type Refit = (Vec<super::spike::Spike>, Option<OutOfRound>);
         let refits: Vec<Result<Refit, EstimateError>> = {
             use rayon::prelude::*;
@@ -342,17 +343,14 @@ pub fn wheel_forces(
                         h.alpha,
                         spec,
                     )?;
-                    let line = match spikes.iter().any(|s| s.flat.is_some()) {
-                        true => None,
-                        false => rail.out_of_round(
-                            i,
-                            &traj[i],
-                            first,
-                            &h.forces_n,
-                            nf * h.alpha,
-                            spec.turn_m,
-                        ),
-                    };
+                    let line = rail.out_of_round(
+                        i,
+                        &traj[i],
+                        first,
+                        &h.forces_n,
+                        nf * h.alpha,
+                        spec.turn_m,
+                    );
                     Ok((spikes, line))
                 })
                 .collect()
@@ -415,6 +413,11 @@ pub fn wheel_forces(
         for ((k, _, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits, near)) {
             if echo {
                 out[*k].flat = None;
+            }
+        }
+        for (k, _, _) in &rail_flats {
+            if out[*k].flat.is_some() {
+                out[*k].out_of_round = None;
             }
         }
         // A line that only echoes a stronger one of its wavelength, on a wheel within the

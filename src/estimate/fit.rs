@@ -488,7 +488,7 @@ pub fn estimate_with_fits(
     pass: &PassRecording,
     config: &EstimatorConfig,
 ) -> Result<(PassEstimate, Vec<ChannelFit>), EstimateError> {
-    weigh_pass(bank, pass, config, true, None).map(|(e, f, _)| (e, f))
+    estimate_with_fits_and_forces(bank, pass, config, None).map(|(e, f, _)| (e, f))
 }
 
 /// [`estimate`], with every wheel's dynamic force while it is over the points

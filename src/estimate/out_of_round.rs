@@ -21,7 +21,7 @@
 //! same wavelength on its rail shows its echo ([`echoes`]). A flat strikes at every order
 //! of its turn: a wheel with a flat has no out-of-round line.
 
-use nalgebra::{DMatrix, DVector, Matrix5, Vector5};
+use nalgebra::{Matrix5, Vector5};
 use serde::{Deserialize, Serialize};
 
 use super::flat::TURN_MIN_M;
@@ -287,16 +287,9 @@ impl RailFit<'_> {
             n += a * a.transpose();
             rhs += a * y;
         });
-        strain_line(
-            &DMatrix::from_column_slice(5, 5, n.as_slice()),
-            &DVector::from_column_slice(rhs.as_slice()),
-            (yy, rows),
-            self.noise_var,
-        )
+        strain_line(&n, &rhs, (yy, rows), self.noise_var)
     }
-}
 
-impl RailFit<'_> {
     /// Axle `i`'s out-of-roundness from its first history `forces_n` (N, knot `first` at
     /// index 0) under static load `static_n` (N), on trajectory `traj`, its order counted
     /// on a circumference of `turn_m`: None where no line stands out.
@@ -341,23 +334,27 @@ impl RailFit<'_> {
 /// The line from the normal equations `n`·c = `rhs` of (1, s, s², cos, sin) over `rows`
 /// rows of Σy² = `yy`, under noise of variance `sigma2` per row.
 fn strain_line(
-    n: &DMatrix<f64>,
-    rhs: &DVector<f64>,
+    n: &Matrix5<f64>,
+    rhs: &Vector5<f64>,
     (yy, rows): (f64, usize),
     sigma2: f64,
 ) -> Option<StrainLine> {
     let sigma2 = sigma2.max(f64::MIN_POSITIVE);
-    let full = n.clone().cholesky()?;
+    let full = n.cholesky()?;
     let c = full.solve(rhs);
-    let base = n.view((0, 0), (3, 3)).into_owned().cholesky()?;
-    let cb = base.solve(&rhs.rows(0, 3).into_owned());
+    let head = rhs.fixed_rows::<3>(0).into_owned();
+    let cb = n
+        .fixed_view::<3, 3>(0, 0)
+        .into_owned()
+        .cholesky()?
+        .solve(&head);
     let rss = yy - c.dot(rhs);
-    let rss_base = yy - cb.dot(&rhs.rows(0, 3));
+    let rss_base = yy - cb.dot(&head);
     let (a, b) = (c[3], c[4]);
     let amplitude = a.hypot(b);
     // The amplitude's variance from the coefficients' covariance σ²·N⁻¹ (columns 3 and 4
     // by solves, not an inverse), widened by the misfit.
-    let unit = |k: usize| full.solve(&DVector::from_fn(5, |j, _| (j == k) as u8 as f64));
+    let unit = |k: usize| full.solve(&Vector5::from_fn(|j, _| (j == k) as u8 as f64));
     let (ea, eb) = (unit(3), unit(4));
     let birge = (rss / (rows.max(1) as f64 * sigma2)).max(1.0);
     let var = sigma2 * birge * (a * a * ea[3] + 2.0 * a * b * ea[4] + b * b * eb[4])
@@ -463,8 +460,8 @@ mod tests {
     #[test]
     fn the_strain_line_s_significance_and_uncertainty_follow_its_normal_equations() {
         // Orthonormal columns over 100 rows: c = rhs, rss drops by the line's c².
-        let n = DMatrix::identity(5, 5);
-        let rhs = DVector::from_column_slice(&[0.0, 0.0, 0.0, 3.0, 4.0]);
+        let n = Matrix5::identity();
+        let rhs = Vector5::new(0.0, 0.0, 0.0, 3.0, 4.0);
         let l = strain_line(&n, &rhs, (100.0, 100), 1.0).unwrap();
         assert!((l.amplitude - 5.0).abs() < 1e-12);
         assert!((l.significance - 25.0).abs() < 1e-12);

@@ -387,7 +387,9 @@ impl RailFit<'_> {
         }
         let sigma2 = self.noise_var.max(f64::MIN_POSITIVE);
         let significance = (none.rss - best.rss) / sigma2;
-        if significance < LANDING_SIGNIFICANCE || length <= 0.0 {
+        // A flat shorter than the grid's shortest is below what the map resolves: on a
+        // noise-free pass the reference wagon's misfit alone gave round wheels 0.1 mm.
+        if significance < LANDING_SIGNIFICANCE || length < map.shortest_m() {
             return None;
         }
         // L's uncertainty from the residual's curvature: rss ≈ rss* + ½·rss''·δ², and
@@ -415,12 +417,19 @@ impl RailFit<'_> {
             landing_s: first + best.t0,
         };
         let (c, d) = (best.base[0], best.base[1]);
-        let mut spike = self.seen(w.span.clone(), |b| {
+        let seen = self.seen(w.span.clone(), |b| {
             let t = b as f64 / rate - first;
             alpha + c + d * t + sh.at(t - best.t0) / self.nf
         });
-        spike.flat = Some(fit);
-        Some(spike)
+        // The same force on the window's knots, as the trial fitted it; its strain beside
+        // it is taken on the whole answers (the points beyond the fit's cut see it too).
+        let gamma = search
+            .knots(&Hatted::new(&sh, fine / rate), best.t0)
+            .iter()
+            .zip(&search.times)
+            .map(|(g, t)| g + c + d * t)
+            .collect();
+        Some(seen.spike(peak, Some(fit), w.strike(i, gamma, super::spike::WHOLE)))
     }
 }
 

@@ -298,6 +298,11 @@ impl FlatMap {
         }
     }
 
+    /// The smallest flat of the grid, m: the map's resolution.
+    pub fn shortest_m(&self) -> f64 {
+        self.spec.lengths_mm.first().copied().unwrap_or(0.0) * 1e-3
+    }
+
     /// The largest flat of the grid, m.
     pub fn longest_m(&self) -> f64 {
         self.spec.lengths_mm.last().copied().unwrap_or(0.0) * 1e-3

@@ -44,17 +44,44 @@ const RECENTRE: usize = 3;
 pub const WINDOW_REACH_M: f64 = 2.0;
 pub const WINDOW_ANSWER_S: f64 = 0.012;
 /// The answers whole: as far and as long as the table holds them.
-const WHOLE: (f64, f64) = (f64::INFINITY, f64::INFINITY);
+pub(super) const WHOLE: (f64, f64) = (f64::INFINITY, f64::INFINITY);
 
 /// One impact refitted: the wheel's force over the window, as the chain passes it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Spike {
+    /// The row the window was fitted about.
+    pub row: usize,
     /// The window's first sample.
     pub first_sample: usize,
     /// Q / N_f at each sample of the window, through the chain.
     pub seen: Vec<f64>,
     /// The flat the window's impact fits, where the flat map explains it.
     pub flat: Option<super::flat::FlatFit>,
+    /// The force on the window's knots, in the first fit's place.
+    pub strike: Strike,
+}
+
+/// A wheel's force on the fine knots of a refitted window, in place of its first fit's
+/// knots there: what a refit of another wheel beside it takes off the rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Strike {
+    /// The wheel's axle.
+    pub axle: usize,
+    /// The first fit's knots it replaces.
+    pub given_up: std::ops::RangeInclusive<usize>,
+    /// Its first fine knot (knot q at row q·fine), and the force less the static load at
+    /// each, in N_f.
+    pub qa: usize,
+    pub gamma: Vec<f64>,
+    /// The pulse answers it was fitted on: reach, m; length, s.
+    pub taken: (f64, f64),
+}
+
+/// A strike known beside a refit, on its wheel's trajectory.
+#[derive(Clone, Copy)]
+pub(super) struct Known<'t> {
+    pub strike: &'t Strike,
+    pub traj: &'t AxleTrajectory,
 }
 
 impl Spike {
@@ -73,6 +100,11 @@ impl Spike {
             .fold(f64::NEG_INFINITY, f64::max)
     }
 
+    /// The window's samples.
+    pub fn rows(&self) -> std::ops::Range<usize> {
+        self.first_sample..self.first_sample + self.seen.len()
+    }
+
     /// Whether sample `b` is in the window.
     pub fn covers(&self, b: usize) -> bool {
         (self.first_sample..self.first_sample + self.seen.len()).contains(&b)
@@ -89,6 +121,8 @@ pub(super) struct Window {
     pub rows: usize,
     pub qa: usize,
     pub span: std::ops::RangeInclusive<usize>,
+    /// The first fit's knots the window's force replaces.
+    pub given_up: std::ops::RangeInclusive<usize>,
 }
 
 /// A wheel's force on the fine knots of a refit: axle `axle` on `traj`, knots `fine`
@@ -103,6 +137,7 @@ pub(super) struct Knots<'t> {
 }
 
 /// One rail's first fit: what the refit of a spike needs.
+#[derive(Clone, Copy)]
 pub(super) struct RailFit<'a> {
     pub signals: &'a [PointSignal<'a>],
     pub cols: &'a Columns,
@@ -128,6 +163,9 @@ pub(super) struct RailFit<'a> {
     pub nf: f64,
     /// The flat map, where the site has one.
     pub map: Option<&'a FlatMap>,
+    /// Other wheels' strikes that stand in their first fit's place (none in the first
+    /// round of refits).
+    pub known: &'a [Known<'a>],
 }
 
 impl RailFit<'_> {
@@ -295,7 +333,7 @@ impl RailFit<'_> {
 
     /// Axle `i`'s force about row `peak` fitted on the pulse answers, on knots every
     /// `fine` rows, in place of the first fit's knots there.
-    fn refit(
+    pub(super) fn refit(
         &self,
         i: usize,
         traj: &AxleTrajectory,
@@ -314,12 +352,41 @@ impl RailFit<'_> {
             (w.rows, self.noise_var),
             spec.spike_smoothing,
         )?;
+        Ok(Some(self.spike_of(i, peak, alpha, &w, gamma)))
+    }
+
+    /// Axle `i`'s force about row `peak` as a line in time over the window (in place of
+    /// the first fit's knots there, on the rows less the known strikes): beside a
+    /// stronger wheel's strike, where what its fit leaves would pass for this wheel's
+    /// own impact in a free refit, and a flat of its own is the map's to find.
+    pub(super) fn refit_smooth(
+        &self,
+        i: usize,
+        traj: &AxleTrajectory,
+        peak: usize,
+        alpha: f64,
+    ) -> Option<Spike> {
+        let (before, after) = self.reach();
+        let w = self.window(i, traj, peak, (before, after), WHOLE)?;
+        let k = w.n.nrows();
+        let u = DMatrix::from_fn(k, 2, |r, c| if c == 0 { 1.0 } else { r as f64 / k as f64 });
+        let base = (u.transpose() * &w.n * &u)
+            .cholesky()?
+            .solve(&(u.transpose() * &w.rhs));
+        let gamma = (u * base).as_slice().to_vec();
+        Some(self.spike_of(i, peak, alpha, &w, gamma))
+    }
+
+    /// The spike of axle `i` (static load `alpha`) fitted about row `peak` with force
+    /// `gamma` on window `w`'s knots.
+    fn spike_of(&self, i: usize, peak: usize, alpha: f64, w: &Window, gamma: Vec<f64>) -> Spike {
         let fine = self.fine;
         let at = |q: usize| q.checked_sub(w.qa).and_then(|k| gamma.get(k)).copied();
-        Ok(Some(self.seen(w.span.clone(), |b| {
+        let seen = self.seen(w.span.clone(), |b| {
             let (q, f) = (b / fine, (b % fine) as f64 / fine as f64);
             alpha + (1.0 - f) * at(q).unwrap_or(0.0) + f * at(q + 1).unwrap_or(0.0)
-        })))
+        });
+        seen.spike(peak, None, w.strike(i, gamma, WHOLE))
     }
 
     /// A force over rows `span` (in N_f, by row) as the site's chain passes it.
@@ -327,17 +394,13 @@ impl RailFit<'_> {
         &self,
         span: std::ops::RangeInclusive<usize>,
         force: impl Fn(usize) -> f64,
-    ) -> Spike {
+    ) -> Seen {
         let first_sample = *span.start();
         let mut seen: Vec<f64> = span.map(force).collect();
         if let Some(chain) = self.chain {
             chain.apply_in_place(&mut seen, FilterStart::SteadyState);
         }
-        Spike {
-            first_sample,
-            seen,
-            flat: None,
-        }
+        Seen { first_sample, seen }
     }
 
     /// The normal equations of axle `i`'s force from `before` rows before row `peak` to
@@ -363,9 +426,6 @@ impl RailFit<'_> {
         }
         let (span_lo, span_hi) = ((ja - 1) * m, (jb + 1) * m);
         let (qa, qb) = ((span_lo / fine).max(1), span_hi.div_ceil(fine));
-        let nq = qb - qa + 1;
-        let (mut n, mut rhs) = (DMatrix::zeros(nq, nq), DVector::zeros(nq));
-        let (mut yy, mut rows) = (0.0, 0usize);
         let knots = Knots {
             axle: i,
             traj,
@@ -373,6 +433,9 @@ impl RailFit<'_> {
             given_up: ja..=jb,
             taken,
         };
+        let nq = qb - qa + 1;
+        let (mut n, mut rhs) = (DMatrix::zeros(nq, nq), DVector::zeros(nq));
+        let (mut yy, mut rows) = (0.0, 0usize);
         self.each_row(&knots, |y, ca, d| {
             yy += y * y;
             rows += 1;
@@ -401,54 +464,109 @@ impl RailFit<'_> {
             rows,
             qa,
             span: span_lo..=span_hi,
+            given_up: ja..=jb,
         })
     }
 
     /// Visits every row the fine knots `k.fine` answer, at every point, with what it
-    /// holds less every other load's first fit and axle `k.axle`'s outside its first-fit
-    /// knots `k.given_up` (y), and the answers there of the knots that reach it: `d[c]`
-    /// for the knot `k.fine.start() + ca + c`. A row no knot reaches is visited with no
-    /// answers (its y still counts).
+    /// holds less every other load's first fit (or its known strike, in its place) and
+    /// axle `k.axle`'s outside its first-fit knots `k.given_up` (y), and the answers
+    /// there of the knots that reach it: `d[c]` for the knot `k.fine.start() + ca + c`. A
+    /// row no knot reaches is visited with no answers (its y still counts).
     pub(super) fn each_row(&self, k: &Knots, mut visit: impl FnMut(f64, usize, &[f64])) {
         let (qa, qb) = (*k.fine.start(), *k.fine.end());
         let fine = self.fine;
         let used = self.rows_of(k.taken.1);
         let span_hi = (*k.given_up.end() + 1) * self.m;
         let mut d = vec![0.0; qb - qa + 1];
+        let known: Vec<&Known> = self
+            .known
+            .iter()
+            .filter(|s| s.strike.axle != k.axle)
+            .collect();
+        let mut skips = vec![(k.axle, k.given_up.clone())];
+        skips.extend(
+            known
+                .iter()
+                .map(|s| (s.strike.axle, s.strike.given_up.clone())),
+        );
         for (p, s) in self.signals.iter().enumerate() {
             let res = &self.residual[p];
             let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
-            // Each knot's answers at the point, from the force's offset from it then.
-            let answers: Vec<_> = (qa..=qb)
-                .map(|q| {
-                    let t = s.start + (q * fine) as f64 / s.rate;
-                    let offset = self.dir * k.traj.past(s.position, t);
-                    self.answers(s.bank_point, offset, k.taken)
+            let answers = self.knot_answers(s, k.traj, qa..=qb, k.taken);
+            let strikes: Vec<_> = known
+                .iter()
+                .map(|c| {
+                    let q = c.strike.qa..=c.strike.qa + c.strike.gamma.len() - 1;
+                    let a = self.knot_answers(s, c.traj, q, c.strike.taken);
+                    (c.strike, a, self.rows_of(c.strike.taken.1))
                 })
                 .collect();
             for (b, r) in res.iter().enumerate().take(hi).skip(lo) {
-                let y = r - self.first_fit(p, b, k.axle, k.given_up.clone());
-                // The knots whose hat's answer covers row b: (q − 1)·fine ≤ b < that + used.
-                let q_lo = if b + fine >= used {
-                    ((b + fine - used) / fine + 1).max(qa)
-                } else {
-                    qa
-                };
-                let q_hi = (b / fine + 1).min(qb);
-                if q_lo > q_hi {
+                let of_strikes: f64 = strikes
+                    .iter()
+                    .map(|(c, a, u)| self.strain_of(&c.gamma, c.qa, a, *u, b))
+                    .sum();
+                let y = r - self.first_fit(p, b, &skips) - of_strikes;
+                let Some((q_lo, q_hi)) = self.reaching(b, used, qa, qb - qa + 1) else {
                     visit(y, 0, &[]);
                     continue;
-                }
+                };
                 let (ca, cb) = (q_lo - qa, q_hi - qa);
                 for (c, q) in (ca..=cb).zip(q_lo..) {
-                    d[c] = answers[c].map_or(0.0, |(x, z, w)| {
-                        let k = b - (q - 1) * fine;
-                        (1.0 - w) * x[k] + w * z[k]
-                    });
+                    d[c] = answer_at(answers[c], b - (q - 1) * fine);
                 }
                 visit(y, ca, &d[ca..=cb]);
             }
         }
+    }
+
+    /// The strain at row `b` of a force `gamma` on the knots from `qa`, whose answers at
+    /// the point are `a` (each `used` rows long).
+    fn strain_of(
+        &self,
+        gamma: &[f64],
+        qa: usize,
+        a: &[Option<Answers>],
+        used: usize,
+        b: usize,
+    ) -> f64 {
+        let Some((q_lo, q_hi)) = self.reaching(b, used, qa, a.len()) else {
+            return 0.0;
+        };
+        (q_lo..=q_hi)
+            .map(|q| gamma[q - qa] * answer_at(a[q - qa], b - (q - 1) * self.fine))
+            .sum()
+    }
+
+    /// The knots of `count` from `qa` whose hat's answer (`used` rows long) covers row
+    /// `b`: those with (q − 1)·fine ≤ b < that + used. None where none does.
+    fn reaching(&self, b: usize, used: usize, qa: usize, count: usize) -> Option<(usize, usize)> {
+        let fine = self.fine;
+        let q_lo = if b + fine >= used {
+            ((b + fine - used) / fine + 1).max(qa)
+        } else {
+            qa
+        };
+        let q_hi = (b / fine + 1).min(qa + count - 1);
+        (q_lo <= q_hi).then_some((q_lo, q_hi))
+    }
+
+    /// Each of knots `q`'s answers at point `s` (axle on `traj`), from the force's offset
+    /// from the point at the knot's time, within `taken`.
+    fn knot_answers(
+        &self,
+        s: &PointSignal,
+        traj: &AxleTrajectory,
+        q: std::ops::RangeInclusive<usize>,
+        taken: (f64, f64),
+    ) -> Vec<Option<Answers<'_>>> {
+        q.map(|q| {
+            let t = s.start + (q * self.fine) as f64 / s.rate;
+            let offset = self.dir * traj.past(s.position, t);
+            self.answers(s.bank_point, offset, taken)
+        })
+        .collect()
     }
 
     /// Rows of an answer `secs` long, at most the table's.
@@ -463,7 +581,7 @@ impl RailFit<'_> {
         point: usize,
         offset: f64,
         (reach, secs): (f64, f64),
-    ) -> Option<(&[f64], &[f64], f64)> {
+    ) -> Option<Answers<'_>> {
         if offset.abs() > reach {
             return None;
         }
@@ -473,13 +591,13 @@ impl RailFit<'_> {
             .map(|(a, b, w)| (&a[..rows], &b[..rows], w))
     }
 
-    /// The first fit's strain at row `b` of point `p`, less axle `skip`'s knots `window`.
+    /// The first fit's strain at row `b` of point `p`, less each of `skips`' axle's knots
+    /// in its range.
     fn first_fit(
         &self,
         p: usize,
         b: usize,
-        skip: usize,
-        window: std::ops::RangeInclusive<usize>,
+        skips: &[(usize, std::ops::RangeInclusive<usize>)],
     ) -> f64 {
         let (j, f) = (b / self.m, (b % self.m) as f64 / self.m as f64);
         let mut sum = 0.0;
@@ -491,7 +609,7 @@ impl RailFit<'_> {
                 continue;
             }
             let knot = |jj: usize| -> f64 {
-                if i == skip && window.contains(&jj) {
+                if skips.iter().any(|(a, w)| *a == i && w.contains(&jj)) {
                     return 0.0;
                 }
                 jj.checked_sub(*k0)
@@ -502,6 +620,47 @@ impl RailFit<'_> {
             sum += seg.values[b - seg.first] * ((1.0 - f) * knot(j) + f * knot(j + 1));
         }
         sum
+    }
+}
+
+/// A hat's answers at a point: the two offsets' answers either side and the weight of
+/// the second ([`PulseTable::answers`]).
+pub(super) type Answers<'t> = (&'t [f64], &'t [f64], f64);
+
+/// Row `k` of answers `a` (0 where the hat's force is out of reach).
+fn answer_at(a: Option<Answers>, k: usize) -> f64 {
+    a.map_or(0.0, |(x, z, w)| (1.0 - w) * x[k] + w * z[k])
+}
+
+/// A force through the chain over a window: a spike once its fit is named.
+pub(super) struct Seen {
+    first_sample: usize,
+    seen: Vec<f64>,
+}
+
+impl Seen {
+    /// The spike fitted about row `row`, with its flat and its strike.
+    pub(super) fn spike(self, row: usize, flat: Option<FlatFit>, strike: Strike) -> Spike {
+        Spike {
+            row,
+            first_sample: self.first_sample,
+            seen: self.seen,
+            flat,
+            strike,
+        }
+    }
+}
+
+impl Window {
+    /// Axle `i`'s strike of force `gamma` on this window's knots, fitted on `taken`.
+    pub(super) fn strike(&self, i: usize, gamma: Vec<f64>, taken: (f64, f64)) -> Strike {
+        Strike {
+            axle: i,
+            given_up: self.given_up.clone(),
+            qa: self.qa,
+            gamma,
+            taken,
+        }
     }
 }
 

@@ -30,7 +30,7 @@ use super::basis::BasisBank;
 use super::flat::{TURN_MAX_M, TURN_MIN_M};
 use super::out_of_round::{Line, OutOfRound};
 use super::pulse::pulse_table;
-use super::spike::RailFit;
+use super::spike::{Known, RailFit, Spike, Strike};
 use super::trajectory::AxleTrajectory;
 use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::EstimateError;
@@ -292,8 +292,6 @@ pub fn wheel_forces(
         lag,
     };
     for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
-        // Each wheel's index in `out` and its flats, for the echoes among them.
-        let mut rail_flats: Vec<(usize, usize, Vec<super::flat::FlatFit>)> = Vec::new();
         // What the first fit leaves, for the scan of a flat's landings.
         let misfit = match map {
             Some(_) => super::spike::misfit(&cols, &residual, &beta, m),
@@ -313,6 +311,7 @@ pub fn wheel_forces(
             dir,
             nf,
             map: map.as_deref(),
+            known: &[],
         };
         // Track rail r carries the train's left wheels running up, its right ones down.
         let side = if (r == 0) == up {
@@ -325,9 +324,6 @@ pub fn wheel_forces(
         let histories: Vec<WheelHistory> = (0..beta.len())
             .filter_map(|i| zone.history(i, &beta[i], &traj[i], loads[r][i]))
             .collect();
-        // Every wheel's line; one with a flat (once the echoes are dropped) strikes at
-        // every order of its turn and keeps none.
-        type Refit = (Vec<super::spike::Spike>, Option<OutOfRound>);
         let refits: Vec<Result<Refit, EstimateError>> = {
             use rayon::prelude::*;
             histories
@@ -355,76 +351,45 @@ pub fn wheel_forces(
                 })
                 .collect()
         };
-        for (h, refit) in histories.into_iter().zip(refits) {
-            let (spikes, out_of_round) = refit?;
-            let WheelHistory {
-                axle: i,
-                k0,
-                lo,
-                alpha: a,
-                mut forces_n,
-                ..
-            } = h;
-            for sp in &spikes {
-                for (k, q) in forces_n.iter_mut().enumerate() {
-                    if let Some(v) = ((k0 + lo + k) * m)
-                        .checked_sub(sp.first_sample)
-                        .and_then(|b| sp.seen.get(b))
-                    {
-                        *q = nf * v;
-                    }
-                }
-            }
-            let mut w = indicators(
-                i + 1,
-                side,
-                start + ((k0 + lo) * m) as f64 / rate,
-                m as f64 / rate,
-                forces_n,
-                nf * a,
-            );
-            for sp in &spikes {
-                w.peak_n = w.peak_n.max(nf * sp.peak());
-            }
-            w.dynamic_ratio = w.peak_n / w.static_n;
-            (w.impacts, w.repeat_m) = impacts(&w, &traj[i], first);
-            w.flat = FlatEstimate::of(&spikes);
-            w.out_of_round = out_of_round;
-            // An impact in a refitted window peaks where the chain's view of it does,
-            // within a knot of it (a window may hold a landing and its rebound).
-            for imp in &mut w.impacts {
-                let b = ((imp.time_s - start) * rate).round().max(0.0) as usize;
-                if let Some(sp) = spikes.iter().find(|sp| sp.covers(b)) {
-                    imp.peak_n = imp.peak_n.max(nf * sp.peak_near(b, m));
-                }
-            }
-            rail_flats.push((out.len(), i, spikes.iter().filter_map(|s| s.flat).collect()));
+        let (mut spikes, lines): (Vec<_>, Vec<_>) = refits
+            .into_iter()
+            .collect::<Result<Vec<_>, _>>()?
+            .into_iter()
+            .unzip();
+        // A flat that only echoes a stronger one of another wheel at the same instant is
+        // that wheel's landing seen through its neighbour's window: within the pulse
+        // answers' reach of each other at the landing.
+        let fits: Vec<Vec<_>> = spikes
+            .iter()
+            .map(|sp| sp.iter().filter_map(|s| s.flat).collect())
+            .collect();
+        let near = |a: usize, b: usize, t: f64| {
+            let (ia, ib) = (histories[a].axle, histories[b].axle);
+            apart(&traj[ia], &traj[ib], start + t) < super::pulse::REACH_M
+        };
+        let echo = super::flat::echoes(&fits, near);
+        beside_flats(&rail, &histories, &mut spikes, &echo, traj);
+        let first_of_rail = out.len();
+        for (((h, spikes), line), echo) in histories.into_iter().zip(spikes).zip(lines).zip(echo) {
+            let i = h.axle;
+            let mut w = h.estimate(side, &zone, &spikes, &traj[i], first);
+            // A wheel with a flat strikes at every order of its turn: it keeps no line.
+            w.flat = if echo {
+                None
+            } else {
+                FlatEstimate::of(&spikes)
+            };
+            w.out_of_round = if w.flat.is_some() { None } else { line };
             out.push(w);
         }
-        // A flat that only echoes a stronger one of another wheel at the same instant is
-        // that wheel's landing seen through its neighbour's window.
-        let fits: Vec<_> = rail_flats.iter().map(|(_, _, f)| f.clone()).collect();
-        // Within the pulse answers' reach of each other at the landing.
-        let near = |a: usize, b: usize, t: f64| {
-            let (ia, ib) = (rail_flats[a].1, rail_flats[b].1);
-            let t = start + t;
-            apart(&traj[ia], &traj[ib], t) < super::pulse::REACH_M
-        };
-        for ((k, _, _), echo) in rail_flats.iter().zip(super::flat::echoes(&fits, near)) {
-            if echo {
-                out[*k].flat = None;
-            }
-        }
-        for (k, _, _) in &rail_flats {
-            if out[*k].flat.is_some() {
-                out[*k].out_of_round = None;
-            }
-        }
+        let rail_wheels: Vec<(usize, usize)> = (first_of_rail..out.len())
+            .map(|k| (k, out[k].axle - 1))
+            .collect();
         // A line that only echoes a stronger one of its wavelength, on a wheel within the
         // zone's length of it (both over the points at once).
-        let lines: Vec<_> = rail_flats
+        let lines: Vec<_> = rail_wheels
             .iter()
-            .map(|(k, _, _)| {
+            .map(|(k, _)| {
                 out[*k].out_of_round.map(|o| Line {
                     wavelength_m: o.wavelength_m,
                     amplitude: o.amplitude_n,
@@ -433,9 +398,9 @@ pub fn wheel_forces(
             .collect();
         let zone_m = (last - first).abs() + 2.0 * margin.abs();
         let together = |a: usize, b: usize| {
-            apart(&traj[rail_flats[a].1], &traj[rail_flats[b].1], start) < zone_m
+            apart(&traj[rail_wheels[a].1], &traj[rail_wheels[b].1], start) < zone_m
         };
-        for ((k, _, _), echo) in rail_flats
+        for ((k, _), echo) in rail_wheels
             .iter()
             .zip(super::out_of_round::echoes(&lines, together))
         {
@@ -446,6 +411,101 @@ pub fn wheel_forces(
     }
     out.sort_by_key(|w| (w.axle, w.side));
     Ok(out)
+}
+
+/// A wheel's refits on a rail: its spikes, and its out-of-round line.
+type Refit = (Vec<Spike>, Option<OutOfRound>);
+
+/// A kept flat's landing on a rail: what its neighbours' refits beside it need.
+struct Landing {
+    /// The wheel's index among the rail's histories.
+    wheel: usize,
+    strike: Strike,
+    /// The landing's time from the rows' first, s; the window's rows; the peak over the
+    /// static load, in N_f.
+    at_s: f64,
+    rows: std::ops::Range<usize>,
+    rise: f64,
+}
+
+/// Refits the spikes of the rail's wheels that lie beside another wheel's stronger flat
+/// landing (their windows overlapping, the wheels within the pulse answers' reach of each
+/// other then), as a line in time with every kept flat's strikes in its wheel's first
+/// fit's place ([`RailFit::refit_smooth`]). The first fit smears a strong strike over the
+/// wheels that share the points with it, and what the map's form leaves of the strike (a
+/// reference wagon's, not this one's) a free refit takes for the neighbour's own: an
+/// 80 mm flat's bogie neighbour at 5 m/s peaked at 2.2 × its static load, and 1.07 ×
+/// so refitted. A flat dropped as an echo (`echo`) is refitted so too, about its landing.
+/// A neighbour's own impact at that instant, weaker than the flat's, is not assessed; its
+/// own flat's other landings still are.
+fn beside_flats(
+    rail: &RailFit,
+    histories: &[WheelHistory],
+    spikes: &mut [Vec<Spike>],
+    echo: &[bool],
+    traj: &[AxleTrajectory],
+) {
+    let (start, rate) = (rail.signals[0].start, rail.signals[0].rate);
+    let landings: Vec<Landing> = spikes
+        .iter()
+        .enumerate()
+        .filter(|(w, _)| !echo[*w])
+        .flat_map(|(w, sp)| {
+            sp.iter().filter_map(move |s| {
+                s.flat.map(|f| Landing {
+                    wheel: w,
+                    strike: s.strike.clone(),
+                    at_s: f.landing_s,
+                    rows: s.rows(),
+                    rise: s.peak() - histories[w].alpha,
+                })
+            })
+        })
+        .collect();
+    if landings.is_empty() {
+        return;
+    }
+    let known: Vec<Known> = landings
+        .iter()
+        .map(|l| Known {
+            strike: &l.strike,
+            traj: &traj[histories[l.wheel].axle],
+        })
+        .collect();
+    let informed = RailFit {
+        known: &known,
+        ..*rail
+    };
+    for (w, sp) in spikes.iter_mut().enumerate() {
+        let (i, alpha) = (histories[w].axle, histories[w].alpha);
+        let beside = |s: &Spike| {
+            let a = s.rows();
+            (s.flat.is_none() || echo[w])
+                && landings.iter().any(|l| {
+                    l.wheel != w
+                        && a.start < l.rows.end
+                        && l.rows.start < a.end
+                        && s.peak() - alpha < l.rise
+                        && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
+                            < super::pulse::REACH_M
+                })
+        };
+        if !sp.iter().any(beside) {
+            continue;
+        }
+        *sp = std::mem::take(sp)
+            .into_iter()
+            .filter_map(|s| {
+                if !beside(&s) {
+                    return Some(s);
+                }
+                let row = s
+                    .flat
+                    .map_or(s.row, |f| (f.landing_s * rate).round() as usize);
+                informed.refit_smooth(i, &traj[i], row, alpha)
+            })
+            .collect();
+    }
 }
 
 /// How far apart axles `a` and `b` are at time `t`, m.
@@ -542,6 +602,62 @@ impl Zone {
             forces_n,
             inside,
         })
+    }
+}
+
+impl WheelHistory {
+    /// The wheel's estimate on `side` from this history with its refitted `spikes` in
+    /// place (trajectory `tr`, travel counted past the point at `first`): its peak,
+    /// dynamic ratio, RMS and impacts; no flat and no line yet.
+    fn estimate(
+        self,
+        side: Side,
+        zone: &Zone,
+        spikes: &[Spike],
+        tr: &AxleTrajectory,
+        first: f64,
+    ) -> WheelForceEstimate {
+        let WheelHistory {
+            axle: i,
+            k0,
+            lo,
+            alpha: a,
+            mut forces_n,
+            ..
+        } = self;
+        let (m, nf, start, rate) = (zone.m, zone.nf, zone.start, zone.rate);
+        for sp in spikes {
+            for (k, q) in forces_n.iter_mut().enumerate() {
+                if let Some(v) = ((k0 + lo + k) * m)
+                    .checked_sub(sp.first_sample)
+                    .and_then(|b| sp.seen.get(b))
+                {
+                    *q = nf * v;
+                }
+            }
+        }
+        let mut w = indicators(
+            i + 1,
+            side,
+            start + ((k0 + lo) * m) as f64 / rate,
+            m as f64 / rate,
+            forces_n,
+            nf * a,
+        );
+        for sp in spikes {
+            w.peak_n = w.peak_n.max(nf * sp.peak());
+        }
+        w.dynamic_ratio = w.peak_n / w.static_n;
+        (w.impacts, w.repeat_m) = impacts(&w, tr, first);
+        // An impact in a refitted window peaks where the chain's view of it does, within
+        // a knot of it (a window may hold a landing and its rebound).
+        for imp in &mut w.impacts {
+            let b = ((imp.time_s - start) * rate).round().max(0.0) as usize;
+            if let Some(sp) = spikes.iter().find(|sp| sp.covers(b)) {
+                imp.peak_n = imp.peak_n.max(nf * sp.peak_near(b, m));
+            }
+        }
+        w
     }
 }
 

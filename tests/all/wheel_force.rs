@@ -427,8 +427,17 @@ fn flat_wagon_pass(seed: u64) -> SimulatedPass {
 
 /// `train` at 20 m/s over the wheel-condition site with the Table 6 noise of `seed`.
 fn noisy_pass(train: &railwim::model::vehicle::TrainSpec, seed: u64) -> SimulatedPass {
+    noisy_pass_at(train, 20.0, seed)
+}
+
+/// `train` at `speed` over the wheel-condition site with the Table 6 noise of `seed`.
+fn noisy_pass_at(
+    train: &railwim::model::vehicle::TrainSpec,
+    speed: f64,
+    seed: u64,
+) -> SimulatedPass {
     let spec = SimulationSpec {
-        speed: 20.0,
+        speed,
         rate: 10_000.0,
         cutoff: Some(1500.0),
         noise: Some(Default::default()),
@@ -483,6 +492,72 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
                 w.peak_n
             );
         }
+    }
+}
+
+#[test]
+fn a_strong_flat_leaves_its_bogie_neighbour_its_own_force() {
+    // The flat wagon empty at 5 m/s, an 80 mm flat on axle 11 left: the first fit smears
+    // its strikes over axle 12, 1.8 m behind, and a free refit there took what the map's
+    // form left of the strike for axle 12's own impact: 55.6 kN, 2.24 × static, a wheel
+    // alarm (the campaign's one false alarm on the 5–40 m/s grid, seed 2). Refitted as a
+    // line beside the strike: 26.7 against 25.5 kN through the chain (+4.8 %); every
+    // round wheel's peak within +9.4 % of its truth (the noise's on the empty wagon).
+    let spec = FlatMapSpec {
+        lengths_mm: (1..=10).map(|k| 10.0 * k as f64).collect(),
+        speeds: vec![5.0, 7.5],
+        static_loads_kn: vec![20.0, 45.0],
+        ..FlatMapSpec::default()
+    };
+    let bank = railwim::estimate::basis::BasisBank::build(
+        &railwim::estimate::basis::BasisParams {
+            speed_min: 4.0,
+            speed_max: 6.0,
+            speeds: 3,
+            ..Default::default()
+        },
+        &layout("wheel-condition").positions(),
+        &|_| {},
+    )
+    .expect("bank");
+    let p = &bank.params;
+    let map = FlatMap::build(&spec, &p.track, &p.mesh).expect("flat map");
+    bank.flats.set(std::sync::Arc::new(map));
+    let mut train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    train.vehicles[2].defects[0].flats[0].length_m = 0.08;
+    for v in &mut train.vehicles {
+        if let Some(payload) = v.payload.as_mut() {
+            payload.mass = 0.0;
+        }
+    }
+    let sim = noisy_pass_at(&train, 5.0, 2);
+    let (_, wheels) = wheel_forces(&bank, &sim.recording);
+    for w in &wheels {
+        let (_, peak) = truth_seen(&sim.recording, w);
+        println!(
+            "axle {:2} {:5}: flat {:?}, peak {:.1} kN against {:.1} kN ({:+.1} %), ratio {:.2}",
+            w.axle,
+            format!("{:?}", w.side),
+            w.flat.map(|f| (f.length_mm, f.length_u_mm)),
+            w.peak_n / 1e3,
+            peak / 1e3,
+            100.0 * (w.peak_n / peak - 1.0),
+            w.dynamic_ratio
+        );
+        if (w.axle, w.side) == (11, Side::Left) {
+            let f = w.flat.expect("the flat is measured");
+            assert!((f.length_mm - 80.0).abs() < 10.0, "{f:?}");
+            continue;
+        }
+        assert!(w.flat.is_none(), "a round wheel has no flat: {w:?}");
+        assert!(
+            (w.peak_n / peak - 1.0).abs() < 0.2,
+            "axle {} {:?}: peak {} N against {peak} N",
+            w.axle,
+            w.side,
+            w.peak_n
+        );
     }
 }
 

@@ -4,16 +4,17 @@
 //! A flat strikes once a turn wherever it then faces the rail. A small one at speed does
 //! not stand out of the first history, whose smoothing the whole rail's noise sets, but
 //! its strain does stand out of what the first fit leaves, r. For a trial impact g (the
-//! map's ΔQ of a [`SCAN_LENGTH_M`] flat at the wheel's speed and static load, on the fine
-//! knots of [`super::spike`]) landing at knot k, the least-squares amplitude's gain in χ²
-//! is
+//! map's ΔQ of a flat of each of [`SCAN_LENGTHS_M`] at the wheel's speed and static load,
+//! on the fine knots of [`super::spike`]) landing at knot k, the least-squares
+//! amplitude's gain in χ² is
 //!
 //!   z(k) = (gₖᵀ·Aᵀr)² / (σ²·‖A·gₖ‖²),
 //!
 //! with A the track's answers to the wheel's force hats ([`super::pulse`]). Aᵀr, the
 //! misfit projected onto each knot's answers, is made once along the zone, so gₖᵀAᵀr is a
 //! correlation over the knots. ‖A·gₖ‖², the trial's strain energy, changes slowly with
-//! where the wheel is and is made every [`ENERGY_STEP_M`] of its travel. Where z peaks
+//! where the wheel is and is made every [`ENERGY_STEP_M`] of its travel. Where the
+//! larger of the trials' z peaks
 //! above [`SCAN_FLOOR`], the map's full fit ([`super::flat`]) is tried, and where one
 //! landing is found, at the filter's best peaks a wheel's turn from it too, however faint.
 //! Where the first fit has followed part of a strike (a rail whose other flats let the
@@ -27,9 +28,12 @@ use super::flat_map::FlatMap;
 use super::spike::RailFit;
 use super::trajectory::AxleTrajectory;
 
-/// The trial flat's length, m: the shortest flat the station must find (30 mm); a longer
-/// one's impact is larger and still matches.
-pub const SCAN_LENGTH_M: f64 = 0.03;
+/// The trial flats' lengths, m: the shortest flat the station must find (30 mm), and one
+/// twice as long. A longer flat's impact is larger and still matches the first at low
+/// speed, but at 40 m/s on an empty wagon a 60 mm flat's dip and strike differ in form
+/// from a 30 mm one's: its landing's z was 6.9 on the 30 mm trial (under the floor, the
+/// flat missed) and 8.2 on its own, where the map's fit there gave Δχ² 20.
+pub const SCAN_LENGTHS_M: [f64; 2] = [0.03, 0.06];
 /// The trial's strain energy is made this often along the wheel's travel, m (the points
 /// stand 0.6 m apart at a wheel-condition site, and the energy follows them by a factor
 /// of 2), linear between.
@@ -114,13 +118,26 @@ impl RailFit<'_> {
         if zone.is_empty() || speed.is_nan() || speed <= 0.0 || self.noise_var <= 0.0 {
             return None;
         }
-        let shape = map.shape(SCAN_LENGTH_M, speed, alpha * self.nf);
-        let lead = (shape.before as f64 / shape.rate / h).ceil() as usize;
-        let tail = ((shape.dq.len() - shape.before) as f64 / shape.rate / h).ceil() as usize;
-        let g: Vec<f64> = (0..=lead + tail)
-            .map(|j| hat_mean(&shape, (j as f64 - lead as f64) * h, h) / self.nf)
+        // The trials' knots, and the landing knots that every trial's span fits in.
+        let trials: Vec<(usize, Vec<f64>)> = SCAN_LENGTHS_M
+            .iter()
+            .map(|&l| {
+                let shape = map.shape(l, speed, alpha * self.nf);
+                let lead = (shape.before as f64 / shape.rate / h).ceil() as usize;
+                let tail =
+                    ((shape.dq.len() - shape.before) as f64 / shape.rate / h).ceil() as usize;
+                let g: Vec<f64> = (0..=lead + tail)
+                    .map(|j| hat_mean(&shape, (j as f64 - lead as f64) * h, h) / self.nf)
+                    .collect();
+                (lead, g)
+            })
             .collect();
-        // Landing knots, and the knots their trials span.
+        let lead = trials.iter().map(|t| t.0).max().unwrap_or(0);
+        let tail = trials
+            .iter()
+            .map(|(l, g)| g.len() - 1 - l)
+            .max()
+            .unwrap_or(0);
         let (ka, kb) = ((zone.start / fine).max(lead + 1), zone.end / fine);
         if ka >= kb {
             return None;
@@ -130,26 +147,26 @@ impl RailFit<'_> {
             .map(|q| self.projected(traj, q))
             .collect();
         let step = ((ENERGY_STEP_M / (speed * h)).round() as usize).max(1);
-        let energies: Vec<(usize, [f64; 1])> = (ka..kb)
-            .step_by(step)
-            .chain(std::iter::once(kb - 1))
-            .map(|k| (k, [self.energy(traj, &g, k - lead)]))
-            .collect();
-        let z: Vec<f64> = (ka..kb)
-            .map(|k| {
+        // Each trial's z, the largest taken at every landing knot.
+        let mut z = vec![0.0_f64; kb - ka];
+        for (l, g) in &trials {
+            let energies: Vec<(usize, [f64; 1])> = (ka..kb)
+                .step_by(step)
+                .chain(std::iter::once(kb - 1))
+                .map(|k| (k, [self.energy(traj, g, k - l)]))
+                .collect();
+            for (k, zk) in (ka..kb).zip(z.iter_mut()) {
                 let c: f64 = g
                     .iter()
-                    .zip(&projected[k - lead - q0..])
+                    .zip(&projected[k - l - q0..])
                     .map(|(a, b)| a * b)
                     .sum();
                 let [e] = interpolated(&energies, k);
                 if c > 0.0 && e > 0.0 {
-                    c * c / (self.noise_var * e)
-                } else {
-                    0.0
+                    *zk = (*zk).max(c * c / (self.noise_var * e));
                 }
-            })
-            .collect();
+            }
+        }
         Some(Scan {
             z,
             first_row: ka * fine,

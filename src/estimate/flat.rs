@@ -389,7 +389,7 @@ impl RailFit<'_> {
         let significance = (none.rss - best.rss) / sigma2;
         // A flat shorter than the grid's shortest is below what the map resolves: on a
         // noise-free pass the reference wagon's misfit alone gave round wheels 0.1 mm.
-        if significance < LANDING_SIGNIFICANCE || length < map.shortest_m() {
+        if significance < LANDING_SIGNIFICANCE || length <= 0.0 || length < map.shortest_m() {
             return None;
         }
         // L's uncertainty from the residual's curvature: rss ≈ rss* + ½·rss''·δ², and

@@ -138,11 +138,13 @@ impl RailFit<'_> {
             .map(|(l, g)| g.len() - 1 - l)
             .max()
             .unwrap_or(0);
-        let (ka, kb) = ((zone.start / fine).max(lead + 1), zone.end / fine);
+        // Landing knots from the shortest lead's first (a trial is scored from its own).
+        let least = trials.iter().map(|t| t.0).min().unwrap_or(0);
+        let (ka, kb) = ((zone.start / fine).max(least + 1), zone.end / fine);
         if ka >= kb {
             return None;
         }
-        let q0 = ka - lead;
+        let q0 = ka.saturating_sub(lead).max(1);
         let projected: Vec<f64> = (q0..kb + tail + 1)
             .map(|q| self.projected(traj, q))
             .collect();
@@ -153,9 +155,13 @@ impl RailFit<'_> {
             let energies: Vec<(usize, [f64; 1])> = (ka..kb)
                 .step_by(step)
                 .chain(std::iter::once(kb - 1))
+                .filter(|&k| k >= l + q0)
                 .map(|k| (k, [self.energy(traj, g, k - l)]))
                 .collect();
             for (k, zk) in (ka..kb).zip(z.iter_mut()) {
+                if k < l + q0 {
+                    continue;
+                }
                 let c: f64 = g
                     .iter()
                     .zip(&projected[k - l - q0..])

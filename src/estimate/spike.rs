@@ -8,8 +8,10 @@
 //! the wheel's knots are fitted again on [`super::pulse`]'s answers: the strain at each
 //! point is Σ_j γ_j·h_p(ξ_j, t − t_j), the superposition of the track's answers to the
 //! hats of force at the wheel's positions ξ_j, exact for the linear track. Every other
-//! load keeps the first fit, whose strain is taken off the rows first. The smoothing is
-//! again the most that leaves the noise's residual (Morozov's discrepancy principle).
+//! load keeps the first fit, whose strain is taken off the rows first, but for the known
+//! strikes of a second round ([`RailFit::known`]), which stand in their wheel's first fit's
+//! place. The smoothing is again the most that leaves the noise's residual (Morozov's
+//! discrepancy principle).
 
 use nalgebra::{DMatrix, DVector};
 
@@ -405,9 +407,9 @@ impl RailFit<'_> {
 
     /// The normal equations of axle `i`'s force from `before` rows before row `peak` to
     /// `after` rows after it on knots every `fine` rows of the pulse answers (`taken`: each
-    /// within this reach, m, and cut to this long, s), on the rows
-    /// less every other load's first fit and this axle's outside the window. None where
-    /// no point's answers reach the window.
+    /// within this reach, m, and cut to this long, s), on the rows less every other
+    /// load's first fit (or its known strikes, in its place) and this axle's outside the
+    /// window. None where no point's answers reach the window.
     pub(super) fn window(
         &self,
         i: usize,

@@ -421,23 +421,22 @@ struct Landing {
     /// The wheel's index among the rail's histories.
     wheel: usize,
     strike: Strike,
-    /// The landing's time from the rows' first, s; the window's rows; the peak over the
-    /// static load, in N_f.
+    /// The landing's time from the rows' first, s; the peak over the static load, in N_f.
     at_s: f64,
-    rows: std::ops::Range<usize>,
     rise: f64,
 }
 
 /// Refits the spikes of the rail's wheels that lie beside another wheel's stronger flat
-/// landing (their windows overlapping, the wheels within the pulse answers' reach of each
-/// other then), as a line in time with every kept flat's strikes in its wheel's first
+/// landing (their windows within [`super::flat::ECHO_S`] of it, the wheels within the
+/// pulse answers' reach of each other then), as a line in time with every kept flat's strikes in its wheel's first
 /// fit's place ([`RailFit::refit_smooth`]). The first fit smears a strong strike over the
 /// wheels that share the points with it, and what the map's form leaves of the strike (a
 /// reference wagon's, not this one's) a free refit takes for the neighbour's own: an
 /// 80 mm flat's bogie neighbour at 5 m/s peaked at 2.2 × its static load, and 1.07 ×
-/// so refitted. A flat dropped as an echo (`echo`) is refitted so too, about its landing.
-/// A neighbour's own impact at that instant, weaker than the flat's, is not assessed; its
-/// own flat's other landings still are.
+/// so refitted. A flat dropped as an echo (`echo`) is refitted so too, about its landing;
+/// where the line cannot be fitted, the spike stays. A neighbour's own impact within
+/// those 10 ms, weaker than the flat's, is not assessed; its own flat's other landings
+/// still are.
 fn beside_flats(
     rail: &RailFit,
     histories: &[WheelHistory],
@@ -446,7 +445,7 @@ fn beside_flats(
     traj: &[AxleTrajectory],
 ) {
     let (start, rate) = (rail.signals[0].start, rail.signals[0].rate);
-    let landings: Vec<Landing> = spikes
+    let mut landings: Vec<Landing> = spikes
         .iter()
         .enumerate()
         .filter(|(w, _)| !echo[*w])
@@ -456,7 +455,6 @@ fn beside_flats(
                     wheel: w,
                     strike: s.strike.clone(),
                     at_s: f.landing_s,
-                    rows: s.rows(),
                     rise: s.peak() - histories[w].alpha,
                 })
             })
@@ -465,7 +463,21 @@ fn beside_flats(
     if landings.is_empty() {
         return;
     }
-    let known: Vec<Known> = landings
+    // One strike of a wheel over any of its first fit's knots (each was fitted with the
+    // knots beside its own still there): the strongest.
+    landings.sort_by(|a, b| b.rise.total_cmp(&a.rise));
+    let mut known_ones: Vec<&Landing> = Vec::new();
+    for l in &landings {
+        let (a, b) = (&l.strike.given_up, |k: &Landing| k.strike.given_up.clone());
+        let meets = |k: &&Landing| {
+            let o = b(k);
+            k.wheel == l.wheel && *a.start() <= o.end() + 1 && *o.start() <= a.end() + 1
+        };
+        if !known_ones.iter().any(meets) {
+            known_ones.push(l);
+        }
+    }
+    let known: Vec<Known> = known_ones
         .iter()
         .map(|l| Known {
             strike: &l.strike,
@@ -476,15 +488,17 @@ fn beside_flats(
         known: &known,
         ..*rail
     };
+    let echo_rows = super::flat::ECHO_S * rate;
     for (w, sp) in spikes.iter_mut().enumerate() {
         let (i, alpha) = (histories[w].axle, histories[w].alpha);
         let beside = |s: &Spike| {
             let a = s.rows();
+            let at = |l: &Landing| l.at_s * rate;
             (s.flat.is_none() || echo[w])
                 && landings.iter().any(|l| {
                     l.wheel != w
-                        && a.start < l.rows.end
-                        && l.rows.start < a.end
+                        && (a.start as f64) < at(l) + echo_rows
+                        && at(l) - echo_rows < a.end as f64
                         && s.peak() - alpha < l.rise
                         && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
                             < super::pulse::REACH_M
@@ -502,7 +516,7 @@ fn beside_flats(
                 let row = s
                     .flat
                     .map_or(s.row, |f| (f.landing_s * rate).round() as usize);
-                informed.refit_smooth(i, &traj[i], row, alpha)
+                informed.refit_smooth(i, &traj[i], row, alpha).or(Some(s))
             })
             .collect();
     }

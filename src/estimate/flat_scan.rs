@@ -13,10 +13,10 @@
 //! with A the track's answers to the wheel's force hats ([`super::pulse`]). Aᵀr, the
 //! misfit projected onto each knot's answers, is made once along the zone, so gₖᵀAᵀr is a
 //! correlation over the knots. ‖A·gₖ‖², the trial's strain energy, changes slowly with
-//! where the wheel is and is made every [`ENERGY_STEP_M`] of its travel. Where the
-//! larger of the trials' z peaks
-//! above [`SCAN_FLOOR`], the map's full fit ([`super::flat`]) is tried, and where one
-//! landing is found, at the filter's best peaks a wheel's turn from it too, however faint.
+//! where the wheel is and is made every [`ENERGY_STEP_M`] of its travel. Where the larger
+//! of the trials' z peaks above [`SCAN_FLOOR`], the map's full fit ([`super::flat`]) is
+//! tried, and where one landing is found, at the filter's best peaks a wheel's turn from
+//! it too, however faint.
 //! Where the first fit has followed part of a strike (a rail whose other flats let the
 //! discrepancy principle smooth less), less of it is left to find: on the flat test's
 //! train a 30 mm flat's landing had z 4.8. Taking the wheel's own first fit back into r,

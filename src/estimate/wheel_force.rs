@@ -428,8 +428,8 @@ struct Landing {
 
 /// Refits the spikes of the rail's wheels that lie beside another wheel's stronger flat
 /// landing (their windows within [`super::flat::ECHO_S`] of it, the wheels within the
-/// pulse answers' reach of each other then), as a line in time with every kept flat's strikes in its wheel's first
-/// fit's place ([`RailFit::refit_smooth`]). The first fit smears a strong strike over the
+/// pulse answers' reach of each other then), as a line in time with every kept flat's
+/// strikes in its wheel's first fit's place ([`RailFit::refit_smooth`]). The first fit smears a strong strike over the
 /// wheels that share the points with it, and what the map's form leaves of the strike (a
 /// reference wagon's, not this one's) a free refit takes for the neighbour's own: an
 /// 80 mm flat's bogie neighbour at 5 m/s peaked at 2.2 × its static load, and 1.07 ×
@@ -468,9 +468,8 @@ fn beside_flats(
     landings.sort_by(|a, b| b.rise.total_cmp(&a.rise));
     let mut known_ones: Vec<&Landing> = Vec::new();
     for l in &landings {
-        let (a, b) = (&l.strike.given_up, |k: &Landing| k.strike.given_up.clone());
         let meets = |k: &&Landing| {
-            let o = b(k);
+            let (a, o) = (&l.strike.given_up, &k.strike.given_up);
             k.wheel == l.wheel && *a.start() <= o.end() + 1 && *o.start() <= a.end() + 1
         };
         if !known_ones.iter().any(meets) {

@@ -223,6 +223,7 @@ fn one(
             || w.dynamic_ratio >= alarms.dynamic_ratio
             || w.flat.is_some_and(|f| f.length_mm >= alarms.flat_mm)
     };
+    let alarmed: Vec<&&WheelForceEstimate> = round.iter().filter(|w| alarmed(w)).collect();
     let w = wheels.iter().find(|w| is_flat(w));
     Ok(WheelPass {
         flat_mm: mm,
@@ -241,10 +242,9 @@ fn one(
         }),
         round_wheels: round.len(),
         round_with_flat: round.iter().filter(|w| w.flat.is_some()).count(),
-        round_with_alarm: round.iter().filter(|w| alarmed(w)).count(),
-        round_alarms: round
+        round_with_alarm: alarmed.len(),
+        round_alarms: alarmed
             .iter()
-            .filter(|w| alarmed(w))
             .map(|w| {
                 format!(
                     "{} {}: peak {:.1} kN / ratio {:.2} / {} impacts",

@@ -49,6 +49,7 @@ pub const MAX_LANDINGS: usize = 4;
 /// decays within a bay; 1.5 kHz rings out within a few ms).
 pub const SCAN_REACH_M: f64 = 1.5;
 pub const SCAN_ANSWER_S: f64 = 0.008;
+const SCAN_TAKEN: (f64, f64) = (SCAN_REACH_M, SCAN_ANSWER_S);
 
 /// A wheel's matched filter along its zone.
 pub(super) struct Scan {
@@ -185,10 +186,7 @@ impl RailFit<'_> {
     fn projected(&self, traj: &AxleTrajectory, q: usize) -> f64 {
         let mut sum = 0.0;
         for (p, s) in self.signals.iter().enumerate() {
-            let offset =
-                self.dir * traj.past(s.position, s.start + (q * self.fine) as f64 / s.rate);
-            let Some((a, b, w)) = self.answers(s.bank_point, offset, (SCAN_REACH_M, SCAN_ANSWER_S))
-            else {
+            let Some((a, b, w)) = self.knot_answer(s, traj, q, SCAN_TAKEN) else {
                 continue;
             };
             let r = &self.misfit[p];
@@ -209,11 +207,7 @@ impl RailFit<'_> {
         for s in self.signals {
             strain.iter_mut().for_each(|x| *x = 0.0);
             for (j, gj) in g.iter().enumerate() {
-                let q = q0 + j;
-                let offset = self.dir * traj.past(s.position, s.start + (q * fine) as f64 / s.rate);
-                let Some((a, b, w)) =
-                    self.answers(s.bank_point, offset, (SCAN_REACH_M, SCAN_ANSWER_S))
-                else {
+                let Some((a, b, w)) = self.knot_answer(s, traj, q0 + j, SCAN_TAKEN) else {
                     continue;
                 };
                 // Knot q's hat starts a knot before it: row (q − 1)·fine, here j·fine.

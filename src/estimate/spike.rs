@@ -109,7 +109,7 @@ impl Spike {
 
     /// Whether sample `b` is in the window.
     pub fn covers(&self, b: usize) -> bool {
-        (self.first_sample..self.first_sample + self.seen.len()).contains(&b)
+        self.rows().contains(&b)
     }
 }
 
@@ -563,12 +563,20 @@ impl RailFit<'_> {
         q: std::ops::RangeInclusive<usize>,
         taken: (f64, f64),
     ) -> Vec<Option<Answers<'_>>> {
-        q.map(|q| {
-            let t = s.start + (q * self.fine) as f64 / s.rate;
-            let offset = self.dir * traj.past(s.position, t);
-            self.answers(s.bank_point, offset, taken)
-        })
-        .collect()
+        q.map(|q| self.knot_answer(s, traj, q, taken)).collect()
+    }
+
+    /// Knot `q`'s answers at point `s` (axle on `traj`): the pulse answers at the
+    /// force's offset from the point at the knot's time, within `taken`.
+    pub(super) fn knot_answer(
+        &self,
+        s: &PointSignal,
+        traj: &AxleTrajectory,
+        q: usize,
+        taken: (f64, f64),
+    ) -> Option<Answers<'_>> {
+        let t = s.start + (q * self.fine) as f64 / s.rate;
+        self.answers(s.bank_point, self.dir * traj.past(s.position, t), taken)
     }
 
     /// Rows of an answer `secs` long, at most the table's.

@@ -105,6 +105,10 @@ pub fn run(
         cutoff_hz: Some(spec.cutoff),
         ..EstimatorConfig::default()
     };
+    // The track's pulse answers for the site's chain, made before the first pass is
+    // timed, as a station makes them at its start.
+    let forces = WheelForceSpec::default();
+    crate::estimate::wheel_force::prepare(bank, spec.rate, Some(spec.cutoff), &forces)?;
     let mut out = Vec::new();
     for &mm in &spec.flats_mm {
         for &v in &spec.speeds {

@@ -142,6 +142,9 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
             .with_context(|| format!("cannot weigh {}", a.pass.display()))?
     };
+    if a.wheel_forces && !from_strain && !a.check_detector {
+        prepare_wheel_forces(&bank, &pass, &config, &a)?;
+    }
     let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = Instant::now();
     let mut wheels = Vec::new();
@@ -150,12 +153,6 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     } else if a.check_detector {
         weigh_checked(&bank, &pass, &config.estimator)
     } else if a.wheel_forces {
-        if let Some(path) = &a.flat_map {
-            let map = super::serve::flat_map_at(path, &config.flat_map, &bank.params)?;
-            bank.flats.set(std::sync::Arc::new(map));
-        }
-        assessable(&pass, config.estimator.cutoff_hz)
-            .with_context(|| format!("{}: no wheel forces", a.pass.display()))?;
         estimate_wheel_forces(&bank, &pass, &config.estimator, &WheelForceSpec::default()).map(
             |(e, w)| {
                 wheels = w;
@@ -261,14 +258,30 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Whether the pass's chain can show a wheel's impact ([`wheel_force::assessable`]).
-fn assessable(pass: &PassRecording, cutoff_hz: Option<f64>) -> Result<()> {
+/// What a station holds before a pass comes at a wheel-condition site: the flat map, and
+/// the track's pulse answers for the pass's chain ([`wheel_force::prepare`]). Refused, as
+/// [`wheel_force::assessable`] says, where the chain cannot show an impact.
+fn prepare_wheel_forces(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimationConfig,
+    a: &EstimateArgs,
+) -> Result<()> {
+    if let Some(path) = &a.flat_map {
+        let map = super::serve::flat_map_at(path, &config.flat_map, &bank.params)?;
+        bank.flats.set(std::sync::Arc::new(map));
+    }
+    let cutoff = config.estimator.cutoff_hz;
     let rate = pass
         .channels
         .iter()
         .map(|c| c.sample_rate_hz)
         .fold(f64::INFINITY, f64::min);
-    wheel_force::assessable(rate, cutoff_hz).map_err(anyhow::Error::msg)
+    wheel_force::assessable(rate, cutoff)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{}: no wheel forces", a.pass.display()))?;
+    wheel_force::prepare(bank, rate, cutoff, &WheelForceSpec::default())
+        .with_context(|| format!("{}: the track's pulse answers", a.pass.display()))
 }
 
 /// The cut-off a simulated pass was made with, from its ground truth.

@@ -144,70 +144,17 @@ struct Rows {
 /// of the peak), the speeds by the median of the points' pairwise slopes (one point off
 /// does not move it).
 pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, EstimateError> {
-    let mut points: Vec<(f64, f64, f64)> = Vec::new(); // (position, first, last)
-    for (id, _) in point_positions(pass) {
-        let chans: Vec<_> = pass.channels.iter().filter(|c| c.point == id).collect();
-        let c0 = chans[0];
-        if !(c0.sample_rate_hz.is_finite() && c0.sample_rate_hz > 0.0) {
-            return Err(EstimateError::AxleMessage {
-                field: "sample_rate_hz",
-                why: format!("channel {id} has rate {}", c0.sample_rate_hz),
-            });
-        }
-        for c in &chans {
-            if let Some(index) = c.samples.iter().position(|v| !v.is_finite()) {
-                return Err(EstimateError::NonFinite {
-                    point: c.point.clone(),
-                    side: c.side,
-                    index,
-                });
-            }
-        }
-        if chans.iter().any(|c| c.samples.len() != c0.samples.len()) {
-            return Err(EstimateError::MisalignedChannels {
-                point: id.to_string(),
-            });
-        }
-        if c0.samples.len() < 8 {
-            continue;
-        }
-        let mean: Vec<f64> = (0..c0.samples.len())
-            .map(|k| chans.iter().map(|c| c.samples[k]).sum::<f64>() / chans.len() as f64)
-            .collect();
-        let w = (0.005 * c0.sample_rate_hz).round().max(1.0);
-        let smooth = zeroed(&moving_mean(&mean, w as usize));
-        let diffs: Vec<f64> = mean.windows(2).map(|p| p[1] - p[0]).collect();
-        let noise = robust_sigma(&diffs) / (2.0 * w).sqrt();
-        let peak = smooth.iter().fold(0.0f64, |m, v| m.max(*v));
-        if not_above(peak, 0.0) {
-            continue;
-        }
-        // Tension only: the rail's uplift ahead of a heavy locomotive reaches a quarter of
-        // its peak in compression, and a narrow chain at speed rings, its swings below
-        // zero as large as those above.
-        let level = (0.25 * peak).max(RISE_SIGMAS * noise);
-        let above = |k: usize| smooth[k] > level;
-        let (Some(a), Some(b)) = (
-            (0..smooth.len()).find(|&k| above(k)),
-            (0..smooth.len()).rev().find(|&k| above(k)),
-        ) else {
-            continue;
-        };
-        let t0 = (c0.start_ns as i128 - pass.train.first_axle_time_ns as i128) as f64 * 1e-9;
-        let dt = 1.0 / c0.sample_rate_hz;
-        // Linear interpolation of the crossing between the samples either side.
-        let cross = |k0: usize, k1: usize| {
-            let (y0, y1) = (smooth[k0] - level, smooth[k1] - level);
-            let f = if y1 != y0 { -y0 / (y1 - y0) } else { 0.0 };
-            t0 + (k0 as f64 + f * (k1 as f64 - k0 as f64)) * dt
-        };
-        let first = if a > 0 { cross(a - 1, a) } else { t0 };
-        let last = if b + 1 < smooth.len() {
-            cross(b, b + 1)
-        } else {
-            t0 + b as f64 * dt
-        };
-        points.push((c0.position_m, first, last));
+    use rayon::prelude::*;
+    // The points are independent: both cores, the first fault in the points' order.
+    let ids: Vec<String> = point_positions(pass)
+        .into_iter()
+        .map(|(id, _)| id)
+        .collect();
+    let arrivals: Vec<Result<Option<Arrivals>, EstimateError>> =
+        ids.par_iter().map(|id| point_arrivals(pass, id)).collect();
+    let mut points: Vec<Arrivals> = Vec::new();
+    for a in arrivals {
+        points.extend(a?);
     }
     points.sort_by(|a, b| a.0.total_cmp(&b.0));
     let span = points.last().map_or(0.0, |p| p.0) - points.first().map_or(0.0, |p| p.0);
@@ -254,6 +201,76 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         front_s: at_mid(points.iter().map(|p| p.1).collect(), s_front),
         back_s: at_mid(points.iter().map(|p| p.2).collect(), s_back),
     })
+}
+
+/// A point's position, and the times its strain first and last rises in tension above
+/// its level ([`coarse_kinematics`]).
+type Arrivals = (f64, f64, f64);
+
+/// Point `id`'s arrivals; None where it shows no train.
+fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Arrivals>, EstimateError> {
+    let chans: Vec<_> = pass.channels.iter().filter(|c| c.point == id).collect();
+    let c0 = chans[0];
+    if !(c0.sample_rate_hz.is_finite() && c0.sample_rate_hz > 0.0) {
+        return Err(EstimateError::AxleMessage {
+            field: "sample_rate_hz",
+            why: format!("channel {id} has rate {}", c0.sample_rate_hz),
+        });
+    }
+    for c in &chans {
+        if let Some(index) = c.samples.iter().position(|v| !v.is_finite()) {
+            return Err(EstimateError::NonFinite {
+                point: c.point.clone(),
+                side: c.side,
+                index,
+            });
+        }
+    }
+    if chans.iter().any(|c| c.samples.len() != c0.samples.len()) {
+        return Err(EstimateError::MisalignedChannels {
+            point: id.to_string(),
+        });
+    }
+    if c0.samples.len() < 8 {
+        return Ok(None);
+    }
+    let mean: Vec<f64> = (0..c0.samples.len())
+        .map(|k| chans.iter().map(|c| c.samples[k]).sum::<f64>() / chans.len() as f64)
+        .collect();
+    let w = (0.005 * c0.sample_rate_hz).round().max(1.0);
+    let smooth = zeroed(&moving_mean(&mean, w as usize));
+    let diffs: Vec<f64> = mean.windows(2).map(|p| p[1] - p[0]).collect();
+    let noise = robust_sigma(&diffs) / (2.0 * w).sqrt();
+    let peak = smooth.iter().fold(0.0f64, |m, v| m.max(*v));
+    if not_above(peak, 0.0) {
+        return Ok(None);
+    }
+    // Tension only: the rail's uplift ahead of a heavy locomotive reaches a quarter of
+    // its peak in compression, and a narrow chain at speed rings, its swings below
+    // zero as large as those above.
+    let level = (0.25 * peak).max(RISE_SIGMAS * noise);
+    let above = |k: usize| smooth[k] > level;
+    let (Some(a), Some(b)) = (
+        (0..smooth.len()).find(|&k| above(k)),
+        (0..smooth.len()).rev().find(|&k| above(k)),
+    ) else {
+        return Ok(None);
+    };
+    let t0 = (c0.start_ns as i128 - pass.train.first_axle_time_ns as i128) as f64 * 1e-9;
+    let dt = 1.0 / c0.sample_rate_hz;
+    // Linear interpolation of the crossing between the samples either side.
+    let cross = |k0: usize, k1: usize| {
+        let (y0, y1) = (smooth[k0] - level, smooth[k1] - level);
+        let f = if y1 != y0 { -y0 / (y1 - y0) } else { 0.0 };
+        t0 + (k0 as f64 + f * (k1 as f64 - k0 as f64)) * dt
+    };
+    let first = if a > 0 { cross(a - 1, a) } else { t0 };
+    let last = if b + 1 < smooth.len() {
+        cross(b, b + 1)
+    } else {
+        t0 + b as f64 * dt
+    };
+    Ok(Some((c0.position_m, first, last)))
 }
 
 /// The train's speed at time 0 and its acceleration from speeds `vw` (value, weight) at
@@ -557,6 +574,7 @@ pub fn detect(
     cutoff: Option<f64>,
     config: &DetectionConfig,
 ) -> Result<DetectedAxles, EstimateError> {
+    use rayon::prelude::*;
     let kin = coarse_kinematics(pass)?;
     let signals = point_signals(bank, pass)?;
     let (v_lo, v_hi) = bank.speed_range();
@@ -568,18 +586,27 @@ pub fn detect(
         Direction::Down => -1.0,
     };
     let x_ref = 0.5 * (pts[0].position + pts[pts.len() - 1].position);
+    // Each point's matched filter, on both cores, in the points' order.
+    let matched: Vec<Result<_, EstimateError>> = pts
+        .par_iter()
+        .map(|r| {
+            let (h, lead, half) = template(bank, r, v_mid, cutoff)?;
+            // Where the chain's output peaks after the arrival (its delay), its sign there.
+            let top = (0..h.len())
+                .max_by(|&a, &b| h[a].abs().total_cmp(&h[b].abs()))
+                .unwrap_or(lead);
+            let sign = (h[top].signum(), (top as f64 - lead as f64) / r.rate);
+            Ok((correlate(&r.values, &h, lead), sign, half))
+        })
+        .collect();
     let mut filtered = Vec::with_capacity(pts.len());
     let mut resolution = 0.0f64;
     let mut signs = Vec::with_capacity(pts.len());
-    for r in &pts {
-        let (h, lead, half) = template(bank, r, v_mid, cutoff)?;
+    for m in matched {
+        let (y, sign, half) = m?;
         resolution = resolution.max(half);
-        filtered.push(correlate(&r.values, &h, lead));
-        // Where the chain's output peaks after the arrival (its delay), and its sign there.
-        let top = (0..h.len())
-            .max_by(|&a, &b| h[a].abs().total_cmp(&h[b].abs()))
-            .unwrap_or(lead);
-        signs.push((h[top].signum(), (top as f64 - lead as f64) / r.rate));
+        filtered.push(y);
+        signs.push(sign);
     }
     // When an axle at the middle at time t reaches point p.
     let lag = |p: &Rows, t: f64| dir * (p.position - x_ref) / kin.speed(t);
@@ -597,12 +624,14 @@ pub fn detect(
     // The noise of the sum: each point's sample noise (from its first differences, robust
     // to the smooth signal) over its rows' samples, through the unit-norm filter.
     let sigma = signals
-        .iter()
+        .par_iter()
         .zip(&pts)
         .map(|(s, r)| {
             let d: Vec<f64> = s.mean.windows(2).map(|w| w[1] - w[0]).collect();
             robust_sigma(&d).powi(2) / 2.0 * r.rate / r.sample_rate
         })
+        .collect::<Vec<f64>>()
+        .iter()
         .sum::<f64>()
         .sqrt()
         .max(1e-12);

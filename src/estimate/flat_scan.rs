@@ -146,19 +146,24 @@ impl RailFit<'_> {
             return None;
         }
         let q0 = ka.saturating_sub(lead).max(1);
-        let projected: Vec<f64> = (q0..kb + tail + 1)
-            .map(|q| self.projected(traj, q))
-            .collect();
         let step = ((ENERGY_STEP_M / (speed * h)).round() as usize).max(1);
+        // Each trial's landing knots where its strain energy is made.
+        let made: Vec<Vec<usize>> = trials
+            .iter()
+            .map(|(l, _)| {
+                (ka..kb)
+                    .step_by(step)
+                    .chain(std::iter::once(kb - 1))
+                    .filter(|&k| k >= l + q0)
+                    .collect()
+            })
+            .collect();
+        let (projected, energy) = self.scan_sums(traj, q0..kb + tail + 1, &trials, &made);
         // Each trial's z, the largest taken at every landing knot.
         let mut z = vec![0.0_f64; kb - ka];
-        for (l, g) in &trials {
-            let energies: Vec<(usize, [f64; 1])> = (ka..kb)
-                .step_by(step)
-                .chain(std::iter::once(kb - 1))
-                .filter(|&k| k >= l + q0)
-                .map(|k| (k, [self.energy(traj, g, k - l)]))
-                .collect();
+        for (((l, g), made), energy) in trials.iter().zip(&made).zip(&energy) {
+            let energies: Vec<(usize, [f64; 1])> =
+                made.iter().zip(energy).map(|(&k, &e)| (k, [e])).collect();
             for (k, zk) in (ka..kb).zip(z.iter_mut()) {
                 if k < l + q0 {
                     continue;
@@ -182,42 +187,66 @@ impl RailFit<'_> {
         })
     }
 
-    /// The misfit projected onto the answers to knot `q`'s hat at every point: (Aᵀr)_q.
-    fn projected(&self, traj: &AxleTrajectory, q: usize) -> f64 {
-        let mut sum = 0.0;
-        for (p, s) in self.signals.iter().enumerate() {
-            let Some((a, b, w)) = self.knot_answer(s, traj, q, SCAN_TAKEN) else {
-                continue;
-            };
-            let r = &self.misfit[p];
-            let s0 = (q - 1) * self.fine;
-            let rows = r.len().saturating_sub(s0).min(a.len());
-            sum += (0..rows)
-                .map(|k| ((1.0 - w) * a[k] + w * b[k]) * r[s0 + k])
-                .sum::<f64>();
-        }
-        sum
-    }
-
-    /// ‖A·g‖²: the strain energy at every point of trial knots `g`, the first at knot `q0`.
-    fn energy(&self, traj: &AxleTrajectory, g: &[f64], q0: usize) -> f64 {
+    /// Over knots `knots`: the misfit projected onto each knot's answers at every point,
+    /// (Aᵀr)_q; and for each trial `(lead, g)`, ‖A·g‖², the strain energy at every point
+    /// of its knots landing at each of `made` (the first of them at the landing less the
+    /// lead). Each point's answers are blended once for all of them, the sums taken in the
+    /// points' order.
+    fn scan_sums(
+        &self,
+        traj: &AxleTrajectory,
+        knots: std::ops::Range<usize>,
+        trials: &[(usize, Vec<f64>)],
+        made: &[Vec<usize>],
+    ) -> (Vec<f64>, Vec<Vec<f64>>) {
         let (fine, len) = (self.fine, self.rows_of(SCAN_ANSWER_S));
-        let mut strain = vec![0.0; (g.len() + 1) * fine + len];
-        let mut total = 0.0;
-        for s in self.signals {
-            strain.iter_mut().for_each(|x| *x = 0.0);
-            for (j, gj) in g.iter().enumerate() {
-                let Some((a, b, w)) = self.knot_answer(s, traj, q0 + j, SCAN_TAKEN) else {
+        let q0 = knots.start;
+        let mut projected = vec![0.0; knots.len()];
+        let mut energy: Vec<Vec<f64>> = made.iter().map(|m| vec![0.0; m.len()]).collect();
+        let longest = trials.iter().map(|(_, g)| g.len()).max().unwrap_or(0);
+        let mut strain = vec![0.0; (longest + 1) * fine + len];
+        let mut blended = vec![0.0; knots.len() * len];
+        let mut reached = vec![false; knots.len()];
+        for (p, s) in self.signals.iter().enumerate() {
+            for (j, q) in knots.clone().enumerate() {
+                let answer = self.knot_answer(s, traj, q, SCAN_TAKEN);
+                reached[j] = answer.is_some();
+                let Some((a, b, w)) = answer else { continue };
+                for (x, (ak, bk)) in blended[j * len..].iter_mut().zip(a.iter().zip(b)) {
+                    *x = (1.0 - w) * ak + w * bk;
+                }
+                // Knot q's hat starts a knot before it: row (q − 1)·fine.
+                let r = &self.misfit[p];
+                let s0 = (q - 1) * fine;
+                let rows = r.len().saturating_sub(s0).min(a.len());
+                if rows == 0 {
                     continue;
-                };
-                // Knot q's hat starts a knot before it: row (q − 1)·fine, here j·fine.
-                for (x, (ak, bk)) in strain[j * fine..].iter_mut().zip(a.iter().zip(b)) {
-                    *x += gj * ((1.0 - w) * ak + w * bk);
+                }
+                projected[j] += blended[j * len..j * len + rows]
+                    .iter()
+                    .zip(&r[s0..s0 + rows])
+                    .map(|(x, y)| x * y)
+                    .sum::<f64>();
+            }
+            for (((l, g), made), energy) in trials.iter().zip(made).zip(energy.iter_mut()) {
+                for (&k, e) in made.iter().zip(energy.iter_mut()) {
+                    let first = k - l - q0;
+                    let strain = &mut strain[..(g.len() + 1) * fine + len];
+                    strain.iter_mut().for_each(|x| *x = 0.0);
+                    for (j, gj) in g.iter().enumerate() {
+                        if !reached[first + j] {
+                            continue;
+                        }
+                        let answer = &blended[(first + j) * len..(first + j + 1) * len];
+                        for (x, a) in strain[j * fine..].iter_mut().zip(answer) {
+                            *x += gj * a;
+                        }
+                    }
+                    *e += strain.iter().map(|x| x * x).sum::<f64>();
                 }
             }
-            total += strain.iter().map(|x| x * x).sum::<f64>();
         }
-        total
+        (projected, energy)
     }
 }
 

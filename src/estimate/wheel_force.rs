@@ -266,20 +266,26 @@ pub fn wheel_forces(
             point: s.point.clone(),
         });
     }
-    // The two rails are independent fits: one on each core.
+    let map = bank.flats.get();
+    // The two rails are independent fits: one on each core. Each keeps what its first fit
+    // leaves, for the scan of a flat's landings.
     let fit = |r: usize| {
         let rail = [Rail::Left, Rail::Right][r];
         let residual: Vec<Vec<f64>> = (0..np)
             .map(|p| static_residual(signals[p].rail(rail), &cols.segments[p], loads[r], terms))
             .collect();
-        fit_rail(&cols, &residual, m, spec).map(|(beta, noise)| (residual, beta, noise))
+        let (beta, noise) = fit_rail(&cols, &residual, m, spec)?;
+        let misfit = match map {
+            Some(_) => super::spike::misfit(&cols, &residual, &beta, m),
+            None => Vec::new(),
+        };
+        Ok::<_, EstimateError>((residual, beta, noise, misfit))
     };
     let (left, right) = rayon::join(|| fit(0), || fit(1));
     let fine = spec.spike_rows(rate);
     let table = pulse_table(bank, rate, cutoff, fine)?;
     let chain = chain_at(cutoff, rate)?;
     let dir = if up { 1.0 } else { -1.0 };
-    let map = bank.flats.get();
     let mut out = Vec::new();
     let zone = Zone {
         first,
@@ -291,12 +297,7 @@ pub fn wheel_forces(
         nf,
         lag,
     };
-    for (r, (residual, beta, noise_var)) in [left?, right?].into_iter().enumerate() {
-        // What the first fit leaves, for the scan of a flat's landings.
-        let misfit = match map {
-            Some(_) => super::spike::misfit(&cols, &residual, &beta, m),
-            None => Vec::new(),
-        };
+    for (r, (residual, beta, noise_var, misfit)) in [left?, right?].into_iter().enumerate() {
         let rail = RailFit {
             signals: &signals,
             cols: &cols,
@@ -973,6 +974,80 @@ impl Knots {
 /// β of every axle on one rail (None for an axle no point sees), with its first knot.
 type History = Vec<Option<(usize, Vec<f64>)>>;
 
+/// The normal equations of the first fit on one rail: each axle's force linear between
+/// its knots every `m` rows (row b between knots b / m and b / m + 1), seen through its
+/// columns. Summed a knot interval at a time: within one, each pair of axles adds its
+/// columns' products under the three products of the two knots' weights.
+fn normal_equations(
+    cols: &Columns,
+    residual: &[Vec<f64>],
+    knots: &Knots,
+    m: usize,
+) -> (SymBand, Vec<f64>) {
+    let mut a = SymBand::zeros(knots.count, knots.kd);
+    let mut rhs = vec![0.0; knots.count];
+    // The knots' weights at each row of an interval: (1 − f, f), f = (b mod m) / m.
+    let w: Vec<(f64, f64)> = (0..m)
+        .map(|k| {
+            let f = k as f64 / m as f64;
+            (1.0 - f, f)
+        })
+        .collect();
+    for (p, res) in residual.iter().enumerate() {
+        let segs: Vec<(usize, &Segment)> = cols.segments[p]
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| s.as_ref().map(|s| (i, s)))
+            .collect();
+        let rows = |s: &Segment| s.first.min(res.len())..s.end().min(res.len());
+        for &(i, s) in &segs {
+            for b in rows(s) {
+                let (j, (w0, w1)) = (b / m, w[b % m]);
+                let x = s.values[b - s.first] * res[b];
+                if let Some(u) = knots.at(i, j) {
+                    rhs[u] += w0 * x;
+                }
+                if let (Some(u), true) = (knots.at(i, j + 1), w1 > 0.0) {
+                    rhs[u] += w1 * x;
+                }
+            }
+        }
+        for (k, &(i, si)) in segs.iter().enumerate() {
+            for &(i2, s2) in &segs[..=k] {
+                let (r1, r2) = (rows(si), rows(s2));
+                let (lo, hi) = (r1.start.max(r2.start), r1.end.min(r2.end));
+                for j in (lo < hi)
+                    .then(|| lo / m..(hi - 1) / m + 1)
+                    .into_iter()
+                    .flatten()
+                {
+                    let mut sum = [0.0; 3];
+                    for b in (j * m).max(lo)..((j + 1) * m).min(hi) {
+                        let c = si.values[b - si.first] * s2.values[b - s2.first];
+                        let (w0, w1) = w[b % m];
+                        sum[0] += w0 * w0 * c;
+                        sum[1] += w0 * w1 * c;
+                        sum[2] += w1 * w1 * c;
+                    }
+                    let at = |axle: usize, e: usize| knots.at(axle, j + e);
+                    let mut add = |u: Option<usize>, v: Option<usize>, x: f64| {
+                        if let (Some(u), Some(v)) = (u, v) {
+                            a.add(u, v, x);
+                        }
+                    };
+                    add(at(i, 0), at(i2, 0), sum[0]);
+                    add(at(i, 1), at(i2, 0), sum[1]);
+                    if i != i2 {
+                        add(at(i, 0), at(i2, 1), sum[1]);
+                    }
+                    add(at(i, 1), at(i2, 1), sum[2]);
+                }
+            }
+        }
+    }
+    (a, rhs)
+}
+
 /// β of every axle on one rail, and the noise's variance per row.
 fn fit_rail(
     cols: &Columns,
@@ -981,9 +1056,7 @@ fn fit_rail(
     spec: &WheelForceSpec,
 ) -> Result<(History, f64), EstimateError> {
     let knots = Knots::new(cols, m);
-    let mut a = SymBand::zeros(knots.count, knots.kd);
-    let mut rhs = vec![0.0; knots.count];
-    let mut row: Vec<(usize, f64)> = Vec::new();
+    let (a, rhs) = normal_equations(cols, residual, &knots, m);
     let yy: f64 = residual.iter().flatten().map(|y| y * y).sum();
     let rows: usize = residual.iter().map(Vec::len).sum();
     // White noise per row, from first differences (the strain's own signal is smooth at
@@ -993,29 +1066,6 @@ fn fit_rail(
         (s + d, n + r.len().saturating_sub(1))
     });
     let noise_var = 0.5 * dsum / dn.max(1) as f64;
-    for (p, res) in residual.iter().enumerate() {
-        for (b, &y) in res.iter().enumerate() {
-            row.clear();
-            let (j, f) = (b / m, (b % m) as f64 / m as f64);
-            for (i, seg) in cols.segments[p].iter().enumerate() {
-                let Some(seg) = seg.as_ref().filter(|s| (s.first..s.end()).contains(&b)) else {
-                    continue;
-                };
-                let c = seg.values[b - seg.first];
-                for (jj, w) in [(j, 1.0 - f), (j + 1, f)] {
-                    if let (Some(u), true) = (knots.at(i, jj), w > 0.0) {
-                        row.push((u, w * c));
-                    }
-                }
-            }
-            for (k, &(u, x)) in row.iter().enumerate() {
-                rhs[u] += x * y;
-                for &(v, z) in &row[..=k] {
-                    a.add(u, v, x * z);
-                }
-            }
-        }
-    }
     let mean_diag = (0..knots.count).map(|u| a.get(u, u)).sum::<f64>() / knots.count.max(1) as f64;
     let ridge = 1e-6;
     // The penalty: a faint ridge, and each wheel's second differences (its weight is

@@ -15,7 +15,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::assembly::{Columns, PointSignal};
+use super::assembly::{dot, Columns, PointSignal};
 use super::flat::FlatFit;
 use super::flat_map::{self, FlatMap};
 use super::pulse::PulseTable;
@@ -438,19 +438,35 @@ impl RailFit<'_> {
         let nq = qb - qa + 1;
         let (mut n, mut rhs) = (DMatrix::zeros(nq, nq), DVector::zeros(nq));
         let (mut yy, mut rows) = (0.0, 0usize);
-        self.each_row(&knots, |y, ca, d| {
-            yy += y * y;
-            rows += 1;
-            for (a, &da) in d.iter().enumerate() {
-                if da == 0.0 {
+        let used = self.rows_of(taken.1);
+        let mut blended = vec![0.0; nq * used];
+        for (p, s) in self.signals.iter().enumerate() {
+            let (lo, y) = self.rows_less_fits(p, &knots);
+            yy += y.iter().map(|v| v * v).sum::<f64>();
+            rows += y.len();
+            let span = self.blend_knots(s, &knots, lo + y.len(), &mut blended);
+            let answer = |c: usize| &blended[c * used..c * used + span[c].len()];
+            for c in 0..nq {
+                let rc = span[c].clone();
+                if rc.is_empty() {
                     continue;
                 }
-                rhs[ca + a] += da * y;
-                for (c, &dc) in d[..=a].iter().enumerate() {
-                    n[(ca + a, ca + c)] += da * dc;
+                rhs[c] += dot(answer(c), &y[rc.start - lo..rc.end - lo]);
+                // Knots whose answers overlap this one's: those up to `used` rows before.
+                for c2 in c.saturating_sub(used / fine + 1)..=c {
+                    let r2 = span[c2].clone();
+                    let end = rc.end.min(r2.end);
+                    if r2.is_empty() || end <= rc.start {
+                        continue;
+                    }
+                    let k = rc.start - r2.start;
+                    n[(c, c2)] += dot(
+                        &answer(c)[..end - rc.start],
+                        &answer(c2)[k..k + end - rc.start],
+                    );
                 }
             }
-        });
+        }
         for a in 0..nq {
             for c in 0..a {
                 n[(c, a)] = n[(a, c)];
@@ -470,17 +486,43 @@ impl RailFit<'_> {
         })
     }
 
-    /// Visits every row the fine knots `k.fine` answer, at every point, with what it
-    /// holds less every other load's first fit (or its known strike, in its place) and
-    /// axle `k.axle`'s outside its first-fit knots `k.given_up` (y), and the answers
-    /// there of the knots that reach it: `d[c]` for the knot `k.fine.start() + ca + c`. A
-    /// row no knot reaches is visited with no answers (its y still counts).
-    pub(super) fn each_row(&self, k: &Knots, mut visit: impl FnMut(f64, usize, &[f64])) {
-        let (qa, qb) = (*k.fine.start(), *k.fine.end());
-        let fine = self.fine;
-        let used = self.rows_of(k.taken.1);
+    /// Each fine knot's answer at signal `s` (the pulse answers blended at its speed)
+    /// over its rows `[(q − 1)·fine, that + used)` up to row `hi`, written to
+    /// `blended[c·used..]` for the knot `k.fine.start() + c`; gives each knot's rows
+    /// (empty where it has no answer).
+    fn blend_knots(
+        &self,
+        s: &PointSignal,
+        k: &Knots,
+        hi: usize,
+        blended: &mut [f64],
+    ) -> Vec<std::ops::Range<usize>> {
+        let (qa, used) = (*k.fine.start(), self.rows_of(k.taken.1));
+        let answers = self.knot_answers(s, k.traj, k.fine.clone(), k.taken);
+        let mut span = vec![0..0; answers.len()];
+        for (c, a) in answers.iter().enumerate() {
+            let Some((x, z, w)) = *a else { continue };
+            let first = (qa + c - 1) * self.fine;
+            let len = hi.saturating_sub(first).min(used);
+            for (v, (xk, zk)) in blended[c * used..c * used + len]
+                .iter_mut()
+                .zip(x.iter().zip(z))
+            {
+                *v = (1.0 - w) * xk + w * zk;
+            }
+            span[c] = first..first + len;
+        }
+        span
+    }
+
+    /// The rows of point `p` that the fine knots `k.fine` answer (from the first, which
+    /// it gives), less every other load's first fit (or its known strike, in its place)
+    /// and axle `k.axle`'s outside its first-fit knots `k.given_up`.
+    fn rows_less_fits(&self, p: usize, k: &Knots) -> (usize, Vec<f64>) {
+        let (qa, fine, used) = (*k.fine.start(), self.fine, self.rows_of(k.taken.1));
         let span_hi = (*k.given_up.end() + 1) * self.m;
-        let mut d = vec![0.0; qb - qa + 1];
+        let res = &self.residual[p];
+        let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
         let known: Vec<&Known> = self
             .known
             .iter()
@@ -492,24 +534,41 @@ impl RailFit<'_> {
                 .iter()
                 .map(|s| (s.strike.axle, s.strike.given_up.clone())),
         );
-        for (p, s) in self.signals.iter().enumerate() {
-            let res = &self.residual[p];
-            let (lo, hi) = ((qa - 1) * fine, (span_hi + fine + used).min(res.len()));
-            let answers = self.knot_answers(s, k.traj, qa..=qb, k.taken);
-            let strikes: Vec<_> = known
-                .iter()
-                .map(|c| {
-                    let q = c.strike.qa..=c.strike.qa + c.strike.gamma.len() - 1;
-                    let a = self.knot_answers(s, c.traj, q, c.strike.taken);
-                    (c.strike, a, self.rows_of(c.strike.taken.1))
-                })
-                .collect();
-            for (b, r) in res.iter().enumerate().take(hi).skip(lo) {
+        let s = &self.signals[p];
+        let strikes: Vec<_> = known
+            .iter()
+            .map(|c| {
+                let q = c.strike.qa..=c.strike.qa + c.strike.gamma.len() - 1;
+                let a = self.knot_answers(s, c.traj, q, c.strike.taken);
+                (c.strike, a, self.rows_of(c.strike.taken.1))
+            })
+            .collect();
+        let y = (lo..hi.max(lo))
+            .map(|b| {
                 let of_strikes: f64 = strikes
                     .iter()
                     .map(|(c, a, u)| self.strain_of(&c.gamma, c.qa, a, *u, b))
                     .sum();
-                let y = r - self.first_fit(p, b, &skips) - of_strikes;
+                res[b] - self.first_fit(p, b, &skips) - of_strikes
+            })
+            .collect();
+        (lo, y)
+    }
+
+    /// Visits every row the fine knots `k.fine` answer, at every point, with what it
+    /// holds less every other load's first fit (or its known strike, in its place) and
+    /// axle `k.axle`'s outside its first-fit knots `k.given_up` (y), and the answers
+    /// there of the knots that reach it: `d[c]` for the knot `k.fine.start() + ca + c`. A
+    /// row no knot reaches is visited with no answers (its y still counts).
+    pub(super) fn each_row(&self, k: &Knots, mut visit: impl FnMut(f64, usize, &[f64])) {
+        let (qa, qb) = (*k.fine.start(), *k.fine.end());
+        let fine = self.fine;
+        let used = self.rows_of(k.taken.1);
+        let mut d = vec![0.0; qb - qa + 1];
+        for (p, s) in self.signals.iter().enumerate() {
+            let (lo, ys) = self.rows_less_fits(p, k);
+            let answers = self.knot_answers(s, k.traj, qa..=qb, k.taken);
+            for (b, &y) in (lo..).zip(&ys) {
                 let Some((q_lo, q_hi)) = self.reaching(b, used, qa, qb - qa + 1) else {
                     visit(y, 0, &[]);
                     continue;

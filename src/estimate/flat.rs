@@ -284,12 +284,28 @@ struct Hatted(ImpactShape);
 impl Hatted {
     /// `shape` under hats of half-width `half` s, over its samples and the hat's reach
     /// beyond them.
+    /// On the samples themselves, [`hat_mean`]'s sum is a convolution with the hat's
+    /// weights: made once, not an interpolation a tap.
     fn new(shape: &ImpactShape, half: f64) -> Hatted {
         let step = 1.0 / shape.rate;
         let n = (half / step).round().max(1.0) as usize;
         let before = shape.before + n;
+        let (weights, wsum) = hat_weights(step, half);
+        // ImpactShape::at is 0 from the last sample on.
+        let src = &shape.dq[..shape.dq.len().saturating_sub(1)];
         let dq = (0..shape.dq.len() + 2 * n)
-            .map(|k| hat_mean(shape, (k as f64 - before as f64) * step, half))
+            .map(|k| {
+                // Output k is centred on sample k − n: tap j (of 0..=2n) reads sample
+                // k − 2n + j, for those within the shape.
+                let (j0, j1) = (
+                    (2 * n).saturating_sub(k),
+                    (src.len() + 2 * n).saturating_sub(k),
+                );
+                let s: f64 = (j0..j1.min(2 * n + 1))
+                    .map(|j| weights[j] * src[k + j - 2 * n])
+                    .sum();
+                s / wsum
+            })
             .collect();
         Hatted(ImpactShape {
             rate: shape.rate,
@@ -303,17 +319,25 @@ impl Hatted {
 /// The mean of `shape` (N) under a hat of half-width `half` s centred `t` s from its peak.
 pub(super) fn hat_mean(shape: &ImpactShape, t: f64, half: f64) -> f64 {
     let step = 1.0 / shape.rate;
-    let n = (half / step).round().max(1.0) as i64;
-    let (mut s, mut wsum) = (0.0, 0.0);
-    for j in -n..=n {
-        let u = j as f64 * step;
-        let wt = 1.0 - (u / half).abs();
-        if wt > 0.0 {
-            s += wt * shape.at(t + u);
-            wsum += wt;
-        }
-    }
+    let (weights, wsum) = hat_weights(step, half);
+    let n = (weights.len() / 2) as f64;
+    let s: f64 = weights
+        .iter()
+        .enumerate()
+        .map(|(j, wt)| wt * shape.at(t + (j as f64 - n) * step))
+        .sum();
     s / wsum
+}
+
+/// The hat's weights (half-width `half` s) at the samples `step` s apart under it, from
+/// −n to n steps (those past its feet 0), and their sum.
+fn hat_weights(step: f64, half: f64) -> (Vec<f64>, f64) {
+    let n = (half / step).round().max(1.0) as i64;
+    let weights: Vec<f64> = (-n..=n)
+        .map(|j| (1.0 - (j as f64 * step / half).abs()).max(0.0))
+        .collect();
+    let wsum = weights.iter().sum();
+    (weights, wsum)
 }
 
 fn mat_vec(w: &Window, x: &[f64]) -> Vec<f64> {
@@ -476,6 +500,36 @@ mod tests {
             length_m: length_mm * 1e-3,
             length_u_m: 0.002,
             ..fit(landing_s, significance)
+        }
+    }
+
+    #[test]
+    fn a_shape_hatted_once_is_its_hat_mean_at_every_sample() {
+        // A strike's form: a dip, then a peak, at 20 kHz, under hats of 0.2 ms (4 taps a
+        // side) and of 0.23 ms (the site's knots off the map's grid).
+        let dq: Vec<f64> = (0..200)
+            .map(|k| {
+                let t = (k as f64 - 60.0) / 20.0;
+                5e4 * (-t * t).exp() - 2e4 * (-(t + 2.0).powi(2)).exp() + 3e3
+            })
+            .collect();
+        let shape = ImpactShape {
+            rate: 20_000.0,
+            before: 60,
+            dq,
+            outside: false,
+        };
+        for half in [2e-4, 2.3e-4] {
+            let h = Hatted::new(&shape, half);
+            let n = h.0.before - shape.before;
+            let worst = (0..h.0.dq.len())
+                .map(|k| {
+                    let t = (k as f64 - h.0.before as f64) / shape.rate;
+                    (h.0.dq[k] - hat_mean(&shape, t, half)).abs()
+                })
+                .fold(0.0, f64::max);
+            assert_eq!(h.0.dq.len(), shape.dq.len() + 2 * n);
+            assert!(worst < 1e-9, "half {half}: {worst} N");
         }
     }
 

@@ -267,6 +267,11 @@ pub fn wheel_forces(
         });
     }
     let map = bank.flats.get();
+    let rows: Vec<usize> = signals
+        .iter()
+        .map(|s| s.left.len().min(s.right.len()))
+        .collect();
+    let gram = FirstFitGram::new(&cols, &rows, m);
     // The two rails are independent fits: one on each core. Each keeps what its first fit
     // leaves, for the scan of a flat's landings.
     let fit = |r: usize| {
@@ -274,19 +279,23 @@ pub fn wheel_forces(
         let residual: Vec<Vec<f64>> = (0..np)
             .map(|p| static_residual(signals[p].rail(rail), &cols.segments[p], loads[r], terms))
             .collect();
-        let (beta, noise) = fit_rail(&cols, &residual, m, spec)?;
+        let (beta, noise) = fit_rail(&cols, &gram, &residual, m, spec)?;
         let misfit = match map {
             Some(_) => super::spike::misfit(&cols, &residual, &beta, m),
             None => Vec::new(),
         };
-        Ok::<_, EstimateError>((residual, beta, noise, misfit))
+        Ok::<_, EstimateError>(FirstFit {
+            residual,
+            beta,
+            noise,
+            misfit,
+        })
     };
     let (left, right) = rayon::join(|| fit(0), || fit(1));
+    let fits = [left?, right?];
     let fine = spec.spike_rows(rate);
     let table = pulse_table(bank, rate, cutoff, fine)?;
     let chain = chain_at(cutoff, rate)?;
-    let dir = if up { 1.0 } else { -1.0 };
-    let mut out = Vec::new();
     let zone = Zone {
         first,
         last,
@@ -297,121 +306,162 @@ pub fn wheel_forces(
         nf,
         lag,
     };
-    for (r, (residual, beta, noise_var, misfit)) in [left?, right?].into_iter().enumerate() {
-        let rail = RailFit {
+    let rails: Vec<RailFit> = fits
+        .iter()
+        .map(|f| RailFit {
             signals: &signals,
             cols: &cols,
-            residual: &residual,
-            misfit: &misfit,
-            beta: &beta,
+            residual: &f.residual,
+            misfit: &f.misfit,
+            beta: &f.beta,
             m,
-            noise_var,
+            noise_var: f.noise,
             table: &table,
             fine,
             chain: chain.as_ref(),
-            dir,
+            dir: if up { 1.0 } else { -1.0 },
             nf,
             map: map.as_deref(),
             known: &[],
-        };
-        // Track rail r carries the train's left wheels running up, its right ones down.
-        let side = if (r == 0) == up {
-            Side::Left
-        } else {
-            Side::Right
-        };
-        // Each wheel's first history over the points, and its impacts refitted: the
-        // wheels are independent, one on each core.
-        let histories: Vec<WheelHistory> = (0..beta.len())
-            .filter_map(|i| zone.history(i, &beta[i], &traj[i], loads[r][i]))
-            .collect();
-        let refits: Vec<Result<Refit, EstimateError>> = {
-            use rayon::prelude::*;
-            histories
-                .par_iter()
-                .map(|h| {
-                    let (i, first) = (h.axle, h.k0 + h.lo);
-                    let spikes = rail.spikes(
-                        i,
-                        &traj[i],
-                        first,
-                        &h.forces_n,
-                        h.inside.clone(),
-                        h.alpha,
-                        spec,
-                    )?;
-                    let line = rail.out_of_round(
-                        i,
-                        &traj[i],
-                        first,
-                        &h.forces_n,
-                        nf * h.alpha,
-                        spec.turn_m,
-                    );
-                    Ok((spikes, line))
-                })
+        })
+        .collect();
+    // Each wheel's first history over the points, and its impacts refitted.
+    let histories: Vec<Vec<WheelHistory>> = (0..2)
+        .map(|r| {
+            (0..fits[r].beta.len())
+                .filter_map(|i| zone.history(i, &fits[r].beta[i], &traj[i], loads[r][i]))
                 .collect()
-        };
-        let (mut spikes, lines): (Vec<_>, Vec<_>) = refits
-            .into_iter()
-            .collect::<Result<Vec<_>, _>>()?
-            .into_iter()
-            .unzip();
-        // A flat that only echoes a stronger one of another wheel at the same instant is
-        // that wheel's landing seen through its neighbour's window: within the pulse
-        // answers' reach of each other at the landing.
-        let fits: Vec<Vec<_>> = spikes
-            .iter()
-            .map(|sp| sp.iter().filter_map(|s| s.flat).collect())
-            .collect();
-        let near = |a: usize, b: usize, t: f64| {
-            let (ia, ib) = (histories[a].axle, histories[b].axle);
-            apart(&traj[ia], &traj[ib], start + t) < super::pulse::REACH_M
-        };
-        let echo = super::flat::echoes(&fits, near);
-        beside_flats(&rail, &histories, &mut spikes, &echo, traj);
-        let first_of_rail = out.len();
-        for (((h, spikes), line), echo) in histories.into_iter().zip(spikes).zip(lines).zip(echo) {
-            let i = h.axle;
-            let mut w = h.estimate(side, &zone, &spikes, &traj[i], first);
-            // A wheel with a flat strikes at every order of its turn: it keeps no line.
-            w.flat = if echo {
-                None
-            } else {
-                FlatEstimate::of(&spikes)
-            };
-            w.out_of_round = if w.flat.is_some() { None } else { line };
-            out.push(w);
-        }
-        let rail_wheels: Vec<(usize, usize)> = (first_of_rail..out.len())
-            .map(|k| (k, out[k].axle - 1))
-            .collect();
-        // A line that only echoes a stronger one of its wavelength, on a wheel within the
-        // zone's length of it (both over the points at once).
-        let lines: Vec<_> = rail_wheels
-            .iter()
-            .map(|(k, _)| {
-                out[*k].out_of_round.map(|o| Line {
-                    wavelength_m: o.wavelength_m,
-                    amplitude: o.amplitude_n,
-                })
-            })
-            .collect();
-        let zone_m = (last - first).abs() + 2.0 * margin.abs();
-        let together = |a: usize, b: usize| {
-            apart(&traj[rail_wheels[a].1], &traj[rail_wheels[b].1], start) < zone_m
-        };
-        for ((k, _), echo) in rail_wheels
-            .iter()
-            .zip(super::out_of_round::echoes(&lines, together))
-        {
-            if echo {
-                out[*k].out_of_round = None;
-            }
-        }
-    }
+        })
+        .collect();
+    let mut refits = refit_wheels(&rails, &histories, traj, spec)?;
+    let right_refits = refits.pop().unwrap_or_default();
+    let left_refits = refits.pop().unwrap_or_default();
+    let mut histories = histories.into_iter();
+    let (lh, rh) = (histories.next(), histories.next());
+    // Track rail r carries the train's left wheels running up, its right ones down.
+    let (near_side, far_side) = if up {
+        (Side::Left, Side::Right)
+    } else {
+        (Side::Right, Side::Left)
+    };
+    let rail_wheels = |r: usize, h: Option<Vec<WheelHistory>>, refits: Vec<Refit>, side| {
+        rail_wheels(&rails[r], &zone, side, h.unwrap_or_default(), refits, traj)
+    };
+    let (mut out, right_out) = rayon::join(
+        || rail_wheels(0, lh, left_refits, near_side),
+        || rail_wheels(1, rh, right_refits, far_side),
+    );
+    out.extend(right_out);
     out.sort_by_key(|w| (w.axle, w.side));
     Ok(out)
+}
+
+/// What a rail's first fit leaves: the rows less the static loads, each wheel's first
+/// history's knots, the noise variance, and the misfit the scan of a flat's landings
+/// reads.
+struct FirstFit {
+    residual: Vec<Vec<f64>>,
+    beta: Vec<Option<(usize, Vec<f64>)>>,
+    noise: f64,
+    misfit: Vec<Vec<f64>>,
+}
+
+/// Every wheel's impacts refitted and its out-of-round line, on both rails (`rails[r]`
+/// for the histories `histories[r]`): the wheels are independent, all of them on both
+/// cores at once (a flat wheel's refit costs many round ones').
+fn refit_wheels(
+    rails: &[RailFit],
+    histories: &[Vec<WheelHistory>],
+    traj: &[AxleTrajectory],
+    spec: &WheelForceSpec,
+) -> Result<Vec<Vec<Refit>>, EstimateError> {
+    use rayon::prelude::*;
+    let all: Vec<(usize, &WheelHistory)> = histories
+        .iter()
+        .enumerate()
+        .flat_map(|(r, hs)| hs.iter().map(move |h| (r, h)))
+        .collect();
+    let refits: Vec<Refit> = all
+        .par_iter()
+        .map(|&(r, h)| {
+            let (rail, i, first) = (&rails[r], h.axle, h.k0 + h.lo);
+            let tr = &traj[i];
+            let spikes = rail.spikes(i, tr, first, &h.forces_n, h.inside.clone(), h.alpha, spec)?;
+            let line = rail.out_of_round(i, tr, first, &h.forces_n, rail.nf * h.alpha, spec.turn_m);
+            Ok((spikes, line))
+        })
+        .collect::<Result<_, EstimateError>>()?;
+    let mut refits = refits.into_iter();
+    Ok(histories
+        .iter()
+        .map(|hs| refits.by_ref().take(hs.len()).collect())
+        .collect())
+}
+
+/// One rail's wheels, from their first histories and refits: a flat that echoes another
+/// wheel's dropped, the neighbours beside a flat refitted ([`beside_flats`]), each
+/// wheel's indicators, and a line that echoes another wheel's dropped.
+fn rail_wheels(
+    rail: &RailFit,
+    zone: &Zone,
+    side: Side,
+    histories: Vec<WheelHistory>,
+    refits: Vec<Refit>,
+    traj: &[AxleTrajectory],
+) -> Vec<WheelForceEstimate> {
+    let (mut spikes, lines): (Vec<_>, Vec<_>) = refits.into_iter().unzip();
+    // A flat that only echoes a stronger one of another wheel at the same instant is
+    // that wheel's landing seen through its neighbour's window: within the pulse
+    // answers' reach of each other at the landing.
+    let fits: Vec<Vec<_>> = spikes
+        .iter()
+        .map(|sp| sp.iter().filter_map(|s| s.flat).collect())
+        .collect();
+    let near = |a: usize, b: usize, t: f64| {
+        let (ia, ib) = (histories[a].axle, histories[b].axle);
+        apart(&traj[ia], &traj[ib], zone.start + t) < super::pulse::REACH_M
+    };
+    let echo = super::flat::echoes(&fits, near);
+    beside_flats(rail, &histories, &mut spikes, &echo, traj);
+    let mut out = Vec::new();
+    for (((h, spikes), line), echo) in histories.into_iter().zip(spikes).zip(lines).zip(echo) {
+        let i = h.axle;
+        let mut w = h.estimate(side, zone, &spikes, &traj[i], zone.first);
+        // A wheel with a flat strikes at every order of its turn: it keeps no line.
+        w.flat = if echo {
+            None
+        } else {
+            FlatEstimate::of(&spikes)
+        };
+        w.out_of_round = if w.flat.is_some() { None } else { line };
+        out.push(w);
+    }
+    drop_echoed_lines(&mut out, zone, traj);
+    out
+}
+
+/// Drops a line that only echoes a stronger one of its wavelength, on a wheel of the
+/// rail within the zone's length of it (both over the points at once).
+fn drop_echoed_lines(out: &mut [WheelForceEstimate], zone: &Zone, traj: &[AxleTrajectory]) {
+    let lines: Vec<_> = out
+        .iter()
+        .map(|w| {
+            w.out_of_round.map(|o| Line {
+                wavelength_m: o.wavelength_m,
+                amplitude: o.amplitude_n,
+            })
+        })
+        .collect();
+    let zone_m = (zone.last - zone.first).abs() + 2.0 * zone.margin.abs();
+    let together = |a: usize, b: usize| {
+        apart(&traj[out[a].axle - 1], &traj[out[b].axle - 1], zone.start) < zone_m
+    };
+    let echoes = super::out_of_round::echoes(&lines, together);
+    for (w, echo) in out.iter_mut().zip(echoes) {
+        if echo {
+            w.out_of_round = None;
+        }
+    }
 }
 
 /// A wheel's refits on a rail: its spikes, and its out-of-round line.
@@ -974,44 +1024,60 @@ impl Knots {
 /// β of every axle on one rail (None for an axle no point sees), with its first knot.
 type History = Vec<Option<(usize, Vec<f64>)>>;
 
-/// The normal equations of the first fit on one rail: each axle's force linear between
-/// its knots every `m` rows (row b between knots b / m and b / m + 1), seen through its
-/// columns. Summed a knot interval at a time: within one, each pair of axles adds its
-/// columns' products under the three products of the two knots' weights.
-fn normal_equations(
-    cols: &Columns,
-    residual: &[Vec<f64>],
-    knots: &Knots,
-    m: usize,
-) -> (SymBand, Vec<f64>) {
-    let mut a = SymBand::zeros(knots.count, knots.kd);
-    let mut rhs = vec![0.0; knots.count];
-    // The knots' weights at each row of an interval: (1 − f, f), f = (b mod m) / m.
-    let w: Vec<(f64, f64)> = (0..m)
+/// What the first fits of both rails share: the knots, and the normal matrix of the
+/// columns on them (the columns are the same on both rails; only the rows differ).
+struct FirstFitGram {
+    knots: Knots,
+    a: SymBand,
+}
+
+impl FirstFitGram {
+    /// Each axle's force linear between its knots every `m` rows (row b between knots
+    /// b / m and b / m + 1), seen through its columns: the points' halves summed on the
+    /// two cores, the halves then added (a fixed split: the same sum every time). Point
+    /// p has `rows[p]` rows.
+    fn new(cols: &Columns, rows: &[usize], m: usize) -> FirstFitGram {
+        let knots = Knots::new(cols, m);
+        let np = rows.len();
+        let (a, b) = rayon::join(
+            || gram(cols, &knots, m, &rows[..np / 2], 0),
+            || gram(cols, &knots, m, &rows[np / 2..], np / 2),
+        );
+        FirstFitGram {
+            a: a.combine(1.0, &b, 1.0),
+            knots,
+        }
+    }
+}
+
+/// The knots' weights at each row of an interval: (1 − f, f), f = (b mod m) / m.
+fn knot_weights(m: usize) -> Vec<(f64, f64)> {
+    (0..m)
         .map(|k| {
             let f = k as f64 / m as f64;
             (1.0 - f, f)
         })
-        .collect();
-    for (p, res) in residual.iter().enumerate() {
-        let segs: Vec<(usize, &Segment)> = cols.segments[p]
-            .iter()
-            .enumerate()
-            .filter_map(|(i, s)| s.as_ref().map(|s| (i, s)))
-            .collect();
-        let rows = |s: &Segment| s.first.min(res.len())..s.end().min(res.len());
-        for &(i, s) in &segs {
-            for b in rows(s) {
-                let (j, (w0, w1)) = (b / m, w[b % m]);
-                let x = s.values[b - s.first] * res[b];
-                if let Some(u) = knots.at(i, j) {
-                    rhs[u] += w0 * x;
-                }
-                if let (Some(u), true) = (knots.at(i, j + 1), w1 > 0.0) {
-                    rhs[u] += w1 * x;
-                }
-            }
-        }
+        .collect()
+}
+
+/// The axles' segments at point `p`, each with its axle's index.
+fn point_segments(cols: &Columns, p: usize) -> Vec<(usize, &Segment)> {
+    cols.segments[p]
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| s.as_ref().map(|s| (i, s)))
+        .collect()
+}
+
+/// The normal matrix of the first fit over the points from `first` on, `rows` each,
+/// summed a knot interval at a time: within one, each pair of axles adds its columns'
+/// products under the three products of the two knots' weights.
+fn gram(cols: &Columns, knots: &Knots, m: usize, rows: &[usize], first: usize) -> SymBand {
+    let mut a = SymBand::zeros(knots.count, knots.kd);
+    let w = knot_weights(m);
+    for (p, &len) in (first..).zip(rows) {
+        let segs = point_segments(cols, p);
+        let rows = |s: &Segment| s.first.min(len)..s.end().min(len);
         for (k, &(i, si)) in segs.iter().enumerate() {
             for &(i2, s2) in &segs[..=k] {
                 let (r1, r2) = (rows(si), rows(s2));
@@ -1045,18 +1111,41 @@ fn normal_equations(
             }
         }
     }
-    (a, rhs)
+    a
+}
+
+/// The first fit's right-hand side on one rail: each knot's columns against the rows
+/// `residual` under its weights.
+fn projection(cols: &Columns, residual: &[Vec<f64>], knots: &Knots, m: usize) -> Vec<f64> {
+    let mut rhs = vec![0.0; knots.count];
+    let w = knot_weights(m);
+    for (p, res) in residual.iter().enumerate() {
+        for (i, s) in point_segments(cols, p) {
+            for b in s.first.min(res.len())..s.end().min(res.len()) {
+                let (j, (w0, w1)) = (b / m, w[b % m]);
+                let x = s.values[b - s.first] * res[b];
+                if let Some(u) = knots.at(i, j) {
+                    rhs[u] += w0 * x;
+                }
+                if let (Some(u), true) = (knots.at(i, j + 1), w1 > 0.0) {
+                    rhs[u] += w1 * x;
+                }
+            }
+        }
+    }
+    rhs
 }
 
 /// β of every axle on one rail, and the noise's variance per row.
 fn fit_rail(
     cols: &Columns,
+    gram: &FirstFitGram,
     residual: &[Vec<f64>],
     m: usize,
     spec: &WheelForceSpec,
 ) -> Result<(History, f64), EstimateError> {
-    let knots = Knots::new(cols, m);
-    let (a, rhs) = normal_equations(cols, residual, &knots, m);
+    let (knots, a) = (&gram.knots, &gram.a);
+    let rhs = projection(cols, residual, knots, m);
     let yy: f64 = residual.iter().flatten().map(|y| y * y).sum();
     let rows: usize = residual.iter().map(Vec::len).sum();
     // White noise per row, from first differences (the strain's own signal is smooth at

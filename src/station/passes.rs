@@ -738,9 +738,11 @@ impl PassAssembler {
                 start_ns: b.time_ns(k0).unwrap_or(p.start_ns),
                 samples,
             };
+            // Not `..channel.clone()`: that copies the scaled samples only to drop them.
             raw_channels.push(StrainChannel {
+                point: channel.point.clone(),
                 samples: raw,
-                ..channel.clone()
+                ..channel
             });
             channels.push(channel);
         }

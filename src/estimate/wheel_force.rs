@@ -333,23 +333,19 @@ pub fn wheel_forces(
                 .collect()
         })
         .collect();
-    let mut refits = refit_wheels(&rails, &histories, traj, spec)?;
-    let right_refits = refits.pop().unwrap_or_default();
-    let left_refits = refits.pop().unwrap_or_default();
-    let mut histories = histories.into_iter();
-    let (lh, rh) = (histories.next(), histories.next());
+    let refits = refit_wheels(&rails, &histories, traj, spec)?;
     // Track rail r carries the train's left wheels running up, its right ones down.
-    let (near_side, far_side) = if up {
-        (Side::Left, Side::Right)
+    let sides = if up {
+        [Side::Left, Side::Right]
     } else {
-        (Side::Right, Side::Left)
+        [Side::Right, Side::Left]
     };
-    let rail_wheels = |r: usize, h: Option<Vec<WheelHistory>>, refits: Vec<Refit>, side| {
-        rail_wheels(&rails[r], &zone, side, h.unwrap_or_default(), refits, traj)
-    };
+    let mut each = histories.into_iter().zip(refits);
+    let (lh, lr) = each.next().unwrap_or_default();
+    let (rh, rr) = each.next().unwrap_or_default();
     let (mut out, right_out) = rayon::join(
-        || rail_wheels(0, lh, left_refits, near_side),
-        || rail_wheels(1, rh, right_refits, far_side),
+        || rail_wheels(&rails[0], &zone, sides[0], lh, lr, traj),
+        || rail_wheels(&rails[1], &zone, sides[1], rh, rr, traj),
     );
     out.extend(right_out);
     out.sort_by_key(|w| (w.axle, w.side));

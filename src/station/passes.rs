@@ -144,6 +144,90 @@ struct Channel {
     out_since_ns: Option<u64>,
 }
 
+/// One channel's window of a closing pass.
+enum Cut {
+    /// The channel holds no sample of it: flagged as missing all.
+    Absent(PassFlag),
+    /// Its samples, zeroed on the quiet stretch and scaled, and as received; samples
+    /// missing within it flagged; the largest |scaled| value.
+    Taken {
+        channel: StrainChannel,
+        raw: StrainChannel,
+        missing: Option<PassFlag>,
+        peak: f64,
+    },
+}
+
+impl Channel {
+    /// Its samples over `(start, end, quiet end)` ns of a pass planned over `span`
+    /// (start, end) ns, at `rate` Hz.
+    fn cut(
+        &self,
+        (start_ns, end_ns, quiet_end_ns): (u64, u64, u64),
+        span: (u64, u64),
+        rate: f64,
+    ) -> Cut {
+        let b = &self.buffer;
+        let (Some(k0), Some(k1), Some(kq)) = (
+            b.index_at(start_ns),
+            b.index_at(end_ns),
+            b.index_at(quiet_end_ns),
+        ) else {
+            return Cut::Absent(PassFlag::MissingSamples {
+                point: self.point.clone(),
+                side: self.side,
+                missing: (span.1.saturating_sub(start_ns) as f64 / (1e9 / rate)) as usize,
+            });
+        };
+        // Samples the history no longer (or never) held at the common start are
+        // missing, as are NaN inside the window.
+        let planned = k0.max(0) as u64;
+        let k0 = planned.max(b.first_index());
+        let lost = (k0 - planned) as usize;
+        let k1 = k1.max(0) as u64;
+        let raw = b.window(k0, k1 + 1);
+        let missing = lost + raw.iter().filter(|v| v.is_nan()).count();
+        let quiet: Vec<f64> = raw
+            [..((kq.max(0) as u64).saturating_sub(k0) as usize).min(raw.len())]
+            .iter()
+            .copied()
+            .filter(|v| !v.is_nan())
+            .collect();
+        let zero = if quiet.is_empty() {
+            self.zero
+        } else {
+            quiet.iter().sum::<f64>() / quiet.len() as f64
+        };
+        let samples: Vec<f64> = raw.iter().map(|v| self.gain * (v - zero)).collect();
+        let peak = samples
+            .iter()
+            .filter(|v| !v.is_nan())
+            .fold(0.0_f64, |m, v| m.max(v.abs()));
+        let channel = StrainChannel {
+            point: self.point.clone(),
+            position_m: self.position,
+            side: self.side,
+            sample_rate_hz: rate,
+            start_ns: b.time_ns(k0).unwrap_or(span.0),
+            samples,
+        };
+        Cut::Taken {
+            raw: StrainChannel {
+                point: self.point.clone(),
+                samples: raw,
+                ..channel
+            },
+            channel,
+            missing: (missing > 0).then(|| PassFlag::MissingSamples {
+                point: self.point.clone(),
+                side: self.side,
+                missing,
+            }),
+            peak,
+        }
+    }
+}
+
 struct OpenPass {
     id: String,
     train: Option<TrainMessage>,
@@ -681,70 +765,34 @@ impl PassAssembler {
         let mut flags: Vec<PassFlag> = extra.into_iter().collect();
         let mut channels = Vec::new();
         let mut raw_channels = Vec::new();
-        let dt = 1e9 / self.rate;
         let mut peak = 0.0_f64;
-        let start_ns = self.window_start(&p);
-        let end_ns = self.window_end(&p);
-        for c in &self.channels {
-            let b = &c.buffer;
-            let (Some(k0), Some(k1), Some(kq)) = (
-                b.index_at(start_ns),
-                b.index_at(end_ns),
-                b.index_at(p.quiet_end_ns),
-            ) else {
-                flags.push(PassFlag::MissingSamples {
-                    point: c.point.clone(),
-                    side: c.side,
-                    missing: (p.end_ns.saturating_sub(start_ns) as f64 / dt) as usize,
-                });
-                continue;
-            };
-            // Samples the history no longer (or never) held at the common start are
-            // missing, as are NaN inside the window.
-            let planned = k0.max(0) as u64;
-            let k0 = planned.max(b.first_index());
-            let lost = (k0 - planned) as usize;
-            let k1 = k1.max(0) as u64;
-            let raw = b.window(k0, k1 + 1);
-            let missing = lost + raw.iter().filter(|v| v.is_nan()).count();
-            if missing > 0 {
-                flags.push(PassFlag::MissingSamples {
-                    point: c.point.clone(),
-                    side: c.side,
+        let window = (self.window_start(&p), self.window_end(&p), p.quiet_end_ns);
+        let (start_ns, end_ns) = (window.0, window.1);
+        // Each channel's window, a channel a task on both cores; taken in the channels'
+        // order.
+        let cuts: Vec<Cut> = {
+            use rayon::prelude::*;
+            let (rate, planned) = (self.rate, (p.start_ns, p.end_ns));
+            self.channels
+                .par_iter()
+                .map(|c| c.cut(window, planned, rate))
+                .collect()
+        };
+        for cut in cuts {
+            match cut {
+                Cut::Absent(flag) => flags.push(flag),
+                Cut::Taken {
+                    channel,
+                    raw,
                     missing,
-                });
+                    peak: p,
+                } => {
+                    flags.extend(missing);
+                    peak = peak.max(p);
+                    channels.push(channel);
+                    raw_channels.push(raw);
+                }
             }
-            let quiet: Vec<f64> = raw
-                [..((kq.max(0) as u64).saturating_sub(k0) as usize).min(raw.len())]
-                .iter()
-                .copied()
-                .filter(|v| !v.is_nan())
-                .collect();
-            let zero = if quiet.is_empty() {
-                c.zero
-            } else {
-                quiet.iter().sum::<f64>() / quiet.len() as f64
-            };
-            let samples: Vec<f64> = raw.iter().map(|v| c.gain * (v - zero)).collect();
-            peak = samples
-                .iter()
-                .filter(|v| !v.is_nan())
-                .fold(peak, |m, v| m.max(v.abs()));
-            let channel = StrainChannel {
-                point: c.point.clone(),
-                position_m: c.position,
-                side: c.side,
-                sample_rate_hz: self.rate,
-                start_ns: b.time_ns(k0).unwrap_or(p.start_ns),
-                samples,
-            };
-            // Not `..channel.clone()`: that copies the scaled samples only to drop them.
-            raw_channels.push(StrainChannel {
-                point: channel.point.clone(),
-                samples: raw,
-                ..channel
-            });
-            channels.push(channel);
         }
         let has_train = p.train.is_some();
         if !has_train {
@@ -774,11 +822,16 @@ impl PassAssembler {
             train,
             truth: None,
         };
+        // Not `..recording.clone()`: that copies the scaled channels only to drop them.
+        let raw = PassRecording {
+            station: recording.station.clone(),
+            pass_id: recording.pass_id.clone(),
+            channels: raw_channels,
+            train: recording.train.clone(),
+            truth: None,
+        };
         AssembledPass {
-            raw: PassRecording {
-                channels: raw_channels,
-                ..recording.clone()
-            },
+            raw,
             recording,
             flags,
             trigger: p.trigger,

@@ -284,13 +284,17 @@ struct Hatted(ImpactShape);
 impl Hatted {
     /// `shape` under hats of half-width `half` s, over its samples and the hat's reach
     /// beyond them.
+    ///
     /// On the samples themselves, [`hat_mean`]'s sum is a convolution with the hat's
-    /// weights: made once, not an interpolation a tap.
+    /// weights, made here once rather than by an interpolation for every tap. Where a tap
+    /// falls exactly on the shape's first or last sample, the convolution decides in
+    /// whole samples which side it is on; `hat_mean` decides by a float position that
+    /// can fall a rounding short.
     fn new(shape: &ImpactShape, half: f64) -> Hatted {
         let step = 1.0 / shape.rate;
-        let n = (half / step).round().max(1.0) as usize;
-        let before = shape.before + n;
         let (weights, wsum) = hat_weights(step, half);
+        let n = weights.len() / 2;
+        let before = shape.before + n;
         // ImpactShape::at is 0 from the last sample on.
         let src = &shape.dq[..shape.dq.len().saturating_sub(1)];
         let dq = (0..shape.dq.len() + 2 * n)

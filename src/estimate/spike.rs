@@ -515,9 +515,10 @@ impl RailFit<'_> {
         span
     }
 
-    /// The rows of point `p` that the fine knots `k.fine` answer (from the first, which
-    /// it gives), less every other load's first fit (or its known strike, in its place)
-    /// and axle `k.axle`'s outside its first-fit knots `k.given_up`.
+    /// The rows of point `p` from the first the fine knots `k.fine` answer (which it
+    /// gives) to the last their window covers (some past every knot's reach: their y
+    /// still counts), less every other load's first fit (or its known strike, in its
+    /// place) and axle `k.axle`'s outside its first-fit knots `k.given_up`.
     fn rows_less_fits(&self, p: usize, k: &Knots) -> (usize, Vec<f64>) {
         let (qa, fine, used) = (*k.fine.start(), self.fine, self.rows_of(k.taken.1));
         let span_hi = (*k.given_up.end() + 1) * self.m;

@@ -340,9 +340,7 @@ pub fn wheel_forces(
     } else {
         [Side::Right, Side::Left]
     };
-    let mut each = histories.into_iter().zip(refits);
-    let (lh, lr) = each.next().unwrap_or_default();
-    let (rh, rr) = each.next().unwrap_or_default();
+    let ([lh, rh], [lr, rr]) = (two(histories), two(refits));
     let (mut out, right_out) = rayon::join(
         || rail_wheels(&rails[0], &zone, sides[0], lh, lr, traj),
         || rail_wheels(&rails[1], &zone, sides[1], rh, rr, traj),
@@ -350,6 +348,12 @@ pub fn wheel_forces(
     out.extend(right_out);
     out.sort_by_key(|w| (w.axle, w.side));
     Ok(out)
+}
+
+/// The two rails' items of a list made per rail (`(0..2).map(…)`).
+fn two<T: Default>(v: Vec<T>) -> [T; 2] {
+    let mut it = v.into_iter();
+    [it.next().unwrap_or_default(), it.next().unwrap_or_default()]
 }
 
 /// What a rail's first fit leaves: the rows less the static loads, each wheel's first
@@ -377,7 +381,9 @@ fn refit_wheels(
         .enumerate()
         .flat_map(|(r, hs)| hs.iter().map(move |h| (r, h)))
         .collect();
-    let refits: Vec<Refit> = all
+    // Collected in order, the first error in that order taken (rayon's own collect into
+    // a Result would return any one of several).
+    let refits: Vec<Result<Refit, EstimateError>> = all
         .par_iter()
         .map(|&(r, h)| {
             let (rail, i, first) = (&rails[r], h.axle, h.k0 + h.lo);
@@ -386,8 +392,11 @@ fn refit_wheels(
             let line = rail.out_of_round(i, tr, first, &h.forces_n, rail.nf * h.alpha, spec.turn_m);
             Ok((spikes, line))
         })
-        .collect::<Result<_, EstimateError>>()?;
-    let mut refits = refits.into_iter();
+        .collect();
+    let mut refits = refits
+        .into_iter()
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter();
     Ok(histories
         .iter()
         .map(|hs| refits.by_ref().take(hs.len()).collect())

@@ -785,10 +785,10 @@ impl PassAssembler {
                     channel,
                     raw,
                     missing,
-                    peak: p,
+                    peak: of_channel,
                 } => {
                     flags.extend(missing);
-                    peak = peak.max(p);
+                    peak = peak.max(of_channel);
                     channels.push(channel);
                     raw_channels.push(raw);
                 }

@@ -1095,12 +1095,13 @@ impl StrainWeighing {
                 let Some(trial) = self.found.split(i, k * res) else {
                     continue;
                 };
-                let rec = PassRecording {
-                    train: trial.message.clone(),
-                    ..self.rec.clone()
-                };
+                // The trial's message in the pass's place for its weighing (not a copy of
+                // the pass's samples per trial).
+                let kept = std::mem::replace(&mut self.rec.train, trial.message.clone());
+                let weighed = estimate(bank, &self.rec, &self.cfg);
+                self.rec.train = kept;
                 // A trial that cannot be weighed is no better than the axle as it was.
-                let Ok(est) = estimate(bank, &rec, &self.cfg) else {
+                let Ok(est) = weighed else {
                     continue;
                 };
                 let loaded = est

@@ -206,19 +206,18 @@ impl RailFit<'_> {
         let longest = trials.iter().map(|(_, g)| g.len()).max().unwrap_or(0);
         let mut strain = vec![0.0; (longest + 1) * fine + len];
         let mut blended = vec![0.0; knots.len() * len];
-        let mut reached = vec![false; knots.len()];
         for (p, s) in self.signals.iter().enumerate() {
+            let last = knots.end.saturating_sub(1);
+            let span = self.blend_knots(s, traj, q0..=last, SCAN_TAKEN, usize::MAX, &mut blended);
+            let reached: Vec<bool> = span.iter().map(|r| !r.is_empty()).collect();
             for (j, q) in knots.clone().enumerate() {
-                let answer = self.knot_answer(s, traj, q, SCAN_TAKEN);
-                reached[j] = answer.is_some();
-                let Some((a, b, w)) = answer else { continue };
-                for (x, (ak, bk)) in blended[j * len..].iter_mut().zip(a.iter().zip(b)) {
-                    *x = (1.0 - w) * ak + w * bk;
+                if !reached[j] {
+                    continue;
                 }
                 // Knot q's hat starts a knot before it: row (q − 1)·fine.
                 let r = &self.misfit[p];
                 let s0 = (q - 1) * fine;
-                let rows = r.len().saturating_sub(s0).min(a.len());
+                let rows = r.len().saturating_sub(s0).min(len);
                 if rows == 0 {
                     continue;
                 }

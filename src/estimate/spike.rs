@@ -444,7 +444,7 @@ impl RailFit<'_> {
             let (lo, y) = self.rows_less_fits(p, &knots);
             yy += y.iter().map(|v| v * v).sum::<f64>();
             rows += y.len();
-            let span = self.blend_knots(s, &knots, lo + y.len(), &mut blended);
+            let span = self.blend_knots(s, traj, qa..=qb, taken, lo + y.len(), &mut blended);
             let answer = |c: usize| &blended[c * used..c * used + span[c].len()];
             for c in 0..nq {
                 let rc = span[c].clone();
@@ -486,19 +486,21 @@ impl RailFit<'_> {
         })
     }
 
-    /// Each fine knot's answer at signal `s` (the pulse answers blended at its speed)
-    /// over its rows `[(q − 1)·fine, that + used)` up to row `hi`, written to
-    /// `blended[c·used..]` for the knot `k.fine.start() + c`; gives each knot's rows
-    /// (empty where it has no answer).
-    fn blend_knots(
+    /// Each of the fine knots `q`'s answer at signal `s` for an axle on `traj` (the pulse
+    /// answers taken within `taken`, blended at its speed) over its rows
+    /// `[(q − 1)·fine, that + used)` up to row `hi`, written to `blended[c·used..]` for
+    /// the knot `q.start() + c`; gives each knot's rows (empty where it has no answer).
+    pub(super) fn blend_knots(
         &self,
         s: &PointSignal,
-        k: &Knots,
+        traj: &AxleTrajectory,
+        q: std::ops::RangeInclusive<usize>,
+        taken: (f64, f64),
         hi: usize,
         blended: &mut [f64],
     ) -> Vec<std::ops::Range<usize>> {
-        let (qa, used) = (*k.fine.start(), self.rows_of(k.taken.1));
-        let answers = self.knot_answers(s, k.traj, k.fine.clone(), k.taken);
+        let (qa, used) = (*q.start(), self.rows_of(taken.1));
+        let answers = self.knot_answers(s, traj, q, taken);
         let mut span = vec![0..0; answers.len()];
         for (c, a) in answers.iter().enumerate() {
             let Some((x, z, w)) = *a else { continue };

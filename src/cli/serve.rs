@@ -131,6 +131,13 @@ pub fn flat_map_at(
 /// (tens of MB at 10 kHz) come from the heap arenas and stay resident once freed. A fixed
 /// threshold keeps them mmapped, returned to the system when freed, and two arenas keep
 /// the worker threads from holding one each.
+///
+/// The blocks under the threshold (a wheel's columns and fits at 10 kHz, tens to hundreds of kB) are made
+/// and freed by the thousand in a pass. With glibc's default pad of 128 kB each arena
+/// hands its freed top back to the system as soon as it is free, and the next block
+/// faults its pages in afresh; at a wheel-condition site that took some 60 ms of a pass.
+/// A 64 MiB pad keeps that much of each arena's top for the next block: at most 128 MiB
+/// over the two arenas, and only what a pass has touched.
 fn bound_the_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; it is called before any thread
@@ -138,6 +145,7 @@ fn bound_the_heap() {
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 256 * 1024);
         libc::mallopt(libc::M_ARENA_MAX, 2);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
 }
 

@@ -17,8 +17,9 @@
 //!    `min_relative_peak` of the largest are axles, no two closer than
 //!    `min_axle_spacing_m` of travel. A heavy axle's passage also leaves small side lobes
 //!    about 3 m either side, where the rail lifts: a peak where the strain itself is not
-//!    in tension is no axle, and one that slips through is weighed with the rest, carries
-//!    no load, and is dropped ([`weigh_on`]).
+//!    in tension, or far less than an axle with that filter output gives
+//!    ([`LOBE_SHARE`]), is no axle, and one that slips through is weighed with the rest,
+//!    carries no load, and is dropped ([`weigh_on`]).
 //! 4. **Arrivals**: each axle's peak at each point, near where the sum puts it, to a
 //!    fraction of a row by a parabola; across the points they give its speed (the slope of
 //!    position against time) and its arrival at the middle. The speeds over time give the
@@ -566,6 +567,23 @@ fn vertex(a: f64, b: f64, c: f64) -> f64 {
     }
 }
 
+/// A peak of the filter is an axle only where the strain under it is at least this share
+/// of what an axle alone with that filter output puts there. Over the fixtures' trains at
+/// 5–40 m/s on the three layouts (noise seed 1), the axles had 0.76–1.07 of it (0.70 in
+/// a long freight train on two points at 15 m/s, a pass flagged as a poor fit) and the
+/// side lobes either side of heavy axles up to 0.63; those over the share are weighed,
+/// carry no load and are dropped, as before this check.
+const LOBE_SHARE: f64 = 0.4;
+
+/// Where a point's strain shows an axle its filter peaks for: the sign of the filter's
+/// largest tap and its delay after the arrival (the chain's), and that tap of the
+/// unit-norm filter, the strain there per unit of the filter's output for an axle alone.
+struct Under {
+    sign: f64,
+    delay_s: f64,
+    share: f64,
+}
+
 /// The axles in `pass` from its strain alone, on `bank`'s elementary functions through a
 /// chain with cut-off `cutoff` (Hz).
 pub fn detect(
@@ -595,7 +613,11 @@ pub fn detect(
             let top = (0..h.len())
                 .max_by(|&a, &b| h[a].abs().total_cmp(&h[b].abs()))
                 .unwrap_or(lead);
-            let sign = (h[top].signum(), (top as f64 - lead as f64) / r.rate);
+            let sign = Under {
+                sign: h[top].signum(),
+                delay_s: (top as f64 - lead as f64) / r.rate,
+                share: h[top].abs(),
+            };
             Ok((correlate(&r.values, &h, lead), sign, half))
         })
         .collect();
@@ -660,13 +682,22 @@ pub fn detect(
     // A wheel puts the rail foot under it in tension: a peak of the filter where the
     // strain itself is not, where the chain delivers the axle's peak (the uplift either
     // side of a heavy axle's passage, where the filter has its side lobes), is no axle.
+    // Nor is one where the strain is in tension but far short of what an axle with that
+    // filter output gives: a lobe ahead of a heavy axle, where the influence line has
+    // crossed zero again.
     peaks.retain(|&(t, _)| {
-        let under: f64 = pts
-            .iter()
-            .zip(&signs)
-            .map(|(p, (sg, delay))| sg * at_time(&p.values, p.start, p.rate, t + lag(p, t) + delay))
-            .sum();
-        under > 0.0
+        let (under, expected) =
+            pts.iter()
+                .zip(&signs)
+                .zip(&filtered)
+                .fold((0.0, 0.0), |(u, e), ((p, s), y)| {
+                    let at = t + lag(p, t);
+                    (
+                        u + s.sign * at_time(&p.values, p.start, p.rate, at + s.delay_s),
+                        e + s.share * at_time(y, p.start, p.rate, at),
+                    )
+                });
+        under > 0.0 && under >= LOBE_SHARE * expected
     });
     if peaks.is_empty() {
         return Err(EstimateError::AxleDetection {

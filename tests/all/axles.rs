@@ -1,7 +1,7 @@
 //! Axles, speeds and spacings from the strain alone (no wheel detector), and the loads
 //! weighed on them against the loads weighed on the message.
 
-use railwim::estimate::axles::weigh_from_strain;
+use railwim::estimate::axles::{detect, weigh_from_strain};
 use railwim::estimate::detector::{weigh_checked, DetectorFault};
 use railwim::estimate::{estimate, AxleSource, EstimatorConfig, Flag, PassEstimate};
 use railwim::model::measurement::Disturbances;
@@ -179,6 +179,58 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
             c.name,
             100.0 * c.e_strain,
             100.0 * c.e_message
+        );
+    }
+}
+
+#[test]
+fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
+    // The filter's side lobes about 3 m either side of a heavy axle, where the rail lifts:
+    // ahead of the locomotive's bogies and beside the loaded wagons', some stood above the
+    // detection's levels, with the strain under them in tension by a few per cent of an
+    // axle's. They were weighed, carried no load and were dropped; now the peaks hold the
+    // axles alone.
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let bench = benchmark_train();
+    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
+    for v in &mut freight.vehicles {
+        v.count = v.count.min(2);
+    }
+    for (name, train, speed, seed) in [
+        ("benchmark", &bench, 15.0, 1),
+        ("benchmark", &bench, 30.0, 2),
+        ("freight-50, cut", &freight, 20.0, 4),
+    ] {
+        let sim = case(train, "nine-point", speed, 0.0, seed);
+        let t = sim.recording.truth.as_ref().unwrap();
+        let found = detect(
+            bank_10_40(),
+            &sim.recording,
+            config.cutoff_hz,
+            &config.detection,
+        )
+        .unwrap();
+        assert_eq!(
+            found.axles.len(),
+            t.axles.len(),
+            "{name} at {speed} m/s: peaks found against axles"
+        );
+        // Each peak is its axle, within the detector check's match (0.15–0.23 m here).
+        let d = &found.message.axle_distances_m;
+        let first = t.axles[0].initial_position_m;
+        let worst = t
+            .axles
+            .iter()
+            .zip(d)
+            .map(|(a, d)| (d - (first - a.initial_position_m).abs()).abs())
+            .fold(0.0, f64::max);
+        println!("{name} at {speed} m/s: worst distance off by {worst:.3} m");
+        assert!(
+            worst < config.detector.match_tolerance_m,
+            "{name} at {speed} m/s: a distance off by {worst:.3} m"
         );
     }
 }

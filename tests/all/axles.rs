@@ -97,6 +97,17 @@ fn run_cell(name: String, sim: &SimulatedPass, config: &EstimatorConfig) -> Cell
     }
 }
 
+/// The 50-wagon freight fixture cut to one or a few wagons of each of its kinds (loaded,
+/// unbalanced, part-loaded, empty next to loaded, overloaded), to keep the simulation
+/// short: 12 vehicles, 48 axles.
+fn freight_cut() -> TrainSpec {
+    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
+    for v in &mut freight.vehicles {
+        v.count = v.count.min(2);
+    }
+    freight
+}
+
 #[test]
 fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train() {
     let config = EstimatorConfig {
@@ -124,14 +135,7 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
             &config,
         ));
     }
-    // The 50-wagon freight fixture cut to one or a few wagons of each of its kinds
-    // (loaded, unbalanced, part-loaded, empty next to loaded, overloaded), to keep the
-    // simulation short: 12 vehicles, 48 axles.
-    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
-    for v in &mut freight.vehicles {
-        v.count = v.count.min(2);
-    }
-    let sim = case(&freight, "nine-point", 20.0, 0.0, 4);
+    let sim = case(&freight_cut(), "nine-point", 20.0, 0.0, 4);
     cells.push(run_cell(
         "nine-point freight-50, cut, 20 m/s".into(),
         &sim,
@@ -195,10 +199,7 @@ fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
         ..EstimatorConfig::default()
     };
     let bench = benchmark_train();
-    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
-    for v in &mut freight.vehicles {
-        v.count = v.count.min(2);
-    }
+    let freight = freight_cut();
     for (name, train, speed, seed) in [
         ("benchmark", &bench, 15.0, 1),
         ("benchmark", &bench, 30.0, 2),

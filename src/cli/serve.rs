@@ -132,12 +132,15 @@ pub fn flat_map_at(
 /// threshold keeps them mmapped, returned to the system when freed, and two arenas keep
 /// the worker threads from holding one each.
 ///
-/// The blocks under the threshold (a wheel's columns and fits at 10 kHz, tens to hundreds of kB) are made
-/// and freed by the thousand in a pass. With glibc's default pad of 128 kB each arena
-/// hands its freed top back to the system as soon as it is free, and the next block
-/// faults its pages in afresh; at a wheel-condition site that took some 60 ms of a pass.
-/// A 64 MiB pad keeps that much of each arena's top for the next block: at most 128 MiB
-/// over the two arenas, and only what a pass has touched.
+/// The blocks under the threshold (a wheel's columns and fits at 10 kHz, tens to
+/// hundreds of kB) are made and freed by the thousand in a pass. With glibc's default pad
+/// of 128 kB each arena hands its freed top back to the system as soon as it is free, and
+/// the next block faults its pages in afresh; at a wheel-condition site that took some
+/// 60 ms of a pass. A 64 MiB pad keeps that much of the main arena's top for the next
+/// block; the worker threads' arena, whose heaps are 64 MiB each, then keeps every heap it
+/// has grown (glibc frees one only when the pad fits in what lies free below it). So the
+/// resident memory follows the largest pass's working set, not the pad, and stops there:
+/// flat at 526–529 MiB from the 13th to the 30th minute of the soak (README).
 fn bound_the_heap() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets allocator parameters; it is called before any thread

@@ -684,7 +684,8 @@ pub fn detect(
     // side of a heavy axle's passage, where the filter has its side lobes), is no axle.
     // Nor is one where the strain is in tension but far short of what an axle with that
     // filter output gives: a lobe ahead of a heavy axle, where the influence line has
-    // crossed zero again.
+    // crossed zero again. (Where the points' outputs there sum to nothing or less, only
+    // the tension counts.)
     peaks.retain(|&(t, _)| {
         let (under, expected) =
             pts.iter()

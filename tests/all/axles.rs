@@ -191,9 +191,9 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
 fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
     // The filter's side lobes about 3 m either side of a heavy axle, where the rail lifts:
     // ahead of the locomotive's bogies and beside the loaded wagons', some stood above the
-    // detection's levels, with the strain under them in tension by a few per cent of an
-    // axle's. They were weighed, carried no load and were dropped; now the peaks hold the
-    // axles alone.
+    // detection's levels, with the strain under them in tension by 5–7 % of what an axle
+    // with that filter output gives. They were weighed, carried no load and were dropped;
+    // now the peaks hold the axles alone.
     let config = EstimatorConfig {
         cutoff_hz: Some(20.0),
         ..EstimatorConfig::default()
@@ -219,7 +219,7 @@ fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
             t.axles.len(),
             "{name} at {speed} m/s: peaks found against axles"
         );
-        // Each peak is its axle, within the detector check's match (0.15–0.23 m here).
+        // Each peak is its axle: off by 0.15–0.23 m here, within the check's 0.4 m match.
         let d = &found.message.axle_distances_m;
         let first = t.axles[0].initial_position_m;
         let worst = t

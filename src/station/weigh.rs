@@ -9,7 +9,7 @@ use super::drift::{self, DriftConfig, DriftUpdate, Sensitivities};
 use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
-use super::wheels::{report, WheelFlag};
+use super::wheels::{report, WheelConditionReport, WheelFlag};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::{weigh_checked_on, DetectorFault};
 use crate::estimate::fit::estimate_wheel_forces;
@@ -71,7 +71,7 @@ pub fn weigh_pass(
     let started = Instant::now();
     let mut estimated: Option<PassRecording> = None;
     let mut fits = Vec::new();
-    let mut wheels: Option<WheelFit> = None;
+    let mut wheels: Option<(Vec<WheelForceEstimate>, WheelConditionReport)> = None;
     let no_signal = p
         .flags
         .iter()
@@ -103,7 +103,14 @@ pub fn weigh_pass(
                 let e = c.estimate;
                 fits = c.fits;
                 if config.wheel_forces.enabled {
-                    wheels = Some(wheel_forces(config, bank, &rec, c.train, c.wheels));
+                    let fit = wheel_forces(config, bank, &rec, c.train, c.wheels);
+                    let zone = zone_m(&healthy, config.wheel_forces.margin_m);
+                    let turn = config.wheel_forces.turn_m;
+                    let mut report = report(&fit.wheels, &e, &fit.on, zone, turn);
+                    if let Err(why) = fit.done {
+                        report.flags.push(WheelFlag::NotAssessed { reason: why });
+                    }
+                    wheels = Some((fit.wheels, report));
                 }
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
@@ -118,18 +125,12 @@ pub fn weigh_pass(
     if let Some(e) = &estimate {
         alarms.extend(config.alarms.check(e, &[]));
     }
-    let (histories, wheel_condition) = match (&estimate, wheels) {
-        (Some(e), Some(fit)) => {
-            let zone = zone_m(&healthy, config.wheel_forces.margin_m);
-            let turn = config.wheel_forces.turn_m;
-            let mut report = report(&fit.wheels, e, &fit.on, zone, turn);
-            if let Err(why) = fit.done {
-                report.flags.push(WheelFlag::NotAssessed { reason: why });
-            }
+    let (histories, wheel_condition) = match wheels {
+        Some((histories, report)) => {
             alarms.extend(config.alarms.check_wheels(&report));
-            (fit.wheels, Some(report))
+            (histories, Some(report))
         }
-        _ => (Vec::new(), None),
+        None => (Vec::new(), None),
     };
     // Reference vehicles: the channels' sensitivities followed on a clean fit.
     let mut references = Vec::new();
@@ -200,26 +201,31 @@ pub fn weigh_pass(
 
 /// The wheels' force fit of a pass: the histories, whether the fit ran (a failure is
 /// said in the report, never a silent number), and the recording it ran on (the healthy
-/// points, with the axles the pass was weighed on: the times and points of its impacts).
-struct WheelFit {
+/// points, with the axles the pass was weighed on: the times and points of its impacts;
+/// the pass's own, not a copy, where it was weighed on its own message).
+struct WheelFit<'a> {
     wheels: Vec<WheelForceEstimate>,
     done: Result<(), String>,
-    on: PassRecording,
+    on: std::borrow::Cow<'a, PassRecording>,
 }
 
 /// Every wheel's force history on the healthy points of `rec` and the axles the pass was
 /// weighed on (`train`): `fitted` where the weighing fitted them, else fitted on `train`
 /// (the strain's axles), weighing the pass again.
-fn wheel_forces(
+fn wheel_forces<'a>(
     config: &Weighing,
     bank: &BasisBank,
-    rec: &PassRecording,
+    rec: &'a PassRecording,
     train: crate::pass::TrainMessage,
     fitted: Option<crate::estimate::fit::WheelForces>,
-) -> WheelFit {
-    let on = PassRecording {
-        train,
-        ..rec.clone()
+) -> WheelFit<'a> {
+    let on = if train == rec.train {
+        std::borrow::Cow::Borrowed(rec)
+    } else {
+        std::borrow::Cow::Owned(PassRecording {
+            train,
+            ..rec.clone()
+        })
     };
     let fitted = fitted.unwrap_or_else(|| {
         estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces).map(|(_, w)| w)

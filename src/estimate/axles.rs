@@ -613,22 +613,22 @@ pub fn detect(
             let top = (0..h.len())
                 .max_by(|&a, &b| h[a].abs().total_cmp(&h[b].abs()))
                 .unwrap_or(lead);
-            let sign = Under {
+            let tap = Under {
                 sign: h[top].signum(),
                 delay_s: (top as f64 - lead as f64) / r.rate,
                 share: h[top].abs(),
             };
-            Ok((correlate(&r.values, &h, lead), sign, half))
+            Ok((correlate(&r.values, &h, lead), tap, half))
         })
         .collect();
     let mut filtered = Vec::with_capacity(pts.len());
     let mut resolution = 0.0f64;
-    let mut signs = Vec::with_capacity(pts.len());
+    let mut taps = Vec::with_capacity(pts.len());
     for m in matched {
-        let (y, sign, half) = m?;
+        let (y, tap, half) = m?;
         resolution = resolution.max(half);
         filtered.push(y);
-        signs.push(sign);
+        taps.push(tap);
     }
     // When an axle at the middle at time t reaches point p.
     let lag = |p: &Rows, t: f64| dir * (p.position - x_ref) / kin.speed(t);
@@ -689,7 +689,7 @@ pub fn detect(
     peaks.retain(|&(t, _)| {
         let (under, expected) =
             pts.iter()
-                .zip(&signs)
+                .zip(&taps)
                 .zip(&filtered)
                 .fold((0.0, 0.0), |(u, e), ((p, s), y)| {
                     let at = t + lag(p, t);

@@ -206,8 +206,8 @@ impl RailFit<'_> {
         let longest = trials.iter().map(|(_, g)| g.len()).max().unwrap_or(0);
         let mut strain = vec![0.0; (longest + 1) * fine + len];
         let mut blended = vec![0.0; knots.len() * len];
+        let last = knots.end.saturating_sub(1);
         for (p, s) in self.signals.iter().enumerate() {
-            let last = knots.end.saturating_sub(1);
             let span = self.blend_knots(s, traj, q0..=last, SCAN_TAKEN, usize::MAX, &mut blended);
             let reached: Vec<bool> = span.iter().map(|r| !r.is_empty()).collect();
             for (j, q) in knots.clone().enumerate() {

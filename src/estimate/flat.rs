@@ -44,6 +44,10 @@ pub const LANDING_SIGNIFICANCE: f64 = 9.0;
 /// the zone the noise could have put it (on the campaign's round wheels at 30 m/s a
 /// noise pair reached 26.9).
 pub const PAIR_SIGNIFICANCE: f64 = 30.0;
+/// The strain models agree to this share of a load's strain: the pulse answers of a
+/// rolling constant load sum to the bank's elementary function within 0.78 % of its peak
+/// (test `wheel_force::the_pulse_answers_of_a_rolling_load_sum_to_its_elementary_function`).
+pub const MODELS_AGREE: f64 = 0.0078;
 /// A wheel's turn lies between these, m (wheels of 0.3–0.7 m radius).
 pub const TURN_MIN_M: f64 = 1.9;
 pub const TURN_MAX_M: f64 = 4.4;
@@ -415,9 +419,16 @@ impl RailFit<'_> {
         }
         let sigma2 = self.noise_var.max(f64::MIN_POSITIVE);
         let significance = (none.rss - best.rss) / sigma2;
-        // A flat shorter than the grid's shortest is below what the map resolves: on a
-        // noise-free pass the reference wagon's misfit alone gave round wheels 0.1 mm.
-        if significance < LANDING_SIGNIFICANCE || length <= 0.0 || length < map.shortest_m() {
+        // The strain the flat explains must exceed what the strain models' own
+        // disagreement can leave: on a noise-free pass that misfit is all there is, and a
+        // few mm of flat that take a part of it are no flat.
+        let floor = MODELS_AGREE.powi(2) * alpha * alpha * search.unu[(0, 0)];
+        // A flat shorter than the grid's shortest is below what the map resolves.
+        if significance < LANDING_SIGNIFICANCE
+            || none.rss - best.rss < floor
+            || length <= 0.0
+            || length < map.shortest_m()
+        {
             return None;
         }
         // L's uncertainty from the residual's curvature: rss ≈ rss* + ½·rss''·δ², and

@@ -496,6 +496,34 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
 }
 
 #[test]
+fn noise_free_a_flat_is_measured_and_round_wheels_have_none() {
+    // Noise-free, the first fit's and the pulse answers' own misfit is all the noise
+    // there is: before a flat had to take most of it, a few mm of flat took part of it
+    // and round wheels got flats (4 of the benchmark train's 24 wheels 5.0 mm here, every
+    // wheel of the freight-32 train 6.5–10.2 mm at 22 m/s on the shipped map). Measured:
+    // the 60 mm flat found by its two strikes (48.5 mm: this wagon is not the map's, and
+    // its wheel's load lies off this map's grid), no other flat.
+    let bank = bank_10_40().clone();
+    bank.flats.set(flat_map());
+    for with_flat in [false, true] {
+        let (_, wheels) = wheel_forces(&bank, &pass(with_flat).recording);
+        for w in &wheels {
+            let flat_wheel = with_flat && (w.axle, w.side) == (10, Side::Left);
+            println!(
+                "flat {with_flat}, axle {:2} {:?}: {:?}",
+                w.axle, w.side, w.flat
+            );
+            if !flat_wheel {
+                assert!(w.flat.is_none(), "a round wheel has no flat: {w:?}");
+                continue;
+            }
+            let f = w.flat.expect("the flat is found");
+            assert!(f.impacts >= 2, "{f:?}");
+        }
+    }
+}
+
+#[test]
 fn a_strong_flat_leaves_its_bogie_neighbour_its_own_force() {
     // The flat wagon empty at 5 m/s, an 80 mm flat on axle 11 left: the first fit smears
     // its strikes over axle 12, 1.8 m behind, and a free refit there took what the map's

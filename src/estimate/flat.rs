@@ -421,7 +421,8 @@ impl RailFit<'_> {
         let significance = (none.rss - best.rss) / sigma2;
         // The strain the flat explains must exceed what the strain models' own
         // disagreement can leave: on a noise-free pass that misfit is all there is, and a
-        // few mm of flat that take a part of it are no flat.
+        // few mm of flat that take a part of it are no flat. (UᵀN·U's first entry is the
+        // strain energy of a unit constant force on the window's knots.)
         let floor = MODELS_AGREE.powi(2) * alpha * alpha * search.unu[(0, 0)];
         // A flat shorter than the grid's shortest is below what the map resolves.
         if significance < LANDING_SIGNIFICANCE

@@ -44,9 +44,10 @@ pub const LANDING_SIGNIFICANCE: f64 = 9.0;
 /// the zone the noise could have put it (on the campaign's round wheels at 30 m/s a
 /// noise pair reached 26.9).
 pub const PAIR_SIGNIFICANCE: f64 = 30.0;
-/// The strain models agree to this share of a load's strain: the pulse answers of a
-/// rolling constant load sum to the bank's elementary function within 0.78 % of its peak
-/// (test `wheel_force::the_pulse_answers_of_a_rolling_load_sum_to_its_elementary_function`).
+/// The strain models agree to this share of a load's strain, taken row by row: the pulse
+/// answers of a rolling constant load sum to the bank's elementary function within 0.78 %
+/// of its peak (measured in the test
+/// `wheel_force::the_pulse_answers_of_a_rolling_load_sum_to_its_elementary_function`).
 pub const MODELS_AGREE: f64 = 0.0078;
 /// A wheel's turn lies between these, m (wheels of 0.3–0.7 m radius).
 pub const TURN_MIN_M: f64 = 1.9;
@@ -424,7 +425,8 @@ impl RailFit<'_> {
         // few mm of flat that take a part of it are no flat. (UᵀN·U's first entry is the
         // strain energy of a unit constant force on the window's knots.)
         let floor = MODELS_AGREE.powi(2) * alpha * alpha * search.unu[(0, 0)];
-        // A flat shorter than the grid's shortest is below what the map resolves.
+        // Too faint for the noise, within the models' misfit, or shorter than the grid's
+        // shortest (below what the map resolves): no flat.
         if significance < LANDING_SIGNIFICANCE
             || none.rss - best.rss < floor
             || length <= 0.0

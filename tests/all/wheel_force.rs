@@ -497,12 +497,13 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
 
 #[test]
 fn noise_free_a_flat_is_measured_and_round_wheels_have_none() {
-    // Noise-free, the first fit's and the pulse answers' own misfit is all the noise
-    // there is: before a flat had to take most of it, a few mm of flat took part of it
-    // and round wheels got flats (4 of the benchmark train's 24 wheels 5.0 mm here, every
-    // wheel of the freight-32 train 6.5–10.2 mm at 22 m/s on the shipped map). Measured:
-    // the 60 mm flat found by its two strikes (48.5 mm: this wagon is not the map's, and
-    // its wheel's load lies off this map's grid), no other flat.
+    // Noise-free, the strain models' own misfit is all the noise there is. Before a
+    // landing had to explain more strain than that misfit can (`flat::MODELS_AGREE`), a
+    // flat of a few mm took part of it and round wheels got flats: here the 60 mm flat's
+    // bogie neighbour a 13.3 mm one (on the shipped map at 22 m/s, 4 of this train's 24
+    // wheels 5.0 mm, every wheel of freight-32 6.5–10.2 mm). Measured: the 60 mm flat
+    // found by its two strikes (48.5 mm: this wagon is not the map's, and its wheel's
+    // load lies off this map's grid), no other flat.
     let bank = bank_10_40().clone();
     bank.flats.set(flat_map());
     for with_flat in [false, true] {

@@ -5,8 +5,10 @@
 //!
 //! 1. **Kinematics, coarse** ([`coarse_kinematics`], no basis needed): each point's signal
 //!    first and last rises above a quarter of its peak when the train's first and last
-//!    heavy axles arrive. Those times against the points' positions give the direction and
-//!    the speed at the train's front and back.
+//!    heavy axles arrive, each point's times then moved onto the same axles as the point
+//!    that saw the front first and the back last, by the lag that best aligns its strain
+//!    with that point's (`same_axles`). Those times against the points' positions give
+//!    the direction and the speed at the train's front and back.
 //! 2. **Matched filter**: each point's signal (both rails' mean, zeroed on the quiet ends
 //!    of the window) is correlated with the point's elementary function through the
 //!    measurement chain at the train's speed ([`super::chain`]), on rows of at most 4 cm
@@ -151,13 +153,14 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
         .into_iter()
         .map(|(id, _)| id)
         .collect();
-    let arrivals: Vec<Result<Option<Arrivals>, EstimateError>> =
+    let arrivals: Vec<Result<Option<Trace>, EstimateError>> =
         ids.par_iter().map(|id| point_arrivals(pass, id)).collect();
-    let mut points: Vec<Arrivals> = Vec::new();
+    let mut traces: Vec<Trace> = Vec::new();
     for a in arrivals {
-        points.extend(a?);
+        traces.extend(a?);
     }
-    points.sort_by(|a, b| a.0.total_cmp(&b.0));
+    traces.sort_by(|a, b| a.x.total_cmp(&b.x));
+    let mut points: Vec<Arrivals> = traces.iter().map(|p| (p.x, p.first, p.last)).collect();
     let span = points.last().map_or(0.0, |p| p.0) - points.first().map_or(0.0, |p| p.0);
     if points.len() < 2 || not_above(span, 0.1) {
         return Err(EstimateError::AxleDetection {
@@ -166,6 +169,9 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
     }
     let xs: Vec<f64> = points.iter().map(|p| p.0).collect();
     let slope_of = |ts: &[f64]| median_slope(&xs, ts);
+    if let Some(s) = slope_of(&points.iter().map(|p| p.1).collect::<Vec<_>>()) {
+        same_axles(&traces, &mut points, s);
+    }
     let (Some(s_front), Some(s_back)) = (
         slope_of(&points.iter().map(|p| p.1).collect::<Vec<_>>()),
         slope_of(&points.iter().map(|p| p.2).collect::<Vec<_>>()),
@@ -208,8 +214,19 @@ pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, Estim
 /// its level ([`coarse_kinematics`]).
 type Arrivals = (f64, f64, f64);
 
+/// A point's arrivals and the smoothed tension they were read from.
+struct Trace {
+    x: f64,
+    first: f64,
+    last: f64,
+    /// Time of sample 0, s after time zero; the samples' period, s.
+    t0: f64,
+    dt: f64,
+    smooth: Vec<f64>,
+}
+
 /// Point `id`'s arrivals; None where it shows no train.
-fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Arrivals>, EstimateError> {
+fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Trace>, EstimateError> {
     let chans: Vec<_> = pass.channels.iter().filter(|c| c.point == id).collect();
     let c0 = chans[0];
     if !(c0.sample_rate_hz.is_finite() && c0.sample_rate_hz > 0.0) {
@@ -271,7 +288,106 @@ fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Arrivals>, Es
     } else {
         t0 + b as f64 * dt
     };
-    Ok(Some((c0.position_m, first, last)))
+    Ok(Some(Trace {
+        x: c0.position_m,
+        first,
+        last,
+        t0,
+        dt,
+        smooth,
+    }))
+}
+
+/// Each point's first and last rise on the same axles as the point that saw the train's
+/// front first and its back last. A level crossing is read on the point's own strain, and
+/// where an axle's peak lies near the level (an empty wagon's beside loaded ones) one point
+/// may cross it on that axle and the next not, a wagon or more later: with two points
+/// nothing outvotes that, and the train's back seemed to run the other way. So each
+/// point's times are the reference's moved by the lag that best aligns its strain with the
+/// reference's over the [`LAG_TRAVEL_M`] about the crossing, searched between half and
+/// twice the lag the fronts' slope `s` (s/m) gives (a train does not halve or double its
+/// speed over the station). Where the best lag lies at the search's edge, the point's own
+/// crossing stays.
+fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
+    let frame = |t: f64, x: f64| t - s * x;
+    let by = |f: &dyn Fn(&Trace) -> f64| {
+        (0..traces.len())
+            .max_by(|&a, &b| f(&traces[a]).total_cmp(&f(&traces[b])))
+            .expect("two points")
+    };
+    let front = by(&|p| -frame(p.first, p.x));
+    let back = by(&|p| frame(p.last, p.x));
+    use rayon::prelude::*;
+    let v = 1.0 / s.abs();
+    let (f, b) = (&traces[front], &traces[back]);
+    // The points are independent: both cores.
+    let lags: Vec<(Option<f64>, Option<f64>)> = (0..traces.len())
+        .into_par_iter()
+        .map(|k| {
+            let p = &traces[k];
+            let at = |r: &Trace, t: f64, is_ref: bool| {
+                (!is_ref)
+                    .then(|| best_lag(r, p, t, s * (p.x - r.x), v))
+                    .flatten()
+            };
+            (at(f, f.first, k == front), at(b, b.last, k == back))
+        })
+        .collect();
+    for (point, (lf, lb)) in points.iter_mut().zip(lags) {
+        if let Some(lag) = lf {
+            point.1 = f.first + lag;
+        }
+        if let Some(lag) = lb {
+            point.2 = b.last + lag;
+        }
+    }
+}
+
+/// The strain is aligned over this much travel about a crossing, m: two or three wagons.
+const LAG_TRAVEL_M: f64 = 40.0;
+
+/// The lag of `p`'s strain behind `r`'s that best aligns them about time `at` (the
+/// correlation's peak, to a fraction of a step), between half and twice `lag0`; None
+/// where the peak is at the search's edge. Coarse to fine: 4 ms steps on rows 2 ms apart
+/// (the smoothing is 5 ms wide, an axle's strain tens of ms), then 0.5 ms steps on rows
+/// 1 ms apart about the best.
+fn best_lag(r: &Trace, p: &Trace, at: f64, lag0: f64, v: f64) -> Option<f64> {
+    let half = 0.5 * LAG_TRAVEL_M / v;
+    let corr = |taus: &[f64], every: f64| -> Vec<f64> {
+        let n = (2.0 * half / every).floor() as usize;
+        let rows: Vec<(f64, f64)> = (0..=n)
+            .map(|k| at - half + k as f64 * every)
+            .map(|t| (t, at_time(&r.smooth, r.t0, 1.0 / r.dt, t)))
+            .collect();
+        taus.iter()
+            .map(|tau| {
+                rows.iter()
+                    .map(|&(t, y)| y * at_time(&p.smooth, p.t0, 1.0 / p.dt, t + tau))
+                    .sum()
+            })
+            .collect()
+    };
+    let peak = |c: &[f64]| (0..c.len()).max_by(|&a, &b| c[a].total_cmp(&c[b]));
+    let (lo, hi) = if lag0 >= 0.0 {
+        (0.5 * lag0, 2.0 * lag0)
+    } else {
+        (2.0 * lag0, 0.5 * lag0)
+    };
+    let coarse = 4e-3_f64.min(0.25 * (hi - lo));
+    let n = ((hi - lo) / coarse).ceil() as usize;
+    if !(2..=20_000).contains(&n) {
+        return None;
+    }
+    let taus: Vec<f64> = (0..=n).map(|j| lo + j as f64 * coarse).collect();
+    let j = peak(&corr(&taus, 0.5 * coarse))?;
+    if j == 0 || j == n {
+        return None;
+    }
+    let fine = 0.125 * coarse;
+    let taus: Vec<f64> = (-8..=8).map(|k| taus[j] + k as f64 * fine).collect();
+    let c = corr(&taus, 0.25 * coarse);
+    let k = peak(&c)?.clamp(1, c.len() - 2);
+    Some(taus[k] + vertex(c[k - 1], c[k], c[k + 1]) * fine)
 }
 
 /// The train's speed at time 0 and its acceleration from speeds `vw` (value, weight) at

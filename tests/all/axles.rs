@@ -188,6 +188,39 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
 }
 
 #[test]
+fn on_two_points_a_mixed_freight_train_s_back_is_read_on_the_same_axles_at_both() {
+    // The freight-32 fixture cut to two wagons of each kind (loaded, part-loaded, empty):
+    // its empty wagons' axles peak near a quarter of the loaded ones', where each point
+    // reads the train's back. Before the points' strain was aligned, the two points read
+    // it on different axles, and at 30 m/s behind the 20 Hz chain the strain gave 21 axles
+    // of 30, flagged `points-disagree` (`railwim estimate --axles-from-strain`; the whole
+    // fixture was refused at 30 and 40 m/s: "front and back run in different
+    // directions"). Measured: 30 of 30 axles, the speed within 2.1·10⁻⁴, the worst wheel
+    // load 3.5 % off the truth (3.4 % weighed on the message).
+    let mut freight = TrainSpec::load(&fixture("trains/freight-32.toml")).unwrap();
+    for v in &mut freight.vehicles {
+        v.count = v.count.min(2);
+    }
+    let config = EstimatorConfig {
+        cutoff_hz: Some(20.0),
+        ..EstimatorConfig::default()
+    };
+    let sim = case(&freight, "two-point", 30.0, 0.0, 3);
+    let cell = run_cell("two-point freight-32, cut, 30 m/s".into(), &sim, &config);
+    println!(
+        "{} axles, count error {}, speed error {:+.2e}, e_strain {:.4}, e_message {:.4}",
+        cell.axles, cell.count_error, cell.speed_error, cell.e_strain, cell.e_message
+    );
+    assert_eq!(cell.count_error, 0, "{} axles", cell.axles);
+    assert!(cell.speed_error.abs() < 5e-4, "{}", cell.speed_error);
+    assert!(
+        cell.e_strain < 2.0 * cell.e_message.max(0.01),
+        "{}",
+        cell.e_strain
+    );
+}
+
+#[test]
 fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
     // The filter's side lobes about 3 m either side of a heavy axle, where the rail lifts:
     // ahead of the locomotive's bogies and beside the loaded wagons', some stood above the

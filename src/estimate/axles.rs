@@ -144,8 +144,8 @@ struct Rows {
 /// The train's direction and its speed at the front and back, from each point's first
 /// and last rise of its strain in tension above a quarter of its own peak (and at least
 /// [`RISE_SIGMAS`] of its noise, which a narrow chain at speed can bring near a quarter
-/// of the peak), the speeds by the median of the points' pairwise slopes (one point off
-/// does not move it).
+/// of the peak), moved onto the same axles at every point (`same_axles`), the speeds by
+/// the median of the points' pairwise slopes (one point off does not move them).
 pub fn coarse_kinematics(pass: &PassRecording) -> Result<CoarseKinematics, EstimateError> {
     use rayon::prelude::*;
     // The points are independent: both cores, the first fault in the points' order.
@@ -299,15 +299,18 @@ fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Trace>, Estim
 }
 
 /// Each point's first and last rise on the same axles as the point that saw the train's
-/// front first and its back last. A level crossing is read on the point's own strain, and
+/// front first and its back last, in the train's frame (the time less `s`·position). A
+/// level crossing is read on the point's own strain, and
 /// where an axle's peak lies near the level (an empty wagon's beside loaded ones) one point
 /// may cross it on that axle and the next not, a wagon or more later: with two points
 /// nothing outvotes that, and the train's back seemed to run the other way. So each
 /// point's times are the reference's moved by the lag that best aligns its strain with the
 /// reference's over the [`LAG_TRAVEL_M`] about the crossing, searched between half and
 /// twice the lag the fronts' slope `s` (s/m) gives (a train does not halve or double its
-/// speed over the station). Where the best lag lies at the search's edge, the point's own
-/// crossing stays.
+/// speed over the station). Where the best lag lies at the search's edge, or the search
+/// has too few or too many steps (points at one place), the point's own crossing stays.
+/// A reference's crossing a little off moves every point's time alike: the speeds, from
+/// the times' differences, keep theirs.
 fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
     let frame = |t: f64, x: f64| t - s * x;
     let by = |f: &dyn Fn(&Trace) -> f64| {
@@ -343,17 +346,20 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
     }
 }
 
-/// The strain is aligned over this much travel about a crossing, m: two or three wagons.
+/// The strain is aligned over this much travel about a crossing, m: a long wagon either
+/// side.
 const LAG_TRAVEL_M: f64 = 40.0;
 
 /// The lag of `p`'s strain behind `r`'s that best aligns them about time `at` (the
 /// correlation's peak, to a fraction of a step), between half and twice `lag0`; None
-/// where the peak is at the search's edge. Coarse to fine: 4 ms steps on rows 2 ms apart
-/// (the smoothing is 5 ms wide, an axle's strain tens of ms), then 0.5 ms steps on rows
-/// 1 ms apart about the best.
+/// where the peak is at the search's edge. Coarse to fine: steps of 4 ms (or a quarter of
+/// the search, if less) on rows half a step apart (the smoothing is 5 ms wide, an axle's
+/// strain tens of ms), then eighth steps on rows a quarter step apart about the best; rows
+/// no closer than the samples.
 fn best_lag(r: &Trace, p: &Trace, at: f64, lag0: f64, v: f64) -> Option<f64> {
     let half = 0.5 * LAG_TRAVEL_M / v;
     let corr = |taus: &[f64], every: f64| -> Vec<f64> {
+        let every = every.max(r.dt);
         let n = (2.0 * half / every).floor() as usize;
         let rows: Vec<(f64, f64)> = (0..=n)
             .map(|k| at - half + k as f64 * every)

@@ -349,17 +349,22 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
 /// The strain is aligned over this much travel about a crossing, m: a long wagon either
 /// side.
 const LAG_TRAVEL_M: f64 = 40.0;
+/// The alignment's search takes at most this many lags on this many rows.
+const MAX_LAGS: f64 = 1000.0;
+const MAX_ROWS: f64 = 10_000.0;
 
 /// The lag of `p`'s strain behind `r`'s that best aligns them about time `at` (the
 /// correlation's peak, to a fraction of a step), between half and twice `lag0`; None
 /// where the peak is at the search's edge. Coarse to fine: steps of 4 ms (or a quarter of
 /// the search, if less) on rows half a step apart (the smoothing is 5 ms wide, an axle's
 /// strain tens of ms), then eighth steps on rows a quarter step apart about the best; rows
-/// no closer than the samples.
+/// no closer than the samples. A slow train's search is coarsened to at most
+/// [`MAX_LAGS`] steps on [`MAX_ROWS`] rows (a train at 0.1 m/s over 4.8 m would ask for
+/// 10⁹ products).
 fn best_lag(r: &Trace, p: &Trace, at: f64, lag0: f64, v: f64) -> Option<f64> {
     let half = 0.5 * LAG_TRAVEL_M / v;
     let corr = |taus: &[f64], every: f64| -> Vec<f64> {
-        let every = every.max(r.dt);
+        let every = every.max(r.dt).max(2.0 * half / MAX_ROWS);
         let n = (2.0 * half / every).floor() as usize;
         let rows: Vec<(f64, f64)> = (0..=n)
             .map(|k| at - half + k as f64 * every)
@@ -379,7 +384,7 @@ fn best_lag(r: &Trace, p: &Trace, at: f64, lag0: f64, v: f64) -> Option<f64> {
     } else {
         (2.0 * lag0, 0.5 * lag0)
     };
-    let coarse = 4e-3_f64.min(0.25 * (hi - lo));
+    let coarse = 4e-3_f64.min(0.25 * (hi - lo)).max((hi - lo) / MAX_LAGS);
     let n = ((hi - lo) / coarse).ceil() as usize;
     if !(2..=20_000).contains(&n) {
         return None;

@@ -350,8 +350,8 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
 /// side.
 const LAG_TRAVEL_M: f64 = 40.0;
 /// The alignment's search takes at most this many lags on this many rows.
-const MAX_LAGS: f64 = 1000.0;
-const MAX_ROWS: f64 = 10_000.0;
+const MAX_LAGS: f64 = 500.0;
+const MAX_ROWS: f64 = 5_000.0;
 
 /// The lag of `p`'s strain behind `r`'s that best aligns them about time `at` (the
 /// correlation's peak, to a fraction of a step), between half and twice `lag0`; None

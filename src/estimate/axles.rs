@@ -310,7 +310,8 @@ fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Trace>, Estim
 /// speed over the station). Where the best lag lies at the search's edge, or the search
 /// has too few or too many steps (points at one place), the point's own crossing stays.
 /// A reference's crossing a little off moves every point's time alike: the speeds, from
-/// the times' differences, keep theirs.
+/// the times' differences, keep theirs. A point whose crossing agrees with the reference's
+/// ([`AGREE_SHARE`]) keeps it unsearched.
 fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
     let frame = |t: f64, x: f64| t - s * x;
     let by = |f: &dyn Fn(&Trace) -> f64| {
@@ -328,12 +329,14 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
         .into_par_iter()
         .map(|k| {
             let p = &traces[k];
-            let at = |r: &Trace, t: f64, is_ref: bool| {
-                (!is_ref)
-                    .then(|| best_lag(r, p, t, s * (p.x - r.x), v))
-                    .flatten()
+            // Only where the point's own crossing is off what the fronts' slope puts
+            // there: a train at steady speed read on the same axles costs nothing.
+            let at = |r: &Trace, t: f64, own: f64| {
+                let lag0 = s * (p.x - r.x);
+                let off = (own - t - lag0).abs() > AGREE_SHARE * lag0.abs() + AGREE_S;
+                off.then(|| best_lag(r, p, t, lag0, v)).flatten()
             };
-            (at(f, f.first, k == front), at(b, b.last, k == back))
+            (at(f, f.first, p.first), at(b, b.last, p.last))
         })
         .collect();
     for (point, (lf, lb)) in points.iter_mut().zip(lags) {
@@ -349,6 +352,10 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
 /// The strain is aligned over this much travel about a crossing, m: a long wagon either
 /// side.
 const LAG_TRAVEL_M: f64 = 40.0;
+/// A point's crossing agrees with the reference's where it lies within this share of the
+/// lag the fronts' slope gives, and this many seconds (the smoothing's width), of it.
+const AGREE_SHARE: f64 = 0.25;
+const AGREE_S: f64 = 0.005;
 /// The alignment's search takes at most this many lags on this many rows.
 const MAX_LAGS: f64 = 500.0;
 const MAX_ROWS: f64 = 5_000.0;

@@ -313,6 +313,7 @@ fn point_arrivals(pass: &PassRecording, id: &str) -> Result<Option<Trace>, Estim
 /// the times' differences, keep theirs. A point whose crossing agrees with the reference's
 /// ([`AGREE_SHARE`]) keeps it unsearched.
 fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
+    use rayon::prelude::*;
     let frame = |t: f64, x: f64| t - s * x;
     let by = |f: &dyn Fn(&Trace) -> f64| {
         (0..traces.len())
@@ -321,7 +322,6 @@ fn same_axles(traces: &[Trace], points: &mut [Arrivals], s: f64) {
     };
     let front = by(&|p| -frame(p.first, p.x));
     let back = by(&|p| frame(p.last, p.x));
-    use rayon::prelude::*;
     let v = 1.0 / s.abs();
     let (f, b) = (&traces[front], &traces[back]);
     // The points are independent: both cores.
@@ -392,8 +392,9 @@ fn best_lag(r: &Trace, p: &Trace, at: f64, lag0: f64, v: f64) -> Option<f64> {
         (2.0 * lag0, 0.5 * lag0)
     };
     let coarse = 4e-3_f64.min(0.25 * (hi - lo)).max((hi - lo) / MAX_LAGS);
+    // At most MAX_LAGS steps; none between points at one place (NaN is 0 here).
     let n = ((hi - lo) / coarse).ceil() as usize;
-    if !(2..=20_000).contains(&n) {
+    if n < 2 {
         return None;
     }
     let taus: Vec<f64> = (0..=n).map(|j| lo + j as f64 * coarse).collect();

@@ -97,11 +97,11 @@ fn run_cell(name: String, sim: &SimulatedPass, config: &EstimatorConfig) -> Cell
     }
 }
 
-/// The 50-wagon freight fixture cut to one or a few wagons of each of its kinds (loaded,
-/// unbalanced, part-loaded, empty next to loaded, overloaded), to keep the simulation
-/// short: 12 vehicles, 48 axles.
-fn freight_cut() -> TrainSpec {
-    let mut freight = TrainSpec::load(&fixture("trains/freight-50.toml")).unwrap();
+/// A freight fixture (`trains/<name>.toml`) cut to at most two wagons of each of its
+/// kinds, to keep the simulation short: freight-50 (loaded, unbalanced, part-loaded,
+/// empty next to loaded, overloaded) to 12 vehicles, 48 axles.
+fn freight_cut(name: &str) -> TrainSpec {
+    let mut freight = TrainSpec::load(&fixture(&format!("trains/{name}.toml"))).unwrap();
     for v in &mut freight.vehicles {
         v.count = v.count.min(2);
     }
@@ -135,7 +135,7 @@ fn the_strain_alone_finds_every_axle_its_speed_and_spacing_and_weighs_the_train(
             &config,
         ));
     }
-    let sim = case(&freight_cut(), "nine-point", 20.0, 0.0, 4);
+    let sim = case(&freight_cut("freight-50"), "nine-point", 20.0, 0.0, 4);
     cells.push(run_cell(
         "nine-point freight-50, cut, 20 m/s".into(),
         &sim,
@@ -197,10 +197,7 @@ fn on_two_points_a_mixed_freight_train_s_back_is_read_on_the_same_axles_at_both(
     // fixture was refused at 30 and 40 m/s: "front and back run in different
     // directions"). Measured: 30 of 30 axles, the speed within 2.1·10⁻⁴, the worst wheel
     // load 3.5 % off the truth (3.4 % weighed on the message).
-    let mut freight = TrainSpec::load(&fixture("trains/freight-32.toml")).unwrap();
-    for v in &mut freight.vehicles {
-        v.count = v.count.min(2);
-    }
+    let freight = freight_cut("freight-32");
     let config = EstimatorConfig {
         cutoff_hz: Some(20.0),
         ..EstimatorConfig::default()
@@ -232,7 +229,7 @@ fn a_heavy_axle_s_side_lobes_are_no_axles_to_the_detection() {
         ..EstimatorConfig::default()
     };
     let bench = benchmark_train();
-    let freight = freight_cut();
+    let freight = freight_cut("freight-50");
     for (name, train, speed, seed) in [
         ("benchmark", &bench, 15.0, 1),
         ("benchmark", &bench, 30.0, 2),

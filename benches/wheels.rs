@@ -76,6 +76,7 @@ fn main() {
         speeds: list("RAILWIM_BENCH_SPEEDS", "10,20,30"),
         payloads_t: list("RAILWIM_BENCH_PAYLOADS_T", "60,0"),
         seeds: list("RAILWIM_BENCH_SEEDS", "1,2"),
+        noise: true,
         rate: 10_000.0,
         cutoff: 1500.0,
         vehicle: 2,

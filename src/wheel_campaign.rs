@@ -1,5 +1,5 @@
 //! The wheel-condition campaign (#17): a train with a fresh flat on one wheel, swept over
-//! flat length × speed × wagon load with the Table 6 noise at a wheel-condition site, each
+//! flat length × speed × wagon load with the Table 6 noise (or none) at a wheel-condition site, each
 //! pass simulated by the model and assessed as the station does (every wheel's force, its
 //! impacts fitted on the flat map). It gives, per cell, whether the flat was found on the
 //! map, its length and peak against the truth (the wheel's contact force through the same
@@ -30,6 +30,9 @@ pub struct WheelCampaignSpec {
     pub payloads_t: Vec<f64>,
     /// Noise seeds: passes per cell.
     pub seeds: Vec<u64>,
+    /// With the Table 6 noise; without it each cell is one pass (seed 0), and what is left
+    /// of the length's and the peak's errors is the estimator's own, not the noise's.
+    pub noise: bool,
     /// Sample rate and the chain's cut-off, Hz.
     pub rate: f64,
     pub cutoff: f64,
@@ -113,7 +116,13 @@ pub fn run(
     for &mm in &spec.flats_mm {
         for &v in &spec.speeds {
             for &t in &spec.payloads_t {
-                for &seed in &spec.seeds {
+                let noise_free = [0];
+                let seeds = if spec.noise {
+                    &spec.seeds[..]
+                } else {
+                    &noise_free[..]
+                };
+                for &seed in seeds {
                     let case = (mm, v, t, seed);
                     let p = one(bank, layout, train, spec, &config, alarms, wheel, case)?;
                     progress(&p);
@@ -204,7 +213,7 @@ fn one(
         speed: v,
         rate: spec.rate,
         cutoff: Some(spec.cutoff),
-        noise: Some(Default::default()),
+        noise: spec.noise.then(Default::default),
         seed,
         wheel_forces: Some(true),
         ..SimulationSpec::default()

@@ -50,6 +50,9 @@ pub struct WheelCampaignArgs {
     /// Noise seeds: passes per cell.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     seeds: Vec<u64>,
+    /// Without noise: one pass per cell, whose errors are the estimator's own.
+    #[arg(long, conflicts_with = "seeds")]
+    noise_free: bool,
     /// Sample rate and chain cut-off, Hz.
     #[arg(long, default_value_t = 10_000.0)]
     rate: f64,
@@ -125,6 +128,7 @@ pub fn run(a: WheelCampaignArgs) -> Result<()> {
         speeds: a.speeds.clone(),
         payloads_t: a.payloads.clone(),
         seeds: a.seeds.clone(),
+        noise: !a.noise_free,
         rate: a.rate,
         cutoff: a.cutoff,
         vehicle: a.vehicle,
@@ -325,6 +329,7 @@ mod tests {
             speeds: vec![10.0, 20.0],
             payloads_t: vec![60.0, 0.0],
             seeds: vec![1],
+            noise: true,
             rate: 10_000.0,
             cutoff: 1500.0,
             vehicle: 2,

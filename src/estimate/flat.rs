@@ -73,28 +73,41 @@ pub struct FlatFit {
     pub outside_map: bool,
     /// When the contact force peaked, s from the rows' first.
     pub landing_s: f64,
+    /// How long the flat faced the rail before it struck, L/V, s.
+    pub facing_s: f64,
 }
 
-/// A landing and what echoes it last this long, s (the flat's unloading and the strike's
-/// ringing): a wheel's window holds its neighbours' strain, and the other wheels' first
-/// histories, which its fit takes off, do not take a landing off. (The bogie neighbour
-/// of an 80 mm flat at 10 m/s showed a 24 mm flat 5 ms from it, at 1/450 of its
-/// significance: `cargo bench --bench wheels`.)
-pub const ECHO_S: f64 = 0.010;
-/// ... and a flat this many times more significant makes the weaker one its echo.
+impl FlatFit {
+    /// How far either side of its peak a landing acts on the wheels beside it, s: while
+    /// the flat faces the rail (a long flat at low speed strikes more than once in that
+    /// time, and the fit may take any of the strikes), and the ringing after the strike
+    /// that the map's cells keep ([`AFTER_S`]). A wheel's window holds its neighbours'
+    /// strain, and the other wheels' first histories, which its fit takes off, do not take
+    /// a landing off; the bogie couples them too. Noise-free, the bogie neighbour of a
+    /// 60–100 mm flat at 10–30 m/s showed a 15–31 mm flat 10.1–12.7 ms after the flat's
+    /// strike, and at 5 m/s behind 100 mm 26 ms after it (`railwim wheel-campaign
+    /// --noise-free --flats 60,80,100 --speeds 5,10,15,20,25,30`); under the noise, an
+    /// 80 mm flat's at 10 m/s a 24 mm one 5 ms from it.
+    pub fn echo_reach_s(&self) -> f64 {
+        self.facing_s + AFTER_S
+    }
+}
+
+/// A flat this many times more significant than a weaker one within its reach makes that
+/// one its echo.
 pub const ECHO_RATIO: f64 = 10.0;
 
 /// Which wheels' flats only echo a stronger flat of another wheel on the same rail: those
-/// whose strongest landing is within [`ECHO_S`] of a landing [`ECHO_RATIO`] times as
-/// significant, of a wheel `near` it then (`near(w, o, t)`: wheels w and o within the
-/// pulse answers' reach of each other at time t). `flats[w]` holds wheel w's fitted
-/// flats.
+/// whose strongest landing is within a landing's [`FlatFit::echo_reach_s`] of it, that
+/// landing [`ECHO_RATIO`] times as significant and of a wheel `near` it then (`near(w,
+/// o, t)`: wheels w and o within the pulse answers' reach of each other at time t).
+/// `flats[w]` holds wheel w's fitted flats.
 pub fn echoes(flats: &[Vec<FlatFit>], near: impl Fn(usize, usize, f64) -> bool) -> Vec<bool> {
     let stronger = |w: usize, f: &FlatFit| {
         flats.iter().enumerate().any(|(o, other)| {
             o != w
                 && other.iter().any(|g| {
-                    (g.landing_s - f.landing_s).abs() < ECHO_S
+                    (g.landing_s - f.landing_s).abs() < g.echo_reach_s()
                         && g.significance > ECHO_RATIO * f.significance
                         && near(w, o, g.landing_s)
                 })
@@ -457,6 +470,7 @@ impl RailFit<'_> {
             // A flat at the grid's longest may be longer: the map cannot tell.
             outside_map: sh.outside || length >= longest - 1e-4,
             landing_s: first + best.t0,
+            facing_s: length / speed,
         };
         let (c, d) = (best.base[0], best.base[1]);
         let seen = self.seen(w.span.clone(), |b| {
@@ -510,6 +524,7 @@ mod tests {
             significance,
             outside_map: false,
             landing_s,
+            facing_s: 0.0015,
         }
     }
 
@@ -592,6 +607,12 @@ mod tests {
         let near = |_: usize, _: usize, _: f64| true;
         let flats = [strong.clone(), echo.clone(), vec![]];
         assert_eq!(echoes(&flats, near), [false, true, false]);
+        // The strike acts for its flat's L/V and the map's ringing after it (here 1.5 ms
+        // and 15 ms): a landing 12 ms on echoes it, one 20 ms on does not.
+        let late = vec![fit(6.471, 34.3)];
+        assert_eq!(echoes(&[strong.clone(), late], near), [false, true]);
+        let later = vec![fit(6.479, 34.3)];
+        assert_eq!(echoes(&[strong.clone(), later], near), [false, false]);
         // Far from it (another bogie, beyond the answers' reach), the same flat is its own.
         assert_eq!(echoes(&flats, |_, _, _| false), [false, false, false]);
         // Two flats of like strength at one instant, or a faint one at another: both kept.

@@ -477,13 +477,15 @@ struct Landing {
     /// The wheel's index among the rail's histories.
     wheel: usize,
     strike: Strike,
-    /// The landing's time from the rows' first, s; the peak over the static load, in N_f.
+    /// The landing's time from the rows' first, s; how far it acts either side, s; the
+    /// peak over the static load, in N_f.
     at_s: f64,
+    reach_s: f64,
     rise: f64,
 }
 
 /// Refits the spikes of the rail's wheels that lie beside another wheel's stronger flat
-/// landing (their windows within [`super::flat::ECHO_S`] of it, the wheels within the
+/// landing (their windows within its [`super::flat::FlatFit::echo_reach_s`], the wheels within the
 /// pulse answers' reach of each other then), as a line in time with every kept flat's
 /// strikes in its wheel's first fit's place ([`RailFit::refit_smooth`]). The first fit smears a strong strike over the
 /// wheels that share the points with it, and what the map's form leaves of the strike (a
@@ -491,7 +493,7 @@ struct Landing {
 /// 80 mm flat's bogie neighbour at 5 m/s peaked at 2.2 × its static load, and 1.07 ×
 /// so refitted. A flat dropped as an echo (`echo`) is refitted so too, about its landing;
 /// where the line cannot be fitted, the spike stays. A neighbour's own impact within
-/// those 10 ms, weaker than the flat's, is not assessed; its own flat's other landings
+/// that reach, weaker than the flat's, is not assessed; its own flat's other landings
 /// still are.
 fn beside_flats(
     rail: &RailFit,
@@ -511,6 +513,7 @@ fn beside_flats(
                     wheel: w,
                     strike: s.strike.clone(),
                     at_s: f.landing_s,
+                    reach_s: f.echo_reach_s(),
                     rise: s.peak() - histories[w].alpha,
                 })
             })
@@ -543,7 +546,6 @@ fn beside_flats(
         known: &known,
         ..*rail
     };
-    let echo_rows = super::flat::ECHO_S * rate;
     for (w, sp) in spikes.iter_mut().enumerate() {
         let (i, alpha) = (histories[w].axle, histories[w].alpha);
         let beside = |s: &Spike| {
@@ -552,8 +554,8 @@ fn beside_flats(
             (s.flat.is_none() || echo[w])
                 && landings.iter().any(|l| {
                     l.wheel != w
-                        && (a.start as f64) < at(l) + echo_rows
-                        && at(l) - echo_rows < a.end as f64
+                        && (a.start as f64) < at(l) + l.reach_s * rate
+                        && at(l) - l.reach_s * rate < a.end as f64
                         && s.peak() - alpha < l.rise
                         && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
                             < super::pulse::REACH_M

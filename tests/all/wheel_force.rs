@@ -28,15 +28,20 @@ fn pass(flat: bool) -> &'static SimulatedPass {
         if flat {
             train.vehicles[2].defects = pass_defects();
         }
-        let spec = SimulationSpec {
-            speed: 20.0,
-            rate: 10_000.0,
-            cutoff: Some(1500.0),
-            wheel_forces: Some(true),
-            ..SimulationSpec::default()
-        };
-        simulate(&train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
+        clean_pass(&train)
     })
+}
+
+/// `train` at 20 m/s over the wheel-condition site, noise-free, with its wheel forces.
+fn clean_pass(train: &railwim::model::vehicle::TrainSpec) -> SimulatedPass {
+    let spec = SimulationSpec {
+        speed: 20.0,
+        rate: 10_000.0,
+        cutoff: Some(1500.0),
+        wheel_forces: Some(true),
+        ..SimulationSpec::default()
+    };
+    simulate(train, &layout("wheel-condition"), &spec, &|_| {}).expect("simulation")
 }
 
 /// The fresh 60 mm flat on the bogie wagon's second axle, left, meeting the rail after a
@@ -520,6 +525,36 @@ fn noise_free_a_flat_is_measured_and_round_wheels_have_none() {
             }
             let f = w.flat.expect("the flat is found");
             assert!(f.impacts >= 2, "{f:?}");
+        }
+    }
+}
+
+#[test]
+fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_of_its_own() {
+    // The flat wagon loaded, an 80 mm flat on axle 11 left at 20 m/s, noise-free. Through
+    // the rail and the bogie, axle 12 left, 1.8 m behind, shows a strike 10.8 ms after
+    // the flat's (this test's map gave it a 25.7 mm flat, the shipped map 26.0 mm at 1/390
+    // of the flat's significance: beyond the 10 ms the echoes were once given). A landing's echo
+    // reaches as far as its strike acts: L/V before and after its peak, and the ringing
+    // the map's cells keep.
+    let bank = bank_10_40().clone();
+    bank.flats.set(flat_map());
+    let mut train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    train.vehicles[2].defects[0].flats[0].length_m = 0.08;
+    let (_, wheels) = wheel_forces(&bank, &clean_pass(&train).recording);
+    for w in &wheels {
+        println!(
+            "axle {:2} {:5}: {:?}",
+            w.axle,
+            format!("{:?}", w.side),
+            w.flat
+        );
+        if (w.axle, w.side) == (11, Side::Left) {
+            let f = w.flat.expect("the 80 mm flat is found");
+            assert!((f.length_mm - 80.0).abs() < 4.0, "{f:?}");
+        } else {
+            assert!(w.flat.is_none(), "a round wheel has no flat: {w:?}");
         }
     }
 }

@@ -78,16 +78,18 @@ pub struct FlatFit {
 }
 
 impl FlatFit {
-    /// How far either side of its peak a landing acts on the wheels beside it, s: while
-    /// the flat faces the rail (a long flat at low speed strikes more than once in that
-    /// time, and the fit may take any of the strikes), and the ringing after the strike
-    /// that the map's cells keep ([`AFTER_S`]). A wheel's window holds its neighbours'
-    /// strain, and the other wheels' first histories, which its fit takes off, do not take
-    /// a landing off; the bogie couples them too. Noise-free, the bogie neighbour of a
+    /// How far from its peak a landing acts on the wheels beside it, s, taken either side
+    /// (an echo's own fit may land before the strike as well as after it): the time the
+    /// flat faces the rail, L/V (a long flat at low speed strikes more than once in it,
+    /// and the fit may take any of those strikes), and the ringing after the strike that
+    /// the map's cells keep ([`AFTER_S`]). A wheel's window holds its neighbours' strain,
+    /// and the other wheels' first histories, which its fit takes off, do not take a
+    /// landing off; the bogie couples them too. Noise-free, the bogie neighbour of a
     /// 60–100 mm flat at 10–30 m/s showed a 15–31 mm flat 10.1–12.7 ms after the flat's
     /// strike, and at 5 m/s behind 100 mm 26 ms after it (`railwim wheel-campaign
-    /// --noise-free --flats 60,80,100 --speeds 5,10,15,20,25,30`); under the noise, an
-    /// 80 mm flat's at 10 m/s a 24 mm one 5 ms from it.
+    /// --noise-free --flats 0,30,40,60,80,100 --speeds 5,10,15,20,25,30,35,40`); under the
+    /// noise, an 80 mm flat's at 10 m/s a 24 mm one 5 ms from it. At 40 m/s the reach of
+    /// a 100 mm flat (17.5 ms) is a quarter of a wheel's turn either side.
     pub fn echo_reach_s(&self) -> f64 {
         self.facing_s + AFTER_S
     }
@@ -612,7 +614,23 @@ mod tests {
         let late = vec![fit(6.471, 34.3)];
         assert_eq!(echoes(&[strong.clone(), late], near), [false, true]);
         let later = vec![fit(6.479, 34.3)];
-        assert_eq!(echoes(&[strong.clone(), later], near), [false, false]);
+        assert_eq!(
+            echoes(&[strong.clone(), later.clone()], near),
+            [false, false]
+        );
+        // Before the strike as well: 12 ms before it is in reach.
+        let early = vec![fit(6.447, 34.3)];
+        assert_eq!(echoes(&[strong.clone(), early], near), [false, true]);
+        // A long flat at low speed faces the rail for long: 100 mm at 5 m/s reaches
+        // 20 + 15 ms, and the neighbour's strike 26 ms after it is its echo.
+        let slow = |f: FlatFit| FlatFit {
+            facing_s: 0.02,
+            ..f
+        };
+        let long: Vec<FlatFit> = strong.iter().copied().map(slow).collect();
+        let after = vec![fit(6.485, 34.3)];
+        assert_eq!(echoes(&[long, after.clone()], near), [false, true]);
+        assert_eq!(echoes(&[strong.clone(), after], near), [false, false]);
         // Far from it (another bogie, beyond the answers' reach), the same flat is its own.
         assert_eq!(echoes(&flats, |_, _, _| false), [false, false, false]);
         // Two flats of like strength at one instant, or a faint one at another: both kept.

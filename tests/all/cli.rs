@@ -531,4 +531,41 @@ fn the_wheel_campaign_finds_the_flat_and_writes_its_tables() {
         !o.status.success() && e.contains("vehicle 0 (0-based) of the train has no flat"),
         "{e}"
     );
+    // Noise-free: one pass a cell, seed 0, on the map already there; seeds with it are
+    // refused by name.
+    let free = dir.path().join("free");
+    std::fs::create_dir_all(&free).unwrap();
+    std::fs::copy(out.join("flat.map"), free.join("flat.map")).unwrap();
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "wheel-campaign",
+            "--out",
+            free.to_str().unwrap(),
+            "--flats",
+            "60",
+            "--speeds",
+            "20",
+            "--payloads",
+            "60",
+            "--config",
+            config.to_str().unwrap(),
+            "--noise-free",
+        ];
+        a.extend_from_slice(extra);
+        railwim(&a)
+    };
+    let o = args(&[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let passes = std::fs::read_to_string(free.join("passes.csv")).unwrap();
+    let rows: Vec<&str> = passes.lines().collect();
+    assert_eq!(rows.len(), 2, "{passes}");
+    let col = |name: &str| {
+        let k = rows[0].split(',').position(|c| c == name).unwrap();
+        rows[1].split(',').nth(k).unwrap().to_string()
+    };
+    assert_eq!((col("seed").as_str(), col("found").as_str()), ("0", "true"));
+    let length: f64 = col("length_mm").parse().unwrap();
+    assert!((length - 60.0).abs() < 3.0, "{length}");
+    let o = args(&["--seeds", "1,2"]);
+    assert_fails_naming(&o, &["--noise-free", "--seeds"]);
 }

@@ -542,21 +542,41 @@ fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_of_its_own() {
     let mut train =
         railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
     train.vehicles[2].defects[0].flats[0].length_m = 0.08;
-    let (_, wheels) = wheel_forces(&bank, &clean_pass(&train).recording);
+    let sim = clean_pass(&train);
+    let (_, wheels) = wheel_forces(&bank, &sim.recording);
+    assert_eq!(wheels.len(), 24);
     for w in &wheels {
+        let (_, truth) = truth_seen(&sim.recording, w);
         println!(
-            "axle {:2} {:5}: {:?}",
+            "axle {:2} {:5}: {:?}, peak {:.1} kN against {:.1} kN",
             w.axle,
             format!("{:?}", w.side),
-            w.flat
+            w.flat,
+            w.peak_n / 1e3,
+            truth / 1e3
         );
-        if (w.axle, w.side) == (11, Side::Left) {
-            let f = w.flat.expect("the 80 mm flat is found");
-            assert!((f.length_mm - 80.0).abs() < 4.0, "{f:?}");
-        } else {
+        if (w.axle, w.side) != (11, Side::Left) {
             assert!(w.flat.is_none(), "a round wheel has no flat: {w:?}");
         }
     }
+    let at = |axle: usize| {
+        let w = wheels
+            .iter()
+            .find(|w| (w.axle, w.side) == (axle, Side::Left));
+        w.expect("the wheel's estimate")
+    };
+    let f = at(11).flat.expect("the 80 mm flat is found");
+    assert!(f.impacts >= 2 && !f.outside_map, "{f:?}");
+    assert!((f.length_mm - 80.0).abs() < 4.0, "{f:?}");
+    // The neighbour has no flat, but its history still carries a smear of the strike:
+    // 118.5 kN against a true 99.7 kN (+18.8 %,
+    // dynamic ratio 1.21; open, docs/estimator.md), far under the ratio's warning (2.0).
+    let (_, truth) = truth_seen(&sim.recording, at(12));
+    println!(
+        "axle 12 left: peak {:+.4} of its truth",
+        at(12).peak_n / truth - 1.0
+    );
+    assert!(at(12).dynamic_ratio < 1.5, "{:?}", at(12).dynamic_ratio);
 }
 
 #[test]

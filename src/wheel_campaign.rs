@@ -72,6 +72,10 @@ pub struct WheelPass {
     pub round_with_flat: usize,
     pub round_with_alarm: usize,
     pub round_out_of_round: usize,
+    /// The round wheels' largest dynamic ratio, and their peak the furthest from its
+    /// truth through the chain, % (signed).
+    pub round_max_ratio: f64,
+    pub round_worst_peak_pct: f64,
     /// The round wheels alarmed, and by what: `axle side: peak P kN / ratio R / I impacts`,
     /// `; `-separated (no comma: a CSV field).
     pub round_alarms: String,
@@ -271,6 +275,20 @@ fn one(
             .collect::<Vec<_>>()
             .join("; "),
         round_out_of_round: round.iter().filter(|w| w.out_of_round.is_some()).count(),
+        round_max_ratio: round
+            .iter()
+            .map(|w| w.dynamic_ratio)
+            .fold(f64::NAN, f64::max),
+        round_worst_peak_pct: round
+            .iter()
+            .map(|w| 100.0 * (w.peak_n / truth_peak(&pass.recording, w, Some(spec.cutoff)) - 1.0))
+            .fold(f64::NAN, |a: f64, e| {
+                if a.is_nan() || e.abs() > a.abs() {
+                    e
+                } else {
+                    a
+                }
+            }),
         estimate_ms,
     })
 }

@@ -91,6 +91,10 @@ struct Summary {
     round_wheels_with_a_flat: usize,
     round_wheels_with_a_wheel_alarm: usize,
     round_wheels_out_of_round: usize,
+    /// The defect-free wheels' largest dynamic ratio, and their peak the furthest from its
+    /// truth through the chain, %.
+    round_max_ratio: Option<f64>,
+    round_worst_peak_error_pct: Option<f64>,
 }
 
 pub fn run(a: WheelCampaignArgs) -> Result<()> {
@@ -288,6 +292,16 @@ fn summary(passes: &[WheelPass]) -> Summary {
         round_wheels_with_a_flat: passes.iter().map(|p| p.round_with_flat).sum(),
         round_wheels_with_a_wheel_alarm: passes.iter().map(|p| p.round_with_alarm).sum(),
         round_wheels_out_of_round: passes.iter().map(|p| p.round_out_of_round).sum(),
+        round_max_ratio: passes
+            .iter()
+            .map(|p| p.round_max_ratio)
+            .filter(|r| r.is_finite())
+            .max_by(f64::total_cmp),
+        round_worst_peak_error_pct: passes
+            .iter()
+            .map(|p| p.round_worst_peak_pct)
+            .filter(|e| e.is_finite())
+            .max_by(|a, b| a.abs().total_cmp(&b.abs())),
     }
 }
 

@@ -561,21 +561,42 @@ fn beside_flats(
                             < super::pulse::REACH_M
                 })
         };
-        if !sp.iter().any(beside) {
-            continue;
+        if sp.iter().any(beside) {
+            *sp = std::mem::take(sp)
+                .into_iter()
+                .filter_map(|s| {
+                    if !beside(&s) {
+                        return Some(s);
+                    }
+                    let row = s
+                        .flat
+                        .map_or(s.row, |f| (f.landing_s * rate).round() as usize);
+                    informed.refit_smooth(i, &traj[i], row, alpha).or(Some(s))
+                })
+                .collect();
         }
-        *sp = std::mem::take(sp)
-            .into_iter()
-            .filter_map(|s| {
-                if !beside(&s) {
-                    return Some(s);
-                }
-                let row = s
-                    .flat
-                    .map_or(s.row, |f| (f.landing_s * rate).round() as usize);
-                informed.refit_smooth(i, &traj[i], row, alpha).or(Some(s))
+        // Where no spike of the neighbour's holds the landing, its first history still
+        // carries the strike's smear (the bogie neighbour of an 80 mm flat at 20 m/s,
+        // noise-free: 118.5 kN against a true 99.7 kN at the flat's first strike): a line
+        // there too, first, so that the wheel's own spikes stand where they overlap.
+        let lines: Vec<Spike> = landings
+            .iter()
+            .filter(|l| {
+                let row = (l.at_s * rate).round() as usize;
+                l.wheel != w
+                    && !sp.iter().any(|s| s.covers(row))
+                    && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
+                        < super::pulse::REACH_M
             })
+            .filter_map(|l| {
+                let row = (l.at_s * rate).round() as usize;
+                informed.refit_smooth(i, &traj[i], row, alpha)
+            })
+            // A smear only adds force: where the line would stand higher than the
+            // history it replaces (the noise's, in a short window), the history stays.
+            .filter(|line| line.peak() * rail.nf < histories[w].highest_over(line.rows(), rail.m))
             .collect();
+        sp.splice(0..0, lines);
     }
 }
 
@@ -677,6 +698,16 @@ impl Zone {
 }
 
 impl WheelHistory {
+    /// The history's highest force at its knots within rows `rows` (`m` rows a knot), N;
+    /// −∞ where none lies there.
+    fn highest_over(&self, rows: std::ops::Range<usize>, m: usize) -> f64 {
+        let first = self.k0 + self.lo;
+        let (a, b) = (rows.start.div_ceil(m), rows.end.div_ceil(m));
+        (a.max(first)..b.max(first))
+            .filter_map(|k| self.forces_n.get(k - first))
+            .fold(f64::NEG_INFINITY, |x, &q| x.max(q))
+    }
+
     /// The wheel's estimate on `side` from this history with its refitted `spikes` in
     /// place (trajectory `tr`, travel counted past the point at `first`): its peak,
     /// dynamic ratio, RMS and impacts; no flat and no line yet.

@@ -530,7 +530,7 @@ fn noise_free_a_flat_is_measured_and_round_wheels_have_none() {
 }
 
 #[test]
-fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_of_its_own() {
+fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_and_its_own_force() {
     // The flat wagon loaded, an 80 mm flat on axle 11 left at 20 m/s, noise-free. Through
     // the rail and the bogie, axle 12 left, 1.8 m behind, shows a strike 10.8 ms after
     // the flat's (this test's map gave it a 25.7 mm flat, the shipped map 26.0 mm at 1/390
@@ -568,15 +568,13 @@ fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_of_its_own() {
     let f = at(11).flat.expect("the 80 mm flat is found");
     assert!(f.impacts >= 2 && !f.outside_map, "{f:?}");
     assert!((f.length_mm - 80.0).abs() < 4.0, "{f:?}");
-    // The neighbour has no flat, but its history still carries a smear of the strike:
-    // 118.5 kN against a true 99.7 kN (+18.8 %,
-    // dynamic ratio 1.21; open, docs/estimator.md), far under the ratio's warning (2.0).
+    // Nor a smear of the strike in its force: where no spike of its own held the flat's
+    // first strike, its first history did (118.5 kN against a true 99.7 kN, +18.8 %,
+    // dynamic ratio 1.21); it is refitted as a line there too (+1.4 %).
     let (_, truth) = truth_seen(&sim.recording, at(12));
-    println!(
-        "axle 12 left: peak {:+.4} of its truth",
-        at(12).peak_n / truth - 1.0
-    );
-    assert!(at(12).dynamic_ratio < 1.5, "{:?}", at(12).dynamic_ratio);
+    let off = at(12).peak_n / truth - 1.0;
+    println!("axle 12 left: peak {off:+.4} of its truth");
+    assert!(off.abs() < 0.04, "{off}");
 }
 
 #[test]

@@ -116,16 +116,16 @@ pub fn run(
     // timed, as a station makes them at its start.
     let forces = WheelForceSpec::default();
     crate::estimate::wheel_force::prepare(bank, spec.rate, Some(spec.cutoff), &forces)?;
+    // Without noise a seed draws nothing: one pass a cell.
+    let seeds = if spec.noise {
+        &spec.seeds[..]
+    } else {
+        &[0][..]
+    };
     let mut out = Vec::new();
     for &mm in &spec.flats_mm {
         for &v in &spec.speeds {
             for &t in &spec.payloads_t {
-                let noise_free = [0];
-                let seeds = if spec.noise {
-                    &spec.seeds[..]
-                } else {
-                    &noise_free[..]
-                };
                 for &seed in seeds {
                     let case = (mm, v, t, seed);
                     let p = one(bank, layout, train, spec, &config, alarms, wheel, case)?;
@@ -282,13 +282,9 @@ fn one(
         round_worst_peak_pct: round
             .iter()
             .map(|w| 100.0 * (w.peak_n / truth_peak(&pass.recording, w, Some(spec.cutoff)) - 1.0))
-            .fold(f64::NAN, |a: f64, e| {
-                if a.is_nan() || e.abs() > a.abs() {
-                    e
-                } else {
-                    a
-                }
-            }),
+            .filter(|e| e.is_finite())
+            .max_by(|a, b| a.abs().total_cmp(&b.abs()))
+            .unwrap_or(f64::NAN),
         estimate_ms,
     })
 }

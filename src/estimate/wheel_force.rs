@@ -581,16 +581,13 @@ fn beside_flats(
         // there too, first, so that the wheel's own spikes stand where they overlap.
         let lines: Vec<Spike> = landings
             .iter()
-            .filter(|l| {
-                let row = (l.at_s * rate).round() as usize;
-                l.wheel != w
-                    && !sp.iter().any(|s| s.covers(row))
-                    && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
-                        < super::pulse::REACH_M
-            })
             .filter_map(|l| {
                 let row = (l.at_s * rate).round() as usize;
-                informed.refit_smooth(i, &traj[i], row, alpha)
+                let beside = l.wheel != w
+                    && !sp.iter().any(|s| s.covers(row))
+                    && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
+                        < super::pulse::REACH_M;
+                beside.then(|| informed.refit_smooth(i, &traj[i], row, alpha))?
             })
             // A smear only adds force: where the line would stand higher than the
             // history it replaces (the noise's, in a short window), the history stays.

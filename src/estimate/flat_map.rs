@@ -30,7 +30,7 @@ pub const REFERENCE_WAGON: &str = include_str!("../../config/flat-map-wagon.toml
 /// Gravity, as the model's statics use it, m/s².
 const G: f64 = 9.81;
 /// The cells' form; a map of another is rebuilt.
-pub const MAP_VERSION: u32 = 1;
+pub const MAP_VERSION: u32 = 2;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
 /// ... and this long before the flat first faces the rail, s.

@@ -92,7 +92,10 @@ pub struct RunRequest<'a> {
 pub struct RunOutput {
     /// Rail-foot strain (dimensionless) per point, per output sample from t = 0.
     pub strain: Vec<Vec<f64>>,
-    /// Contact force per wheel (train order) per output sample (N), when requested.
+    /// Contact force per wheel (train order) per output sample (N), when requested: at
+    /// t = 0 the static one, after it the mean over the output period centred on the
+    /// sample ([`PeriodMeans`]; the last sample's over the half the run covers), as a
+    /// chain whose anti-alias filter precedes the sampling sees it.
     pub contact: Vec<Vec<f64>>,
     /// Vertical displacement of each wheelset from the start, per output sample (m, up),
     /// when the contact forces are requested.
@@ -383,6 +386,16 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
         record_wheels(&mut out, req.vehicles, &wheels, (&q, &qd), &st.vehicles);
     }
+    // A at t = 0: the static force plus the tread's terms there.
+    let a_start: Vec<f64> = wheels
+        .iter()
+        .enumerate()
+        .map(|(k, &(_, _, a))| {
+            let c = &req.axles[a].contact;
+            st.contact_forces[a] + tread_terms(c, treads[k], kin.travel(0.0), kin.speed)
+        })
+        .collect();
+    let mut means = PeriodMeans::new(period, a_start);
 
     let mut vhat = vec![0.0; n];
     let mut work = vec![0.0; n];
@@ -477,12 +490,9 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             }
             y0[k] = q0[vi][d];
             rhs0[k] = hk.dot(&z) - s_w[k] * y0[k] + c.damping * (g.dot(&vhat) - vhat_v[vi][d]);
-            if let Some(tread) = treads[k] {
-                // Eq. 8 with r = R − Δ(θ): the tread's depth opens the gap, and its rate
-                // (dΔ/ds·V) the damper's.
-                let (depth, rate) = tread.depth(travel);
-                rhs0[k] -= c.stiffness * depth + c.damping * speed * rate;
-            }
+            // Eq. 8 with r = R − Δ(θ): the tread's depth opens the gap, and its rate (dΔ/ds·V)
+            // the damper's.
+            rhs0[k] -= tread_terms(c, treads[k], travel, speed);
         }
         // Z_v = B⁻¹g_v (dense over the columns' window), then W = HᵀZ (+ S·Y within a
         // vehicle).
@@ -574,14 +584,25 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             q_prev[vi] = std::mem::replace(&mut q[vi], qn);
             qd_prev[vi] = std::mem::replace(&mut qd[vi], qdn);
         }
+        if req.record_contact {
+            let at: Vec<WheelAt> = wheels
+                .iter()
+                .enumerate()
+                .map(|(k, &(vi, d, a))| WheelAt {
+                    patch: &patches[k],
+                    contact: &req.axles[a].contact,
+                    tread: treads[k],
+                    y: (q[vi][d], qd[vi][d]),
+                    p: p[k],
+                })
+                .collect();
+            means.step((t, dt), &kin, (&u, &v), &at, &mut out.contact);
+        }
         if step % substeps == 0 {
             for (s, f) in out.strain.iter_mut().zip(&strain_fns) {
                 s.push(f.dot(&u));
             }
             if req.record_contact {
-                for (c, &pk) in out.contact.iter_mut().zip(&p) {
-                    c.push(pk);
-                }
                 record_wheels(&mut out, req.vehicles, &wheels, (&q, &qd), &st.vehicles);
             }
         }
@@ -597,6 +618,9 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
                 "solution diverged at t = {t} s"
             )));
         }
+    }
+    if req.record_contact && steps > 0 {
+        means.finish(&mut out.contact);
     }
     progress(1.0);
     Ok(out)
@@ -627,7 +651,7 @@ fn defect_step(req: &RunRequest, top_speed: f64) -> f64 {
 }
 
 /// Appends each wheel's lift (from its static position) and the force of its vehicle on
-/// it (gravity and suspension: f − K·q − C·q̇ at its DOF).
+/// it ([`vehicle_force`]).
 fn record_wheels(
     out: &mut RunOutput,
     vehicles: &[HalfVehicle],
@@ -636,15 +660,154 @@ fn record_wheels(
     q_static: &[DVector<f64>],
 ) {
     for (k, &(vi, d, _)) in wheels.iter().enumerate() {
-        let veh = &vehicles[vi];
-        let spring = veh.load[d]
-            - veh.stiffness.row(d).dot(&q[vi].transpose())
-            - veh.damping.row(d).dot(&qd[vi].transpose());
         out.wheel_lift[k].push(q[vi][d] - q_static[vi][d]);
-        out.wheel_spring[k].push(spring);
+        out.wheel_spring[k].push(vehicle_force(&vehicles[vi], d, (&q[vi], &qd[vi])));
     }
 }
 
+/// The force of a vehicle on its wheelset at DOF `d` (gravity and suspension:
+/// f − K·q − C·q̇ there, N, up).
+fn vehicle_force(veh: &HalfVehicle, d: usize, (q, qd): (&DVector<f64>, &DVector<f64>)) -> f64 {
+    veh.load[d] - veh.stiffness.row(d).dot(&q.transpose()) - veh.damping.row(d).dot(&qd.transpose())
+}
+
+/// Each wheel's contact force as its mean over the output period centred on each sample.
+///
+/// A flat's landing makes the force a ramp that drops by the contact damper's share
+/// (C_c·V·Δ′, Eq. 9 with r = R − Δ) where the flat's trailing edge passes: a jump within
+/// one output period. Sampled at 10 kHz, the ramp is caught anywhere from its top to a
+/// period below it: one pass's landings through a 1.5 kHz chain scattered over 77–90 kN
+/// (an empty wagon's 60 mm flat at 25 m/s), where the force sampled at 80 kHz gives
+/// 84–87 kN. The period's mean is what a chain whose anti-alias filter precedes the
+/// sampling sees.
+///
+/// Between two step ends the force is P(t) = max(0, A(t) − K_c·Δ(s) − C_c·V·Δ′(s)), with
+/// A = K_c·(f − y_w + R) + C_c·(ḟ − ẏ_w) the wheel's and the rail's own motion, smooth
+/// (linear between the ends), and the tread's depth Δ at the travel s exact: it is taken
+/// at [`MEAN_POINTS`] points a step. Where the wheel is in contact, A is P plus the
+/// tread's terms; in flight, the motion's part with the constant K_c·R from the last
+/// contact.
+pub(super) struct PeriodMeans {
+    /// Seconds per output period.
+    period: f64,
+    /// A at the last step end, and K_c·R, per wheel, N.
+    a_last: Vec<f64>,
+    k_r: Vec<f64>,
+    /// The open period's index, and ∫P dt so far over it and over the next, per wheel (a
+    /// step is no longer than a period, so it reaches at most the next).
+    open: usize,
+    sums: Vec<f64>,
+    next: Vec<f64>,
+}
+
+/// The tread's share of the contact force, K_c·Δ + C_c·V·dΔ/ds, at travel `s` and speed
+/// `speed` (0 for a round wheel).
+fn tread_terms(
+    c: &super::vehicle::ContactParams,
+    tread: Option<&Tread>,
+    s: f64,
+    speed: f64,
+) -> f64 {
+    tread.map_or(0.0, |tr| {
+        let (depth, rate) = tr.depth(s);
+        c.stiffness * depth + c.damping * speed * rate
+    })
+}
+
+/// Points a step at which a defective wheel's force is taken for its period's mean.
+const MEAN_POINTS: usize = 16;
+
+/// A wheel's contact law at a step end: its patch on the rail, its contact, its tread.
+pub(super) struct WheelAt<'a> {
+    pub patch: &'a (SparseVec, SparseVec),
+    pub contact: &'a super::vehicle::ContactParams,
+    pub tread: Option<&'a Tread>,
+    /// Its wheelset's displacement and velocity, m and m/s.
+    pub y: (f64, f64),
+    /// Its contact force, N.
+    pub p: f64,
+}
+
+impl PeriodMeans {
+    /// Periods of `period` s, for wheels whose A at t = 0 is `a_start`.
+    fn new(period: f64, a_start: Vec<f64>) -> PeriodMeans {
+        let nw = a_start.len();
+        PeriodMeans {
+            period,
+            a_last: a_start,
+            k_r: vec![f64::NAN; nw],
+            open: 1,
+            sums: vec![0.0; nw],
+            next: vec![0.0; nw],
+        }
+    }
+
+    /// The step from `t − dt` to `t` (the train at `kin`) with the rail at `(u, u̇)` and
+    /// the wheels `wheels`; pushes onto `out` each period's means as it closes.
+    fn step(
+        &mut self,
+        (t, dt): (f64, f64),
+        kin: &Kinematics,
+        (u, v): (&[f64], &[f64]),
+        wheels: &[WheelAt],
+        out: &mut [Vec<f64>],
+    ) {
+        let (speed, travel) = (kin.speed_at(t), kin.travel(t));
+        for (k, w) in wheels.iter().enumerate() {
+            let tread = |s: f64, speed: f64| tread_terms(w.contact, w.tread, s, speed);
+            let (g, dg) = w.patch;
+            let motion = w.contact.stiffness * (g.dot(u) - w.y.0)
+                + w.contact.damping * (g.dot(v) + speed * dg.dot(u) - w.y.1);
+            if w.p > 0.0 {
+                self.k_r[k] = w.p + tread(travel, speed) - motion;
+            }
+            // In flight before any contact (k_r unknown) the force is 0 at the end.
+            let a_now = Some(motion + self.k_r[k])
+                .filter(|a| a.is_finite())
+                .unwrap_or(w.p);
+            let a0 = std::mem::replace(&mut self.a_last[k], a_now);
+            // P at the midpoints of the step's parts (an even number, so that none falls on
+            // a period's edge; a round wheel's P is linear: two).
+            let parts = if w.tread.is_some() { MEAN_POINTS } else { 2 };
+            let h = dt / parts as f64;
+            for m in 0..parts {
+                let frac = (m as f64 + 0.5) / parts as f64;
+                let tm = t - dt + frac * dt;
+                let p = a0 + (a_now - a0) * frac - tread(kin.travel(tm), kin.speed_at(tm));
+                self.add(k, tm, h * p.max(0.0));
+            }
+        }
+        if t >= (self.open as f64 + 0.5) * self.period {
+            self.close(out, self.period);
+        }
+    }
+
+    /// Adds wheel `k`'s impulse `ph` (N·s) about `tm` to its period: the sample's nearest
+    /// `tm`, the open one or the next (before the first's, sample 0's: the static force).
+    fn add(&mut self, k: usize, tm: f64, ph: f64) {
+        match (tm / self.period).round() as usize {
+            j if j < self.open => {}
+            j if j == self.open => self.sums[k] += ph,
+            _ => self.next[k] += ph,
+        }
+    }
+
+    /// Pushes the open period's means (over `covered` s of it) and opens the next.
+    fn close(&mut self, out: &mut [Vec<f64>], covered: f64) {
+        for (o, s) in out.iter_mut().zip(self.sums.iter_mut()) {
+            o.push(*s / covered);
+        }
+        std::mem::swap(&mut self.sums, &mut self.next);
+        self.next.iter_mut().for_each(|s| *s = 0.0);
+        self.open += 1;
+    }
+
+    /// Pushes the last period, half of which the run covers.
+    fn finish(mut self, out: &mut [Vec<f64>]) {
+        let half = 0.5 * self.period;
+        self.close(out, half);
+    }
+}
 /// Sets every vector to zero outside `lo..hi` (the clamped far field).
 fn clamp_outside(vs: &mut [&mut Vec<f64>], lo: usize, hi: usize) {
     for v in vs.iter_mut() {

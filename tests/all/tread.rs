@@ -199,17 +199,20 @@ fn a_long_flat_at_speed_lifts_the_wheel_off_and_it_lands_with_a_converged_impact
         "in flight, m·ÿ is off the suspension's force by {worst}"
     );
     // Landing: a finite impact that converges as the step halves (the step set by the
-    // defect at 30 m/s is the 10 kHz output's 0.1 ms; halving it moves the peak by 0.29 %,
-    // then 0.16 %).
-    let dts = [1e-4, 5e-5, 2.5e-5];
+    // defect at 30 m/s is the 10 kHz output's 0.1 ms). The largest period mean at 0.1,
+    // 0.05 and 0.025 ms is −0.38, −0.14 and +0.09 % off its value at 12.5 µs.
+    let dts = [1e-4, 5e-5, 2.5e-5, 1.25e-5];
     let peaks: Vec<f64> = dts.iter().map(|&dt| peak(&train, v, dt, 0.3).0).collect();
     println!("peaks over dt {dts:?}: {peaks:?}");
     assert!(peaks
         .iter()
         .all(|p| p.is_finite() && *p > 1.5 * r.static_contact[0]));
-    let (d1, d2) = ((peaks[1] - peaks[0]).abs(), (peaks[2] - peaks[1]).abs());
-    assert!(d2 < 0.7 * d1, "steps {d1} then {d2}");
-    assert!(d2 < 0.004 * peaks[2], "{d2} N between the two finest steps");
+    let off: Vec<f64> = peaks.iter().map(|p| (p - peaks[3]) / peaks[3]).collect();
+    assert!(off[0].abs() < 0.01, "{off:?} at the 0.1 ms step");
+    assert!(
+        off[1..3].iter().all(|o| o.abs() < 0.003),
+        "{off:?} at the finer steps"
+    );
 }
 
 #[test]
@@ -229,17 +232,76 @@ fn the_impact_converges_with_the_step_and_the_mesh_at_10_and_30_mps() {
             by_dt * 100.0,
             by_mesh * 100.0
         );
-        // Measured: +0.06 % and −0.003 % at 10 m/s, +0.51 % and +0.005 % at 30 m/s.
+        // Measured: −0.05 % and −0.016 % at 10 m/s, −0.57 % and +0.026 % at 30 m/s.
         assert!(ratio > 2.0, "a 60 mm flat's ratio {ratio} at {v} m/s");
         assert!(
             by_dt.abs() < 0.015,
             "halving the step moves the peak {by_dt}"
         );
         assert!(
-            by_mesh.abs() < 2e-4,
+            by_mesh.abs() < 6e-4,
             "halving the elements moves the peak {by_mesh}"
         );
     }
+}
+
+/// The front left wheel's contact force over the pass with the 60 mm flat at 30 m/s,
+/// recorded at `rate` on steps of at most `dt_max`.
+fn landing_record(rate: f64, dt_max: f64) -> Vec<f64> {
+    let mut s = spec(30.0, rate);
+    s.dt_max = dt_max;
+    run(&wagon(&flat(60.0, 90.0)), &s).runs[0].contact[0].clone()
+}
+
+#[test]
+fn a_landing_is_recorded_as_each_period_s_mean_force_whatever_the_sampling() {
+    // The flat's landing is a ramp that drops by C_c·V·Δ′ (the damper's share) where its
+    // trailing edge passes, within a 10 kHz period: a point sample catches the ramp
+    // anywhere from its top to a period below it.
+    let (rate, fine, dt) = (10_000.0, 80_000.0, 1.25e-5);
+    let coarse = landing_record(rate, dt);
+    let sharp = landing_record(fine, dt);
+    let k = (fine / rate) as usize;
+    let peak = sharp.iter().cloned().fold(0.0, f64::max);
+    // On the same steps, the mean over a 10 kHz period centred on its sample is the 80
+    // kHz periods' within it (the outer two half in it).
+    let mut worst: f64 = 0.0;
+    let mut sampled: f64 = 0.0;
+    let last = (sharp.len() - k / 2) / k;
+    for (j, &mean) in coarse.iter().enumerate().take(last).skip(1) {
+        let c = j * k;
+        let box_mean = (0.5 * sharp[c - k / 2]
+            + sharp[c - k / 2 + 1..c + k / 2].iter().sum::<f64>()
+            + 0.5 * sharp[c + k / 2])
+            / k as f64;
+        worst = worst.max((mean - box_mean).abs());
+        sampled = sampled.max((sharp[c] - box_mean).abs());
+    }
+    println!(
+        "peak {:.1} kN at 80 kHz; 10 kHz means off the 80 kHz ones by {:.3} kN at most, an \
+         80 kHz sample off them by {:.1} kN",
+        peak / 1e3,
+        worst / 1e3,
+        sampled / 1e3
+    );
+    // Measured: 34.6 kN of 202 kN, and the means 0.046 kN apart.
+    assert!(
+        sampled > 0.1 * peak,
+        "the landing's ramp and drop: {sampled} N"
+    );
+    assert!(worst < 6e-4 * peak, "{worst} N between the means");
+    // On the automatic step (the 10 kHz period, set by the flat at 30 m/s), the means
+    // take the drop where it falls within the step: the landing's largest mean moves
+    // with the finer step by less than 1 %.
+    let auto = landing_record(rate, 5e-4);
+    let top = |x: &[f64]| x.iter().cloned().fold(0.0, f64::max);
+    let moved = (top(&auto) - top(&coarse)) / top(&coarse);
+    println!(
+        "largest 10 kHz mean: {:.1} kN, on the 0.1 ms step {:+.2} %",
+        top(&coarse) / 1e3,
+        moved * 100.0
+    );
+    assert!(moved.abs() < 0.01, "{moved}");
 }
 
 /// |X(f)|² of `x` (mean removed, Hann window) sampled at `rate`, at frequency `f`.

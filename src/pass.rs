@@ -303,9 +303,9 @@ pub struct WheelForce {
     /// Index (at the truth's `sample_rate_hz` from `t0_ns`) of the first sample: the
     /// force is kept while the wheel is within 4 m of the measure points.
     pub first_sample: usize,
-    /// Contact force, N, compression positive (0 while the wheel flies): each sample the
-    /// mean over the sample period centred on it (sample 0, at t0, the static force), as
-    /// a chain whose anti-alias filter precedes the sampling sees it.
+    /// Contact force, N, compression positive: each sample the mean over the sample
+    /// period centred on it (a box prefilter before the sampling; 0 for a period the wheel
+    /// flies throughout; sample 0, at t0, the static force).
     pub samples_n: Vec<f64>,
 }
 

@@ -94,8 +94,8 @@ pub struct RunOutput {
     pub strain: Vec<Vec<f64>>,
     /// Contact force per wheel (train order) per output sample (N), when requested: at
     /// t = 0 the static one, after it the mean over the output period centred on the
-    /// sample ([`PeriodMeans`]; the last sample's over the half the run covers), as a
-    /// chain whose anti-alias filter precedes the sampling sees it.
+    /// sample (the last sample's over the half the run covers): a box prefilter before
+    /// the sampling.
     pub contact: Vec<Vec<f64>>,
     /// Vertical displacement of each wheelset from the start, per output sample (m, up),
     /// when the contact forces are requested.
@@ -386,16 +386,13 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
         }
         record_wheels(&mut out, req.vehicles, &wheels, (&q, &qd), &st.vehicles);
     }
-    // A at t = 0: the static force plus the tread's terms there.
-    let a_start: Vec<f64> = wheels
-        .iter()
-        .enumerate()
-        .map(|(k, &(_, _, a))| {
-            let c = &req.axles[a].contact;
-            st.contact_forces[a] + tread_terms(c, treads[k], kin.travel(0.0), kin.speed)
-        })
-        .collect();
-    let mut means = PeriodMeans::new(period, a_start);
+    // A at t = 0 is the static force (the statics take the round wheels').
+    let mut means = req.record_contact.then(|| {
+        PeriodMeans::new(
+            period,
+            wheels.iter().map(|w| st.contact_forces[w.2]).collect(),
+        )
+    });
 
     let mut vhat = vec![0.0; n];
     let mut work = vec![0.0; n];
@@ -584,7 +581,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             q_prev[vi] = std::mem::replace(&mut q[vi], qn);
             qd_prev[vi] = std::mem::replace(&mut qd[vi], qdn);
         }
-        if req.record_contact {
+        if let Some(means) = means.as_mut() {
             let at: Vec<WheelAt> = wheels
                 .iter()
                 .enumerate()
@@ -593,7 +590,6 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
                     contact: &req.axles[a].contact,
                     tread: treads[k],
                     y: (q[vi][d], qd[vi][d]),
-                    p: p[k],
                 })
                 .collect();
             means.step((t, dt), &kin, (&u, &v), &at, &mut out.contact);
@@ -619,7 +615,7 @@ pub fn run(req: &RunRequest, progress: &mut dyn FnMut(f64)) -> Result<RunOutput,
             )));
         }
     }
-    if req.record_contact && steps > 0 {
+    if let Some(means) = means.filter(|_| steps > 0) {
         means.finish(&mut out.contact);
     }
     progress(1.0);
@@ -671,35 +667,6 @@ fn vehicle_force(veh: &HalfVehicle, d: usize, (q, qd): (&DVector<f64>, &DVector<
     veh.load[d] - veh.stiffness.row(d).dot(&q.transpose()) - veh.damping.row(d).dot(&qd.transpose())
 }
 
-/// Each wheel's contact force as its mean over the output period centred on each sample.
-///
-/// A flat's landing makes the force a ramp that drops by the contact damper's share
-/// (C_c·V·Δ′, Eq. 9 with r = R − Δ) where the flat's trailing edge passes: a jump within
-/// one output period. Sampled at 10 kHz, the ramp is caught anywhere from its top to a
-/// period below it: one pass's landings through a 1.5 kHz chain scattered over 77–90 kN
-/// (an empty wagon's 60 mm flat at 25 m/s), where the force sampled at 80 kHz gives
-/// 84–87 kN. The period's mean is what a chain whose anti-alias filter precedes the
-/// sampling sees.
-///
-/// Between two step ends the force is P(t) = max(0, A(t) − K_c·Δ(s) − C_c·V·Δ′(s)), with
-/// A = K_c·(f − y_w + R) + C_c·(ḟ − ẏ_w) the wheel's and the rail's own motion, smooth
-/// (linear between the ends), and the tread's depth Δ at the travel s exact: it is taken
-/// at [`MEAN_POINTS`] points a step. Where the wheel is in contact, A is P plus the
-/// tread's terms; in flight, the motion's part with the constant K_c·R from the last
-/// contact.
-pub(super) struct PeriodMeans {
-    /// Seconds per output period.
-    period: f64,
-    /// A at the last step end, and K_c·R, per wheel, N.
-    a_last: Vec<f64>,
-    k_r: Vec<f64>,
-    /// The open period's index, and ∫P dt so far over it and over the next, per wheel (a
-    /// step is no longer than a period, so it reaches at most the next).
-    open: usize,
-    sums: Vec<f64>,
-    next: Vec<f64>,
-}
-
 /// The tread's share of the contact force, K_c·Δ + C_c·V·dΔ/ds, at travel `s` and speed
 /// `speed` (0 for a round wheel).
 fn tread_terms(
@@ -714,18 +681,46 @@ fn tread_terms(
     })
 }
 
-/// Points a step at which a defective wheel's force is taken for its period's mean.
+/// Points a step at which a defective wheel's force is taken for its period's mean (even,
+/// as [`PeriodMeans::step`] needs).
 const MEAN_POINTS: usize = 16;
 
-/// A wheel's contact law at a step end: its patch on the rail, its contact, its tread.
-pub(super) struct WheelAt<'a> {
-    pub patch: &'a (SparseVec, SparseVec),
-    pub contact: &'a super::vehicle::ContactParams,
-    pub tread: Option<&'a Tread>,
+/// Each wheel's contact force as its mean over the output period centred on each sample.
+///
+/// A flat's landing makes the force a ramp that drops by the contact damper's share
+/// (C_c·V·Δ′, Eq. 9 with r = R − Δ) where the flat's trailing edge passes: a jump within
+/// one output period. Sampled at 10 kHz, the ramp is caught anywhere from its top to a
+/// period below it: one pass's landings through a 1.5 kHz chain scattered over 77–90 kN
+/// (an empty wagon's 60 mm flat at 25 m/s), where the force sampled at 80 kHz gives
+/// 84–87 kN. A period's mean (a box prefilter before the sampling) takes the jump at its
+/// instant.
+///
+/// Between two step ends the force is P(t) = max(0, A(t) − K_c·Δ(s) − C_c·V·Δ′(s)), with
+/// A = K_c·(f − y_w) + C_c·(ḟ − ẏ_w) the rail's and the wheel's own motion (Eq. 9; the
+/// integrator's contact at a step end is exactly A less the tread's terms), taken linear
+/// between the ends, and the tread's depth Δ at the travel s exact at [`MEAN_POINTS`]
+/// points a step.
+struct PeriodMeans {
+    /// Seconds per output period.
+    period: f64,
+    /// Each wheel's A at the last step end, N.
+    a_last: Vec<f64>,
+    /// The open period's index (sample 0 is the static force: its period is not kept).
+    open: usize,
+    /// Each wheel's ∫P dt so far over the open period, N·s.
+    sums: Vec<f64>,
+    /// ... and over the next (a step is no longer than a period: it reaches no further).
+    next: Vec<f64>,
+}
+
+/// A wheel at a step end, as its contact force's period mean takes it.
+struct WheelAt<'a> {
+    /// Its patch on the rail, g and ∂g/∂x ([`Track::patch_into`]).
+    patch: &'a (SparseVec, SparseVec),
+    contact: &'a super::vehicle::ContactParams,
+    tread: Option<&'a Tread>,
     /// Its wheelset's displacement and velocity, m and m/s.
-    pub y: (f64, f64),
-    /// Its contact force, N.
-    pub p: f64,
+    y: (f64, f64),
 }
 
 impl PeriodMeans {
@@ -735,7 +730,6 @@ impl PeriodMeans {
         PeriodMeans {
             period,
             a_last: a_start,
-            k_r: vec![f64::NAN; nw],
             open: 1,
             sums: vec![0.0; nw],
             next: vec![0.0; nw],
@@ -752,29 +746,21 @@ impl PeriodMeans {
         wheels: &[WheelAt],
         out: &mut [Vec<f64>],
     ) {
-        let (speed, travel) = (kin.speed_at(t), kin.travel(t));
+        let speed = kin.speed_at(t);
         for (k, w) in wheels.iter().enumerate() {
-            let tread = |s: f64, speed: f64| tread_terms(w.contact, w.tread, s, speed);
             let (g, dg) = w.patch;
-            let motion = w.contact.stiffness * (g.dot(u) - w.y.0)
+            let a_now = w.contact.stiffness * (g.dot(u) - w.y.0)
                 + w.contact.damping * (g.dot(v) + speed * dg.dot(u) - w.y.1);
-            if w.p > 0.0 {
-                self.k_r[k] = w.p + tread(travel, speed) - motion;
-            }
-            // In flight before any contact (k_r unknown) the force is 0 at the end.
-            let a_now = Some(motion + self.k_r[k])
-                .filter(|a| a.is_finite())
-                .unwrap_or(w.p);
             let a0 = std::mem::replace(&mut self.a_last[k], a_now);
-            // P at the midpoints of the step's parts (an even number, so that none falls on
-            // a period's edge; a round wheel's P is linear: two).
+            // P at the midpoints of the step's parts: an even number of them, so that
+            // none falls on a period's edge (a round wheel's P is linear: two).
             let parts = if w.tread.is_some() { MEAN_POINTS } else { 2 };
             let h = dt / parts as f64;
             for m in 0..parts {
                 let frac = (m as f64 + 0.5) / parts as f64;
                 let tm = t - dt + frac * dt;
-                let p = a0 + (a_now - a0) * frac - tread(kin.travel(tm), kin.speed_at(tm));
-                self.add(k, tm, h * p.max(0.0));
+                let tread = tread_terms(w.contact, w.tread, kin.travel(tm), kin.speed_at(tm));
+                self.add(k, tm, h * (a0 + (a_now - a0) * frac - tread).max(0.0));
             }
         }
         if t >= (self.open as f64 + 0.5) * self.period {
@@ -785,7 +771,9 @@ impl PeriodMeans {
     /// Adds wheel `k`'s impulse `ph` (N·s) about `tm` to its period: the sample's nearest
     /// `tm`, the open one or the next (before the first's, sample 0's: the static force).
     fn add(&mut self, k: usize, tm: f64, ph: f64) {
-        match (tm / self.period).round() as usize {
+        let j = (tm / self.period).round() as usize;
+        debug_assert!(j <= self.open + 1, "a step reaches past the next period");
+        match j {
             j if j < self.open => {}
             j if j == self.open => self.sums[k] += ph,
             _ => self.next[k] += ph,

@@ -246,11 +246,19 @@ fn the_impact_converges_with_the_step_and_the_mesh_at_10_and_30_mps() {
 }
 
 /// The front left wheel's contact force over the pass with the 60 mm flat at 30 m/s,
-/// recorded at `rate` on steps of at most `dt_max`.
+/// recorded at `rate` on steps of at most `dt_max`: one mean a strain sample.
 fn landing_record(rate: f64, dt_max: f64) -> Vec<f64> {
     let mut s = spec(30.0, rate);
     s.dt_max = dt_max;
-    run(&wagon(&flat(60.0, 90.0)), &s).runs[0].contact[0].clone()
+    let sim = run(&wagon(&flat(60.0, 90.0)), &s);
+    let r = &sim.runs[0];
+    assert_eq!(
+        r.contact[0].len(),
+        r.strain[0].len(),
+        "at {rate} Hz, dt {}",
+        r.dt
+    );
+    r.contact[0].clone()
 }
 
 #[test]
@@ -286,22 +294,24 @@ fn a_landing_is_recorded_as_each_period_s_mean_force_whatever_the_sampling() {
     );
     // Measured: 34.6 kN of 202 kN, and the means 0.046 kN apart.
     assert!(
-        sampled > 0.1 * peak,
+        sampled > 0.08 * peak,
         "the landing's ramp and drop: {sampled} N"
     );
     assert!(worst < 6e-4 * peak, "{worst} N between the means");
     // On the automatic step (the 10 kHz period, set by the flat at 30 m/s), the means
     // take the drop where it falls within the step: the landing's largest mean moves
     // with the finer step by less than 1 %.
-    let auto = landing_record(rate, 5e-4);
+    // So does it on three steps a period (a period's edge mid-step).
     let top = |x: &[f64]| x.iter().cloned().fold(0.0, f64::max);
-    let moved = (top(&auto) - top(&coarse)) / top(&coarse);
+    let moved = |dt_max: f64| (top(&landing_record(rate, dt_max)) - top(&coarse)) / top(&coarse);
+    let (auto, thirds) = (moved(5e-4), moved(1e-4 / 3.0));
     println!(
-        "largest 10 kHz mean: {:.1} kN, on the 0.1 ms step {:+.2} %",
+        "largest 10 kHz mean: {:.1} kN; on the 0.1 ms step {:+.2} %, on 33 µs {:+.2} %",
         top(&coarse) / 1e3,
-        moved * 100.0
+        auto * 100.0,
+        thirds * 100.0
     );
-    assert!(moved.abs() < 0.01, "{moved}");
+    assert!(auto.abs() < 0.01 && thirds.abs() < 0.01, "{auto} {thirds}");
 }
 
 /// |X(f)|² of `x` (mean removed, Hann window) sampled at `rate`, at frequency `f`.

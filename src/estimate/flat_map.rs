@@ -29,7 +29,8 @@ pub const REFERENCE_WAGON: &str = include_str!("../../config/flat-map-wagon.toml
 
 /// Gravity, as the model's statics use it, m/s².
 const G: f64 = 9.81;
-/// The cells' form; a map of another is rebuilt.
+/// The cells' form and what they hold (2: the contact force as each sample period's mean,
+/// `model::integrator`); a map of another is rebuilt.
 pub const MAP_VERSION: u32 = 2;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
@@ -475,7 +476,7 @@ impl FlatMap {
         }
         if map.hash != map_hash(spec, track, mesh) || &map.spec != spec {
             return Err(fail(
-                "it was built for another grid, track or reference wagon".into(),
+                "it was built for another grid, track, reference wagon or map version".into(),
             ));
         }
         Ok(map)
@@ -550,7 +551,7 @@ mod tests {
         let e = FlatMap::load(&path, &other, &p.track, &p.mesh).unwrap_err();
         assert!(
             e.to_string()
-                .contains("another grid, track or reference wagon"),
+                .contains("another grid, track, reference wagon or map version"),
             "{e}"
         );
         let mut track = p.track.clone();

@@ -689,11 +689,11 @@ const MEAN_POINTS: usize = 16;
 ///
 /// A flat's landing makes the force a ramp that drops by the contact damper's share
 /// (C_c·V·Δ′, Eq. 9 with r = R − Δ) where the flat's trailing edge passes: a jump within
-/// one output period. Sampled at 10 kHz, the ramp is caught anywhere from its top to a
-/// period below it: one pass's landings through a 1.5 kHz chain scattered over 77–90 kN
-/// (an empty wagon's 60 mm flat at 25 m/s), where the force sampled at 80 kHz gives
-/// 84–87 kN. A period's mean (a box prefilter before the sampling) takes the jump at its
-/// instant.
+/// one output period. A sample at 10 kHz falls anywhere on the ramp's last period: one
+/// pass's landings through a 1.5 kHz chain scattered over 77–90 kN (an empty wagon's 60
+/// mm flat at 25 m/s), where the force sampled at 80 kHz gives 84–87 kN. A period's mean
+/// (a box prefilter before the sampling) weighs the ramp and the drop by how much of the
+/// period each holds.
 ///
 /// Between two step ends the force is P(t) = max(0, A(t) − K_c·Δ(s) − C_c·V·Δ′(s)), with
 /// A = K_c·(f − y_w) + C_c·(ḟ − ẏ_w) the rail's and the wheel's own motion (Eq. 9; the
@@ -753,7 +753,8 @@ impl PeriodMeans {
                 + w.contact.damping * (g.dot(v) + speed * dg.dot(u) - w.y.1);
             let a0 = std::mem::replace(&mut self.a_last[k], a_now);
             // P at the midpoints of the step's parts: an even number of them, so that
-            // none falls on a period's edge (a round wheel's P is linear: two).
+            // none falls on a period's edge (a round wheel's P is linear but where it
+            // leaves the rail: two).
             let parts = if w.tread.is_some() { MEAN_POINTS } else { 2 };
             let h = dt / parts as f64;
             for m in 0..parts {

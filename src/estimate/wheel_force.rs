@@ -579,10 +579,14 @@ fn beside_flats(
         // carries the strike's smear (the bogie neighbour of an 80 mm flat at 20 m/s,
         // noise-free: 118.5 kN against a true 99.7 kN at the flat's first strike): a line
         // there too, first, so that the wheel's own spikes stand where they overlap.
+        // The line stands where the smear peaks within the strike's reach: at 5 m/s behind
+        // a 100 mm flat, 28 ms after the strike (the spike's window reaches 10 ms).
         let lines: Vec<Spike> = landings
             .iter()
             .filter_map(|l| {
-                let row = (l.at_s * rate).round() as usize;
+                let (at, reach) = (l.at_s * rate, l.reach_s * rate);
+                let within = (at - reach).max(0.0) as usize..(at + reach) as usize;
+                let (row, _) = histories[w].highest_knot(within, rail.m)?;
                 let beside = l.wheel != w
                     && !sp.iter().any(|s| s.covers(row))
                     && apart(&traj[i], &traj[histories[l.wheel].axle], start + l.at_s)
@@ -698,11 +702,17 @@ impl WheelHistory {
     /// The history's highest force at its knots within rows `rows` (`m` rows a knot), N;
     /// −∞ where none lies there.
     fn highest_over(&self, rows: std::ops::Range<usize>, m: usize) -> f64 {
+        self.highest_knot(rows, m)
+            .map_or(f64::NEG_INFINITY, |(_, q)| q)
+    }
+
+    /// The row of the history's highest knot within rows `rows`, and its force (N).
+    fn highest_knot(&self, rows: std::ops::Range<usize>, m: usize) -> Option<(usize, f64)> {
         let first = self.k0 + self.lo;
         let (a, b) = (rows.start.div_ceil(m), rows.end.div_ceil(m));
         (a.max(first)..b.max(first))
-            .filter_map(|k| self.forces_n.get(k - first))
-            .fold(f64::NEG_INFINITY, |x, &q| x.max(q))
+            .filter_map(|k| self.forces_n.get(k - first).map(|&q| (k * m, q)))
+            .max_by(|x, y| x.1.total_cmp(&y.1))
     }
 
     /// The wheel's estimate on `side` from this history with its refitted `spikes` in

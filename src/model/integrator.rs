@@ -797,6 +797,7 @@ impl PeriodMeans {
         self.close(out, half);
     }
 }
+
 /// Sets every vector to zero outside `lo..hi` (the clamped far field).
 fn clamp_outside(vs: &mut [&mut Vec<f64>], lo: usize, hi: usize) {
     for v in vs.iter_mut() {

@@ -477,7 +477,7 @@ impl RailFit<'_> {
         let (c, d) = (best.base[0], best.base[1]);
         let seen = self.seen(w.span.clone(), |b| {
             let t = b as f64 / rate - first;
-            alpha + c + d * t + sh.at(t - best.t0) / self.nf
+            alpha + c + d * t + sh.period_mean(t - best.t0, 1.0 / rate) / self.nf
         });
         // The same force on the window's knots, as the trial fitted it; its strain beside
         // it is taken on the whole answers (the points beyond the fit's cut see it too).

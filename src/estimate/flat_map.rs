@@ -164,6 +164,37 @@ impl ImpactShape {
         let w = f - k as f64;
         (1.0 - w) * self.dq[k] + w * self.dq[k + 1]
     }
+
+    /// The mean of ΔQ over the `period` s centred `t` s from the peak: what a site's
+    /// sample there records of it. Each of the map's samples is its force's mean over its
+    /// own period (the model's record, `model::integrator`), so a longer period's mean is
+    /// theirs weighted by how much of each it covers; 0 outside, as [`Self::at`]. Point
+    /// samples at a 10 kHz site's rows read a strike of a millisecond by where they
+    /// fall: the shipped map's 100 mm flat at 35 m/s and 20 kN, through the 1.5 kHz
+    /// chain, peaks at ΔQ 106–122 kN over the rows' phases, its period means at 104–113
+    /// kN (`benches/flat-sampling.py`).
+    pub fn period_mean(&self, t: f64, period: f64) -> f64 {
+        if period.is_nan() || period <= 0.0 {
+            return self.at(t);
+        }
+        // In samples: sample k covers [k − ½, k + ½); the last is dropped, as `at` does.
+        let c = self.before as f64 + t * self.rate;
+        let half = 0.5 * period * self.rate;
+        let (a, b) = (c - half, c + half);
+        let n = self.dq.len().saturating_sub(1);
+        if a.is_nan() || b <= -0.5 || a >= n as f64 - 0.5 {
+            return 0.0;
+        }
+        let first = (a + 0.5).floor().max(0.0) as usize;
+        let last = ((b + 0.5).ceil() as usize).min(n);
+        let sum: f64 = (first..last)
+            .map(|k| {
+                let covered = (b.min(k as f64 + 0.5) - a.max(k as f64 - 0.5)).max(0.0);
+                covered * self.dq[k]
+            })
+            .sum();
+        sum / (b - a)
+    }
 }
 
 /// What the map depends on, hashed.
@@ -515,6 +546,45 @@ mod tests {
         assert_eq!(long.dq[long.before], peak(&long));
         let lead = (0.1 / 20.0 + LEAD_S) * map.spec.rate_hz;
         assert!((long.before as f64 - lead).abs() <= 1.0, "{}", long.before);
+    }
+
+    #[test]
+    fn a_period_s_mean_weighs_each_sample_by_the_share_of_its_own_period_it_covers() {
+        // A strike-like shape at 20 kHz, zero at both ends.
+        let dq: Vec<f64> = (0..41)
+            .map(|k| {
+                let x = (k as f64 - 20.0) / 6.0;
+                1e5 * (-x * x).exp() * (k > 0 && k < 40) as u8 as f64
+            })
+            .collect();
+        let s = ImpactShape {
+            rate: 20_000.0,
+            before: 20,
+            dq,
+            outside: false,
+        };
+        let h = 1.0 / s.rate;
+        // Over its own period a sample's mean is the sample; over two, aligned on their
+        // boundary, the two's mean; a quarter off, the shares ¼ and ¾.
+        assert_eq!(s.period_mean(0.0, h), s.dq[20]);
+        assert!((s.period_mean(0.5 * h, 2.0 * h) - 0.5 * (s.dq[20] + s.dq[21])).abs() < 1e-9);
+        let quarter = 0.25 * s.dq[19] + 0.75 * s.dq[20];
+        assert!((s.period_mean(-0.25 * h, h) - quarter).abs() < 1e-9);
+        // The means over any row of 10 kHz periods hold the shape's impulse.
+        let impulse: f64 = s.dq.iter().sum::<f64>() * h;
+        for phase in [0.0, 0.3, 0.5, 0.77] {
+            let held: f64 = (-15..15)
+                .map(|j| s.period_mean((j as f64 + phase) * 2.0 * h, 2.0 * h) * 2.0 * h)
+                .sum();
+            assert!(
+                (held - impulse).abs() < 1e-9 * impulse,
+                "phase {phase}: {held}"
+            );
+        }
+        // Outside the shape nothing; a period of nothing is the point's value.
+        assert_eq!(s.period_mean(0.01, 2.0 * h), 0.0);
+        assert_eq!(s.period_mean(-0.01, 2.0 * h), 0.0);
+        assert_eq!(s.period_mean(0.3 * h, 0.0), s.at(0.3 * h));
     }
 
     #[test]

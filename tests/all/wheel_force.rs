@@ -455,9 +455,9 @@ fn noisy_pass_at(
 #[test]
 fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
     // The map's fit at the landings the scan finds. Measured on seeds 1 and 2: 60 mm came
-    // out at 61.2 and 60.0 mm, 40 mm at 39.8 and 39.7 mm, 30 mm at 28.9 and 32.0 mm (each
-    // ±2.0–3.1 mm with the map's own 2 mm), the peaks within 4.5 % of the truth through
-    // the chain (+4.4, +2.8, −0.2, −3.0, −2.6, +4.5 %), where the free refit was 15–30 %
+    // out at 61.2 and 60.0 mm, 40 mm at 39.8 and 39.7 mm, 30 mm at 30.0 and 31.9 mm (each
+    // ±2.0–2.5 mm with the map's own 2 mm), the peaks within 2.8 % of the truth through
+    // the chain (+1.3, −1.3, +0.2, +0.8, −1.8, +2.8 %), where the free refit was 15–30 %
     // low; no round wheel had a flat.
     let map = flat_map();
     let bank = bank_10_40().clone();
@@ -492,7 +492,7 @@ fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
             assert!((f.length_mm - mm).abs() < 2.5 * f.length_u_mm, "{f:?}");
             assert!(!f.outside_map && f.impacts >= 1, "{f:?}");
             assert!(
-                (w.peak_n / peak - 1.0).abs() < 0.10,
+                (w.peak_n / peak - 1.0).abs() < 0.07,
                 "peak {} N against {peak} N",
                 w.peak_n
             );

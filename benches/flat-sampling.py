@@ -20,13 +20,15 @@ FLAT.map is the JSON a station writes (`<data.dir>/flat.map`, or `railwim estima
 LOAD_INDEX picks its static load (default 0, the lightest); RATE_HZ and CUTOFF_HZ default
 to the wheel-condition site's 10000 and 1500. E.g. `benches/flat-sampling.py flat.map 100
 35` gives, on the shipped grid, ΔQ 117.2 kN at 20 kHz, 106.1–121.6 kN from instants and
-104.4–111.5 kN from period means.
+104.3–113.1 kN from period means.
 
 With --truth, a simulated pass's flat wheels instead: each landing's ΔQ peak through the
 chain at the truth's own rate (its `/truth` wheel forces), to set beside the map's cell at
-that rate; e.g. the demo's flat wagon empty (no payloads) with a 100 mm flat, `railwim
-simulate --train … --layout fixtures/layouts/wheel-condition.toml --speed 35 --rate 20000
---unfiltered --out pass.mcap`: 119.8, 121.3, 121.8 and 122.6 kN on a static 24.8 kN.
+that rate. E.g. the demo's flat wagon, `fixtures/trains/flat-wagon.toml`, empty (its two
+`payload` lines removed) and its flat's `length_m` set to 0.100, as empty100.toml:
+`railwim simulate --train empty100.toml --layout fixtures/layouts/wheel-condition.toml
+--speed 35 --rate 20000 --unfiltered --out pass.mcap` gives 119.8, 121.3, 121.8 and 122.6
+kN on a static 24.8 kN; with 0.030 at 20 m/s, 22.8, 22.9, 22.5 and 22.6 kN.
 
 Needs python3 with numpy, and mcap for --truth (pip install numpy mcap).
 """
@@ -40,6 +42,8 @@ import numpy as np
 
 def butterworth2(fc, fs):
     """The station's 2nd-order Butterworth low-pass (`model::measurement::Butterworth2`)."""
+    if not 0.0 < fc / (0.5 * fs) < 1.0:
+        sys.exit(f"a cut-off of {fc:g} Hz is no low-pass at {fs:g} Hz")
     k = math.tan(math.pi * fc / fs)
     s2 = math.sqrt(2.0)
     n = 1.0 + s2 * k + k * k
@@ -67,7 +71,8 @@ def period_mean(dq, rate, t, period):
     c, half = t * rate, 0.5 * period * rate
     a, b = c - half, c + half
     total = 0.0
-    for k in range(max(0, math.floor(a + 0.5)), min(len(dq), math.ceil(b + 0.5))):
+    # The last sample is dropped, as `ImpactShape::period_mean` drops it.
+    for k in range(max(0, math.floor(a + 0.5)), min(len(dq) - 1, math.ceil(b + 0.5))):
         total += max(0.0, min(b, k + 0.5) - max(a, k - 0.5)) * dq[k]
     return total / (b - a)
 

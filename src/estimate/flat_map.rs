@@ -172,17 +172,19 @@ impl ImpactShape {
     /// samples at a 10 kHz site's rows read a strike of a millisecond by where they
     /// fall: the shipped map's 100 mm flat at 35 m/s and 20 kN, through the 1.5 kHz
     /// chain, peaks at ΔQ 106–122 kN over the rows' phases, its period means at 104–113
-    /// kN (`benches/flat-sampling.py`).
+    /// kN (`benches/flat-sampling.py flat.map 100 35`). A period too short to span two
+    /// distinct instants (0, or lost in rounding) is the instant's value, [`Self::at`].
     pub fn period_mean(&self, t: f64, period: f64) -> f64 {
-        if period.is_nan() || period <= 0.0 {
-            return self.at(t);
-        }
-        // In samples: sample k covers [k − ½, k + ½); the last is dropped, as `at` does.
+        // In samples: sample k covers [k − ½, k + ½); the last is dropped, as
+        // `Hatted::new` drops it.
         let c = self.before as f64 + t * self.rate;
         let half = 0.5 * period * self.rate;
         let (a, b) = (c - half, c + half);
+        if b.is_nan() || b <= a {
+            return self.at(t);
+        }
         let n = self.dq.len().saturating_sub(1);
-        if a.is_nan() || b <= -0.5 || a >= n as f64 - 0.5 {
+        if b <= -0.5 || a >= n as f64 - 0.5 {
             return 0.0;
         }
         let first = (a + 0.5).floor().max(0.0) as usize;
@@ -550,30 +552,52 @@ mod tests {
 
     #[test]
     fn a_period_s_mean_weighs_each_sample_by_the_share_of_its_own_period_it_covers() {
-        // A strike-like shape at 20 kHz, zero at both ends.
+        // A lopsided strike at 20 kHz (a steep rise, a slow fall), its end samples not 0:
+        // a mean taken the wrong way round in time, or over the wrong samples, differs.
         let dq: Vec<f64> = (0..41)
             .map(|k| {
-                let x = (k as f64 - 20.0) / 6.0;
-                1e5 * (-x * x).exp() * (k > 0 && k < 40) as u8 as f64
+                let x = k as f64 - 12.0;
+                let w = if x < 0.0 { 3.0 } else { 9.0 };
+                1e5 * (-(x / w).powi(2)).exp() + 500.0
             })
             .collect();
         let s = ImpactShape {
             rate: 20_000.0,
-            before: 20,
+            before: 12,
             dq,
             outside: false,
         };
         let h = 1.0 / s.rate;
+        let near = |x: f64, want: f64| (x - want).abs() < 1e-9 * 1e5;
         // Over its own period a sample's mean is the sample; over two, aligned on their
-        // boundary, the two's mean; a quarter off, the shares ¼ and ¾.
-        assert_eq!(s.period_mean(0.0, h), s.dq[20]);
-        assert!((s.period_mean(0.5 * h, 2.0 * h) - 0.5 * (s.dq[20] + s.dq[21])).abs() < 1e-9);
-        let quarter = 0.25 * s.dq[19] + 0.75 * s.dq[20];
-        assert!((s.period_mean(-0.25 * h, h) - quarter).abs() < 1e-9);
-        // The means over any row of 10 kHz periods hold the shape's impulse.
-        let impulse: f64 = s.dq.iter().sum::<f64>() * h;
+        // boundary, the two's mean; a quarter off, the shares ¼ and ¾; over half a
+        // period within one sample, that sample; across a boundary, half of each.
+        assert_eq!(s.period_mean(0.0, h), s.dq[12]);
+        assert!(near(
+            s.period_mean(0.5 * h, 2.0 * h),
+            0.5 * (s.dq[12] + s.dq[13])
+        ));
+        assert!(near(
+            s.period_mean(-0.25 * h, h),
+            0.25 * s.dq[11] + 0.75 * s.dq[12]
+        ));
+        assert!(near(s.period_mean(3.0 * h + 0.1 * h, 0.5 * h), s.dq[15]));
+        assert!(near(
+            s.period_mean(3.5 * h, 0.5 * h),
+            0.5 * (s.dq[15] + s.dq[16])
+        ));
+        // At the ends: a period reaching half a sample before the first holds the
+        // first's half; the last sample is dropped (as the knots' hats drop it), and
+        // there is nothing beyond either end.
+        assert!(near(s.period_mean(-12.5 * h, h), 0.5 * s.dq[0]));
+        assert!(near(s.period_mean(27.0 * h, h), s.dq[39]));
+        assert!(near(s.period_mean(28.0 * h, h), 0.0));
+        assert!(near(s.period_mean(-13.0 * h, h), 0.0));
+        // The means over any row of 10 kHz periods hold the shape's impulse (but the
+        // dropped last sample's).
+        let impulse: f64 = s.dq[..40].iter().sum::<f64>() * h;
         for phase in [0.0, 0.3, 0.5, 0.77] {
-            let held: f64 = (-15..15)
+            let held: f64 = (-10..20)
                 .map(|j| s.period_mean((j as f64 + phase) * 2.0 * h, 2.0 * h) * 2.0 * h)
                 .sum();
             assert!(
@@ -581,10 +605,9 @@ mod tests {
                 "phase {phase}: {held}"
             );
         }
-        // Outside the shape nothing; a period of nothing is the point's value.
-        assert_eq!(s.period_mean(0.01, 2.0 * h), 0.0);
-        assert_eq!(s.period_mean(-0.01, 2.0 * h), 0.0);
+        // A period of nothing, or lost in rounding, is the instant's value.
         assert_eq!(s.period_mean(0.3 * h, 0.0), s.at(0.3 * h));
+        assert_eq!(s.period_mean(0.3 * h, 1e-30), s.at(0.3 * h));
     }
 
     #[test]

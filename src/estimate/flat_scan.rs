@@ -12,8 +12,14 @@
 //!
 //! with A the track's answers to the wheel's force hats ([`super::pulse`]). Aᵀr, the
 //! misfit projected onto each knot's answers, is made once along the zone, so gₖᵀAᵀr is a
-//! correlation over the knots. ‖A·gₖ‖², the trial's strain energy, changes slowly with
-//! where the wheel is and is made every [`ENERGY_STEP_M`] of its travel. Where the larger
+//! correlation over the knots. ‖A·gₖ‖², the trial's strain energy, is the sum of each
+//! point's, which peaks as the strike passes over the point and falls off near
+//! exponentially either side (to half within about 0.15 m); each point's is made where
+//! the landing stands a multiple of [`ENERGY_STEP_M`] from it and is monotone cubic in
+//! its logarithm between ([`EnergyCurve`]). Against the energy made at every knot, on the
+//! demo's flat wagon at 15 m/s (24 wheels, 76,928 landings) that is within 6.6 % (RMS
+//! 2.1 %); made every 0.1 m of the travel and linear between, as before, it was within
+//! 11.0 % (RMS 4.1 %), the points' peaks cut. Where the larger
 //! of the trials' z peaks above [`SCAN_FLOOR`], the map's full fit ([`super::flat`]) is
 //! tried, and where one landing is found, at the filter's best peaks a wheel's turn from
 //! it too, however faint.
@@ -34,10 +40,10 @@ use super::trajectory::AxleTrajectory;
 /// from a 30 mm one's: its landing's z was 6.9 on the 30 mm trial (under the floor, the
 /// flat missed) and 8.2 on its own, where the map's fit there gave Δχ² 20.
 pub const SCAN_LENGTHS_M: [f64; 2] = [0.03, 0.06];
-/// The trial's strain energy is made this often along the wheel's travel, m (the points
-/// stand 0.6 m apart at a wheel-condition site, and the energy follows them by a factor
-/// of 2), linear between.
-pub const ENERGY_STEP_M: f64 = 0.1;
+/// Each point's share of a trial's strain energy is made where the landing stands a
+/// multiple of this from the point, m ([`EnergyCurve`] between). 0.1 m gave 6.4 % at worst
+/// (RMS 1.6 %) and 0.2 m 10.1 % (RMS 3.3 %) on the wagon of the module's figure.
+pub const ENERGY_STEP_M: f64 = 0.15;
 /// A landing is tried where the matched filter's gain in χ² reaches this.
 pub const SCAN_FLOOR: f64 = 8.0;
 /// A landing's next turn is tried at this many of the filter's peaks there.
@@ -146,24 +152,32 @@ impl RailFit<'_> {
             return None;
         }
         let q0 = ka.saturating_sub(lead).max(1);
-        let step = ((ENERGY_STEP_M / (speed * h)).round() as usize).max(1);
-        // Each trial's landing knots where its strain energy is made.
-        let made: Vec<Vec<usize>> = trials
+        let knots = q0..kb + tail + 1;
+        // Each trial's landing knots where its strain energy is made, at each point.
+        let made: Vec<Vec<Vec<Made>>> = trials
             .iter()
-            .map(|(l, _)| {
-                (ka..kb)
-                    .step_by(step)
-                    .chain(std::iter::once(kb - 1))
-                    .filter(|&k| k >= l + q0)
+            .map(|(l, g)| {
+                let landings = (ka.max(l + q0))..kb;
+                (0..self.signals.len())
+                    .map(|p| {
+                        self.energy_knots(traj, p, knots.clone(), landings.clone(), *l, g.len())
+                    })
                     .collect()
             })
             .collect();
-        let (projected, energy) = self.scan_sums(traj, q0..kb + tail + 1, &trials, &made);
+        let (projected, energy) = self.scan_sums(traj, knots, &trials, &made);
         // Each trial's z, the largest taken at every landing knot.
         let mut z = vec![0.0_f64; kb - ka];
         for (((l, g), made), energy) in trials.iter().zip(&made).zip(&energy) {
-            let energies: Vec<(usize, [f64; 1])> =
-                made.iter().zip(energy).map(|(&k, &e)| (k, [e])).collect();
+            let energies: Vec<EnergyCurve> = made
+                .iter()
+                .zip(energy)
+                .map(|(m, e)| {
+                    let made: Vec<(usize, f64)> =
+                        m.iter().map(|m| m.knot).zip(e.iter().copied()).collect();
+                    EnergyCurve::new(&made)
+                })
+                .collect();
             for (k, zk) in (ka..kb).zip(z.iter_mut()) {
                 if k < l + q0 {
                     continue;
@@ -173,8 +187,12 @@ impl RailFit<'_> {
                     .zip(&projected[k - l - q0..])
                     .map(|(a, b)| a * b)
                     .sum();
-                let [e] = interpolated(&energies, k);
-                if c > 0.0 && e > 0.0 {
+                // The energy is wanted only where the trial's amplitude is positive.
+                if c <= 0.0 {
+                    continue;
+                }
+                let e: f64 = energies.iter().map(|c| c.at(k)).sum();
+                if e > 0.0 {
                     *zk = (*zk).max(c * c / (self.noise_var * e));
                 }
             }
@@ -188,60 +206,65 @@ impl RailFit<'_> {
     }
 
     /// Over knots `knots`: the misfit projected onto each knot's answers at every point,
-    /// (Aᵀr)_q; and for each trial `(lead, g)`, ‖A·g‖², the strain energy at every point
-    /// of its knots landing at each of `made` (the first of them at the landing less the
-    /// lead). Each point's answers are blended once for all of them, the sums taken in the
-    /// points' order.
+    /// (Aᵀr)_q, summed in the points' order; and for each trial `(lead, g)` and point,
+    /// ‖A·g‖², the strain energy there of its knots landing at each of the point's `made`
+    /// (the first of them at the landing less the lead). The answers are blended where
+    /// used, as the refits blend them, with no buffer of every knot's (1.1 MB a point).
     fn scan_sums(
         &self,
         traj: &AxleTrajectory,
         knots: std::ops::Range<usize>,
         trials: &[(usize, Vec<f64>)],
-        made: &[Vec<usize>],
-    ) -> (Vec<f64>, Vec<Vec<f64>>) {
+        made: &[Vec<Vec<Made>>],
+    ) -> (Vec<f64>, Vec<Vec<Vec<f64>>>) {
         let (fine, len) = (self.fine, self.rows_of(SCAN_ANSWER_S));
         let q0 = knots.start;
         let mut projected = vec![0.0; knots.len()];
-        let mut energy: Vec<Vec<f64>> = made.iter().map(|m| vec![0.0; m.len()]).collect();
+        let mut energy: Vec<Vec<Vec<f64>>> = made
+            .iter()
+            .map(|t| t.iter().map(|m| vec![0.0; m.len()]).collect())
+            .collect();
         let longest = trials.iter().map(|(_, g)| g.len()).max().unwrap_or(0);
         let mut strain = vec![0.0; (longest + 1) * fine + len];
-        let mut blended = vec![0.0; knots.len() * len];
         let last = knots.end.saturating_sub(1);
         for (p, s) in self.signals.iter().enumerate() {
-            let span = self.blend_knots(s, traj, q0..=last, SCAN_TAKEN, usize::MAX, &mut blended);
-            let reached: Vec<bool> = span.iter().map(|r| !r.is_empty()).collect();
+            let answers = self.knot_answers(s, traj, q0..=last, SCAN_TAKEN);
+            let r = &self.misfit[p];
             for (j, q) in knots.clone().enumerate() {
-                if !reached[j] {
+                let Some((x, z, w)) = answers[j] else {
                     continue;
-                }
+                };
                 // Knot q's hat starts a knot before it: row (q − 1)·fine.
-                let r = &self.misfit[p];
                 let s0 = (q - 1) * fine;
                 let rows = r.len().saturating_sub(s0).min(len);
                 if rows == 0 {
                     continue;
                 }
-                projected[j] += blended[j * len..j * len + rows]
+                // Blended as the refits blend them: (1 − w)·x + w·z.
+                projected[j] += x[..rows]
                     .iter()
+                    .zip(&z[..rows])
                     .zip(&r[s0..s0 + rows])
-                    .map(|(x, y)| x * y)
+                    .map(|((x, z), y)| ((1.0 - w) * x + w * z) * y)
                     .sum::<f64>();
             }
             for (((l, g), made), energy) in trials.iter().zip(made).zip(energy.iter_mut()) {
-                for (&k, e) in made.iter().zip(energy.iter_mut()) {
-                    let first = k - l - q0;
+                for (m, e) in made[p].iter().zip(energy[p].iter_mut()) {
+                    if m.unreached {
+                        continue;
+                    }
+                    let first = m.knot - l - q0;
                     let strain = &mut strain[..(g.len() + 1) * fine + len];
                     strain.iter_mut().for_each(|x| *x = 0.0);
                     for (j, gj) in g.iter().enumerate() {
-                        if !reached[first + j] {
+                        let Some((x, z, w)) = answers[first + j] else {
                             continue;
-                        }
-                        let answer = &blended[(first + j) * len..(first + j + 1) * len];
-                        for (x, a) in strain[j * fine..].iter_mut().zip(answer) {
-                            *x += gj * a;
+                        };
+                        for (s, (x, z)) in strain[j * fine..].iter_mut().zip(x.iter().zip(z)) {
+                            *s += gj * ((1.0 - w) * x + w * z);
                         }
                     }
-                    *e += strain.iter().map(|x| x * x).sum::<f64>();
+                    *e = strain.iter().map(|x| x * x).sum::<f64>();
                 }
             }
         }
@@ -249,31 +272,237 @@ impl RailFit<'_> {
     }
 }
 
-/// `f` at `k`, linear between the made values `made` (increasing in k).
-fn interpolated<const N: usize>(made: &[(usize, [f64; N])], k: usize) -> [f64; N] {
-    let j = made.partition_point(|&(x, _)| x <= k);
-    match (made.get(j.wrapping_sub(1)), made.get(j)) {
-        (Some(&(xa, a)), Some(&(xb, b))) if xb > xa => {
-            let w = (k - xa) as f64 / (xb - xa) as f64;
-            std::array::from_fn(|m| a[m] + (b[m] - a[m]) * w)
+/// A landing knot where a trial's strain energy at a point is made, or where it is known
+/// to be nought (none of the trial's knots reaches the point).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct Made {
+    knot: usize,
+    unreached: bool,
+}
+
+impl RailFit<'_> {
+    /// The landing knots among `landings` at which a trial of `span` knots, its landing
+    /// the `lead`-th, has its strain energy made at point `p`: the knot nearest each
+    /// multiple of [`ENERGY_STEP_M`] of the landing's offset from the point, the first and
+    /// last whose trial reaches it ([`SCAN_REACH_M`]), and beyond those, the knots whose
+    /// trial no longer does. `knots` are the knots the scan blends.
+    fn energy_knots(
+        &self,
+        traj: &AxleTrajectory,
+        p: usize,
+        knots: std::ops::Range<usize>,
+        landings: std::ops::Range<usize>,
+        lead: usize,
+        span: usize,
+    ) -> Vec<Made> {
+        let s = &self.signals[p];
+        let offset =
+            |q: usize| self.dir * traj.past(s.position, s.start + (q * self.fine) as f64 / s.rate);
+        let reaches = |q: usize| offset(q).abs() <= SCAN_REACH_M;
+        // The knots that reach the point, a run (the offset moves one way).
+        let Some(qa) = knots.clone().find(|&q| reaches(q)) else {
+            return Vec::new();
+        };
+        let qb = (qa..knots.end)
+            .take_while(|&q| reaches(q))
+            .last()
+            .unwrap_or(qa);
+        // Landings whose trial (knots landing − lead to landing − lead + span − 1) meets them.
+        let lo = landings.start.max((qa + lead + 1).saturating_sub(span));
+        let hi = (landings.end.saturating_sub(1)).min(qb + lead);
+        if lo > hi {
+            return Vec::new();
         }
-        (Some(&(_, a)), _) => a,
-        (None, Some(&(_, b))) => b,
-        (None, None) => [0.0; N],
+        let mut out: Vec<Made> = Vec::new();
+        let made = |knot| Made {
+            knot,
+            unreached: false,
+        };
+        if lo > landings.start {
+            out.push(Made {
+                knot: lo - 1,
+                unreached: true,
+            });
+        }
+        out.push(made(lo));
+        // The knot nearest each multiple of the step (the offsets move one way).
+        let mut best: Option<(i64, usize, f64)> = None;
+        for k in lo + 1..hi {
+            let o = offset(k) / ENERGY_STEP_M;
+            let (m, d) = (o.round() as i64, (o - o.round()).abs());
+            match best {
+                Some((bm, _, bd)) if bm == m => {
+                    if d < bd {
+                        best = Some((m, k, d));
+                    }
+                }
+                _ => {
+                    if let Some((_, bk, _)) = best {
+                        out.push(made(bk));
+                    }
+                    best = Some((m, k, d));
+                }
+            }
+        }
+        if let Some((_, bk, _)) = best {
+            out.push(made(bk));
+        }
+        if hi > lo {
+            out.push(made(hi));
+        }
+        if hi + 1 < landings.end {
+            out.push(Made {
+                knot: hi + 1,
+                unreached: true,
+            });
+        }
+        out
+    }
+}
+
+/// A point's strain energy along a trial's landing knots, from its values where made:
+/// monotone cubic (Fritsch–Carlson) in its logarithm between them, as it falls off near
+/// exponentially either side of its peak; linear to nought where the trial no longer
+/// reaches the point; nought beyond.
+struct EnergyCurve {
+    /// Made knots, their energies, and the slopes of ln e there (NaN where e is nought).
+    knots: Vec<f64>,
+    energy: Vec<f64>,
+    slope: Vec<f64>,
+}
+
+impl EnergyCurve {
+    fn new(made: &[(usize, f64)]) -> EnergyCurve {
+        let knots: Vec<f64> = made.iter().map(|m| m.0 as f64).collect();
+        let energy: Vec<f64> = made.iter().map(|m| m.1).collect();
+        let n = knots.len();
+        let ln = |i: usize| (energy[i] > 0.0).then(|| energy[i].ln());
+        // The secants of ln e, None where either end is nought.
+        let secant: Vec<Option<f64>> = (0..n.saturating_sub(1))
+            .map(|i| Some((ln(i + 1)? - ln(i)?) / (knots[i + 1] - knots[i])))
+            .collect();
+        let slope = (0..n)
+            .map(|i| {
+                let before = i.checked_sub(1).and_then(|j| secant[j]);
+                let after = secant.get(i).copied().flatten();
+                match (before, after) {
+                    _ if ln(i).is_none() => f64::NAN,
+                    (Some(a), Some(b)) if a * b <= 0.0 => 0.0,
+                    (Some(a), Some(b)) => {
+                        // Weighted harmonic mean of the secants (Fritsch–Butland).
+                        let (h0, h1) = (knots[i] - knots[i - 1], knots[i + 1] - knots[i]);
+                        let (w1, w2) = (2.0 * h1 + h0, h1 + 2.0 * h0);
+                        (w1 + w2) / (w1 / a + w2 / b)
+                    }
+                    (Some(a), None) | (None, Some(a)) => a,
+                    (None, None) => 0.0,
+                }
+            })
+            .collect();
+        EnergyCurve {
+            knots,
+            energy,
+            slope,
+        }
+    }
+
+    /// The energy at landing knot `k`.
+    fn at(&self, k: usize) -> f64 {
+        let x = k as f64;
+        let j = self.knots.partition_point(|&q| q <= x);
+        if j == 0 {
+            return 0.0;
+        }
+        let i = j - 1;
+        if self.knots[i] == x {
+            return self.energy[i];
+        }
+        if j == self.knots.len() {
+            return 0.0;
+        }
+        let (ea, eb) = (self.energy[i], self.energy[j]);
+        let h = self.knots[j] - self.knots[i];
+        let t = (x - self.knots[i]) / h;
+        if ea <= 0.0 || eb <= 0.0 {
+            return ea + (eb - ea) * t;
+        }
+        let (t2, t3) = (t * t, t * t * t);
+        let y = (2.0 * t3 - 3.0 * t2 + 1.0) * ea.ln()
+            + (t3 - 2.0 * t2 + t) * h * self.slope[i]
+            + (3.0 * t2 - 2.0 * t3) * eb.ln()
+            + (t3 - t2) * h * self.slope[j];
+        y.exp()
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use super::interpolated;
+    use super::EnergyCurve;
 
     #[test]
-    fn energies_are_linear_between_the_made_values_and_flat_beyond() {
-        let made = [(10, [1.0]), (20, [3.0]), (25, [3.0])];
-        assert_eq!(interpolated(&made, 15), [2.0]);
-        assert_eq!(interpolated(&made, 10), [1.0]);
-        assert_eq!(interpolated(&made, 5), [1.0]);
-        assert_eq!(interpolated(&made, 30), [3.0]);
-        assert_eq!(interpolated::<1>(&[], 3), [0.0]);
+    fn an_energy_falling_off_exponentially_is_followed_exactly() {
+        // Made every 7 knots on a flank: ln e is linear, its secants all alike, and the
+        // monotone cubic keeps it so.
+        let e = |k: usize| 3.0 * (-(k as f64) / 9.0).exp();
+        let made: Vec<(usize, f64)> = (5..=75).step_by(7).map(|k| (k, e(k))).collect();
+        let curve = EnergyCurve::new(&made);
+        for k in 5..=75 {
+            let (got, want) = (curve.at(k), e(k));
+            assert!(
+                (got / want - 1.0).abs() < 1e-12,
+                "knot {k}: {got} against {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_peak_s_top_is_followed_closer_than_by_a_straight_line() {
+        // ln e quadratic at the top and linear beyond (the measured shape of a point's
+        // energy): the cubic in ln e is within 2.1 % where a straight line between the
+        // made values errs by 13.1 %.
+        let ln = |k: usize| {
+            let x = (k as f64 - 50.0) / 20.0;
+            if x.abs() < 1.0 {
+                -x * x
+            } else {
+                1.0 - 2.0 * x.abs()
+            }
+        };
+        let made: Vec<(usize, f64)> = (0..=100).step_by(10).map(|k| (k, ln(k).exp())).collect();
+        let curve = EnergyCurve::new(&made);
+        let (mut ours, mut line) = (0.0_f64, 0.0_f64);
+        for k in 0..=100 {
+            let want = ln(k).exp();
+            ours = ours.max((curve.at(k) / want - 1.0).abs());
+            let (a, b) = (made[k / 10], made[(k / 10 + 1).min(10)]);
+            let straight = if b.0 > a.0 {
+                a.1 + (b.1 - a.1) * (k - a.0) as f64 / (b.0 - a.0) as f64
+            } else {
+                a.1
+            };
+            line = line.max((straight / want - 1.0).abs());
+        }
+        assert!(
+            ours < 0.05 && line > 0.1,
+            "cubic in ln e {ours}, straight line {line}"
+        );
+    }
+
+    #[test]
+    fn an_energy_goes_linearly_to_nought_where_the_trial_leaves_the_point_and_stays_so() {
+        let curve = EnergyCurve::new(&[(10, 0.0), (20, 4.0), (30, 2.0), (40, 0.0)]);
+        assert_eq!(curve.at(15), 2.0);
+        assert_eq!(curve.at(35), 1.0);
+        assert_eq!(curve.at(20), 4.0);
+        for k in [0, 9, 10, 40, 41, 100] {
+            assert_eq!(curve.at(k), 0.0, "knot {k}");
+        }
+        // Between two positive values: within them (monotone), never a negative or NaN.
+        for k in 20..=30 {
+            let e = curve.at(k);
+            assert!((2.0..=4.0).contains(&e), "knot {k}: {e}");
+        }
+        assert_eq!(EnergyCurve::new(&[]).at(3), 0.0);
+        assert_eq!(EnergyCurve::new(&[(3, 5.0)]).at(3), 5.0);
     }
 }

@@ -618,7 +618,7 @@ impl RailFit<'_> {
 
     /// Each of knots `q`'s answers at point `s` (axle on `traj`), from the force's offset
     /// from the point at the knot's time, within `taken`.
-    fn knot_answers(
+    pub(super) fn knot_answers(
         &self,
         s: &PointSignal,
         traj: &AxleTrajectory,

@@ -274,8 +274,8 @@ impl RailFit<'_> {
 
 /// A landing knot where a trial's strain energy at a point is made, or where it is known
 /// to be nought (none of the trial's knots reaches the point).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(super) struct Made {
+#[derive(Debug, Clone, Copy)]
+struct Made {
     knot: usize,
     unreached: bool,
 }
@@ -361,13 +361,14 @@ impl RailFit<'_> {
 }
 
 /// A point's strain energy along a trial's landing knots, from its values where made:
-/// monotone cubic (Fritsch–Carlson) in its logarithm between them, as it falls off near
+/// monotone cubic (Fritsch–Butland slopes) in its logarithm between them, as it falls off near
 /// exponentially either side of its peak; linear to nought where the trial no longer
 /// reaches the point; nought beyond.
 struct EnergyCurve {
-    /// Made knots, their energies, and the slopes of ln e there (NaN where e is nought).
+    /// Made knots, their energies, ln e (None where e is nought) and its slopes there.
     knots: Vec<f64>,
     energy: Vec<f64>,
+    ln: Vec<Option<f64>>,
     slope: Vec<f64>,
 }
 
@@ -376,17 +377,17 @@ impl EnergyCurve {
         let knots: Vec<f64> = made.iter().map(|m| m.0 as f64).collect();
         let energy: Vec<f64> = made.iter().map(|m| m.1).collect();
         let n = knots.len();
-        let ln = |i: usize| (energy[i] > 0.0).then(|| energy[i].ln());
+        let ln: Vec<Option<f64>> = energy.iter().map(|&e| (e > 0.0).then(|| e.ln())).collect();
         // The secants of ln e, None where either end is nought.
         let secant: Vec<Option<f64>> = (0..n.saturating_sub(1))
-            .map(|i| Some((ln(i + 1)? - ln(i)?) / (knots[i + 1] - knots[i])))
+            .map(|i| Some((ln[i + 1]? - ln[i]?) / (knots[i + 1] - knots[i])))
             .collect();
         let slope = (0..n)
             .map(|i| {
                 let before = i.checked_sub(1).and_then(|j| secant[j]);
                 let after = secant.get(i).copied().flatten();
                 match (before, after) {
-                    _ if ln(i).is_none() => f64::NAN,
+                    _ if ln[i].is_none() => f64::NAN,
                     (Some(a), Some(b)) if a * b <= 0.0 => 0.0,
                     (Some(a), Some(b)) => {
                         // Weighted harmonic mean of the secants (Fritsch–Butland).
@@ -402,6 +403,7 @@ impl EnergyCurve {
         EnergyCurve {
             knots,
             energy,
+            ln,
             slope,
         }
     }
@@ -420,16 +422,16 @@ impl EnergyCurve {
         if j == self.knots.len() {
             return 0.0;
         }
-        let (ea, eb) = (self.energy[i], self.energy[j]);
         let h = self.knots[j] - self.knots[i];
         let t = (x - self.knots[i]) / h;
-        if ea <= 0.0 || eb <= 0.0 {
+        let (Some(la), Some(lb)) = (self.ln[i], self.ln[j]) else {
+            let (ea, eb) = (self.energy[i], self.energy[j]);
             return ea + (eb - ea) * t;
-        }
+        };
         let (t2, t3) = (t * t, t * t * t);
-        let y = (2.0 * t3 - 3.0 * t2 + 1.0) * ea.ln()
+        let y = (2.0 * t3 - 3.0 * t2 + 1.0) * la
             + (t3 - 2.0 * t2 + t) * h * self.slope[i]
-            + (3.0 * t2 - 2.0 * t3) * eb.ln()
+            + (3.0 * t2 - 2.0 * t3) * lb
             + (t3 - t2) * h * self.slope[j];
         y.exp()
     }

@@ -646,6 +646,57 @@ pub fn signal_dot(a: &Segment, y: &[f64]) -> f64 {
     dot(&a.values, &y[a.first..a.end()])
 }
 
+/// Rows `rows` cut at every `m`-th row: each knot interval j (rows j·m to (j + 1)·m, where
+/// a force linear between knots j and j + 1 lies) with the rows of `rows` in it.
+pub fn knot_intervals(
+    rows: std::ops::Range<usize>,
+    m: usize,
+) -> impl Iterator<Item = (usize, std::ops::Range<usize>)> {
+    let (lo, hi) = (rows.start, rows.end);
+    (lo < hi)
+        .then(|| lo / m..(hi - 1) / m + 1)
+        .into_iter()
+        .flatten()
+        .map(move |j| (j, (j * m).max(lo)..((j + 1) * m).min(hi)))
+}
+
+/// ((1 − w)·x + w·z)·y, the blend of two answers against a signal, with four partial
+/// sums as [`dot`].
+#[inline]
+pub fn blend_dot(x: &[f64], z: &[f64], w: f64, y: &[f64]) -> f64 {
+    let n = x.len().min(z.len()).min(y.len());
+    let (x, z, y) = (&x[..n], &z[..n], &y[..n]);
+    let mut acc = [0.0; 4];
+    let (xc, zc, yc) = (x.chunks_exact(4), z.chunks_exact(4), y.chunks_exact(4));
+    let rest: f64 = (xc
+        .remainder()
+        .iter()
+        .zip(zc.remainder())
+        .zip(yc.remainder()))
+    .map(|((x, z), y)| ((1.0 - w) * x + w * z) * y)
+    .sum();
+    for ((a, c), b) in xc.zip(zc).zip(yc) {
+        for k in 0..4 {
+            acc[k] += ((1.0 - w) * a[k] + w * c[k]) * b[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + rest
+}
+
+/// Σx² with four partial sums.
+#[inline]
+pub fn sum_sq(x: &[f64]) -> f64 {
+    let mut acc = [0.0; 4];
+    let c = x.chunks_exact(4);
+    let rest: f64 = c.remainder().iter().map(|v| v * v).sum();
+    for a in c {
+        for k in 0..4 {
+            acc[k] += a[k] * a[k];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + rest
+}
+
 /// Σx with four partial sums.
 #[inline]
 pub fn sum(x: &[f64]) -> f64 {
@@ -678,4 +729,38 @@ pub fn dot(x: &[f64], y: &[f64]) -> f64 {
         s += a * b;
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{blend_dot, dot, sum, sum_sq};
+
+    #[test]
+    fn the_partial_sums_agree_with_plain_sums_at_every_remainder() {
+        // Lengths 0 to 9 cover every remainder of the four lanes, and a ragged operand.
+        let x: Vec<f64> = (0..9).map(|i| (i as f64 * 0.7).sin() + 0.3).collect();
+        let z: Vec<f64> = (0..9).map(|i| (i as f64 * 1.3).cos()).collect();
+        let y: Vec<f64> = (0..10).map(|i| 1.0 / (i as f64 + 1.5)).collect();
+        let w = 0.35;
+        for n in 0..=9 {
+            let (x, z) = (&x[..n], &z[..n]);
+            let plain_dot: f64 = x.iter().zip(&y).map(|(a, b)| a * b).sum();
+            let plain_blend: f64 = (x.iter().zip(z).zip(&y))
+                .map(|((a, c), b)| ((1.0 - w) * a + w * c) * b)
+                .sum();
+            let plain_sq: f64 = x.iter().map(|a| a * a).sum();
+            let plain_sum: f64 = x.iter().sum();
+            for (got, want, what) in [
+                (dot(x, &y), plain_dot, "dot"),
+                (blend_dot(x, z, w, &y), plain_blend, "blend_dot"),
+                (sum_sq(x), plain_sq, "sum_sq"),
+                (sum(x), plain_sum, "sum"),
+            ] {
+                assert!(
+                    (got - want).abs() < 1e-14,
+                    "{what}, {n} long: {got} against {want}"
+                );
+            }
+        }
+    }
 }

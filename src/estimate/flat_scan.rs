@@ -29,9 +29,10 @@
 //! with a baseline, raised it to 20.6 but gave two of 1008 round wheels a flat of noise
 //! (`railwim wheel-campaign --flats 0 --seeds 1,…,7`) and cost three times as much; not kept.
 
+use super::assembly::{blend_dot, dot, sum_sq};
 use super::flat::{hat_mean, SEARCH_S, TURN_MAX_M, TURN_MIN_M};
 use super::flat_map::FlatMap;
-use super::spike::RailFit;
+use super::spike::{Answers, RailFit};
 use super::trajectory::AxleTrajectory;
 
 /// The trial flats' lengths, m: the shortest flat the station must find (30 mm), and one
@@ -153,15 +154,25 @@ impl RailFit<'_> {
         }
         let q0 = ka.saturating_sub(lead).max(1);
         let knots = q0..kb + tail + 1;
+        // Each knot's offset from each point, m, alike for every trial.
+        let offsets: Vec<Vec<f64>> = self
+            .signals
+            .iter()
+            .map(|s| {
+                let offset = |q: usize| {
+                    self.dir * traj.past(s.position, s.start + (q * self.fine) as f64 / s.rate)
+                };
+                knots.clone().map(offset).collect()
+            })
+            .collect();
         // Each trial's landing knots where its strain energy is made, at each point.
         let made: Vec<Vec<Vec<Made>>> = trials
             .iter()
             .map(|(l, g)| {
                 let landings = (ka.max(l + q0))..kb;
-                (0..self.signals.len())
-                    .map(|p| {
-                        self.energy_knots(traj, p, knots.clone(), landings.clone(), *l, g.len())
-                    })
+                offsets
+                    .iter()
+                    .map(|o| energy_knots(o, q0, landings.clone(), *l, g.len()))
                     .collect()
             })
             .collect();
@@ -178,21 +189,18 @@ impl RailFit<'_> {
                     EnergyCurve::new(&made)
                 })
                 .collect();
-            for (k, zk) in (ka..kb).zip(z.iter_mut()) {
-                if k < l + q0 {
-                    continue;
-                }
-                let c: f64 = g
-                    .iter()
-                    .zip(&projected[k - l - q0..])
-                    .map(|(a, b)| a * b)
-                    .sum();
-                // The energy is wanted only where the trial's amplitude is positive.
-                if c <= 0.0 {
-                    continue;
-                }
-                let e: f64 = energies.iter().map(|c| c.at(k)).sum();
+            // The energy is wanted only where the trial's amplitude is positive.
+            let (ks, cs): (Vec<usize>, Vec<f64>) = (ka.max(l + q0)..kb)
+                .map(|k| (k, dot(g, &projected[k - l - q0..])))
+                .filter(|&(_, c)| c > 0.0)
+                .unzip();
+            let mut e = vec![0.0; ks.len()];
+            for curve in &energies {
+                curve.add_at(&ks, &mut e);
+            }
+            for ((k, c), e) in ks.iter().zip(cs).zip(e) {
                 if e > 0.0 {
+                    let zk = &mut z[k - ka];
                     *zk = (*zk).max(c * c / (self.noise_var * e));
                 }
             }
@@ -224,8 +232,7 @@ impl RailFit<'_> {
             .iter()
             .map(|t| t.iter().map(|m| vec![0.0; m.len()]).collect())
             .collect();
-        let longest = trials.iter().map(|(_, g)| g.len()).max().unwrap_or(0);
-        let mut strain = vec![0.0; (longest + 1) * fine + len];
+        let mut strain = Vec::new();
         let last = knots.end.saturating_sub(1);
         for (p, s) in self.signals.iter().enumerate() {
             let answers = self.knot_answers(s, traj, q0..=last, SCAN_TAKEN);
@@ -241,34 +248,38 @@ impl RailFit<'_> {
                     continue;
                 }
                 // Blended as the refits blend them: (1 − w)·x + w·z.
-                projected[j] += x[..rows]
-                    .iter()
-                    .zip(&z[..rows])
-                    .zip(&r[s0..s0 + rows])
-                    .map(|((x, z), y)| ((1.0 - w) * x + w * z) * y)
-                    .sum::<f64>();
+                projected[j] += blend_dot(&x[..rows], &z[..rows], w, &r[s0..s0 + rows]);
             }
             for (((l, g), made), energy) in trials.iter().zip(made).zip(energy.iter_mut()) {
                 for (m, e) in made[p].iter().zip(energy[p].iter_mut()) {
                     if m.unreached {
                         continue;
                     }
-                    let first = m.knot - l - q0;
-                    let strain = &mut strain[..(g.len() + 1) * fine + len];
-                    strain.iter_mut().for_each(|x| *x = 0.0);
-                    for (j, gj) in g.iter().enumerate() {
-                        let Some((x, z, w)) = answers[first + j] else {
-                            continue;
-                        };
-                        for (s, (x, z)) in strain[j * fine..].iter_mut().zip(x.iter().zip(z)) {
-                            *s += gj * ((1.0 - w) * x + w * z);
-                        }
-                    }
-                    *e = strain.iter().map(|x| x * x).sum::<f64>();
+                    *e = self.trial_energy(g, &answers[m.knot - l - q0..], &mut strain);
                 }
             }
         }
         (projected, energy)
+    }
+}
+
+impl RailFit<'_> {
+    /// Σ s², the strain energy at a point of trial `g` on the knots whose answers are
+    /// `answers` (its first knot's the first), `strain` a buffer.
+    fn trial_energy(&self, g: &[f64], answers: &[Option<Answers>], strain: &mut Vec<f64>) -> f64 {
+        let fine = self.fine;
+        strain.clear();
+        strain.resize((g.len() + 1) * fine + self.rows_of(SCAN_ANSWER_S), 0.0);
+        for (j, (&gj, answer)) in g.iter().zip(answers).enumerate() {
+            // The map's shapes start with knots of nought before the strike's dip.
+            let (Some((x, z, w)), false) = (answer, gj == 0.0) else {
+                continue;
+            };
+            for (s, (x, z)) in strain[j * fine..].iter_mut().zip(x.iter().zip(z.iter())) {
+                *s += gj * ((1.0 - w) * x + w * z);
+            }
+        }
+        sum_sq(strain)
     }
 }
 
@@ -280,84 +291,78 @@ struct Made {
     unreached: bool,
 }
 
-impl RailFit<'_> {
-    /// The landing knots among `landings` at which a trial of `span` knots, its landing
-    /// the `lead`-th, has its strain energy made at point `p`: the knot nearest each
-    /// multiple of [`ENERGY_STEP_M`] of the landing's offset from the point, the first and
-    /// last whose trial reaches it ([`SCAN_REACH_M`]), and beyond those, the knots whose
-    /// trial no longer does. `knots` are the knots the scan blends.
-    fn energy_knots(
-        &self,
-        traj: &AxleTrajectory,
-        p: usize,
-        knots: std::ops::Range<usize>,
-        landings: std::ops::Range<usize>,
-        lead: usize,
-        span: usize,
-    ) -> Vec<Made> {
-        let s = &self.signals[p];
-        let offset =
-            |q: usize| self.dir * traj.past(s.position, s.start + (q * self.fine) as f64 / s.rate);
-        let reaches = |q: usize| offset(q).abs() <= SCAN_REACH_M;
-        // The knots that reach the point, a run (the offset moves one way).
-        let Some(qa) = knots.clone().find(|&q| reaches(q)) else {
-            return Vec::new();
-        };
-        let qb = (qa..knots.end)
-            .take_while(|&q| reaches(q))
-            .last()
-            .unwrap_or(qa);
-        // Landings whose trial (knots landing − lead to landing − lead + span − 1) meets them.
-        let lo = landings.start.max((qa + lead + 1).saturating_sub(span));
-        let hi = (landings.end.saturating_sub(1)).min(qb + lead);
-        if lo > hi {
-            return Vec::new();
-        }
-        let mut out: Vec<Made> = Vec::new();
-        let made = |knot| Made {
-            knot,
-            unreached: false,
-        };
-        if lo > landings.start {
-            out.push(Made {
-                knot: lo - 1,
-                unreached: true,
-            });
-        }
-        out.push(made(lo));
-        // The knot nearest each multiple of the step (the offsets move one way).
-        let mut best: Option<(i64, usize, f64)> = None;
-        for k in lo + 1..hi {
-            let o = offset(k) / ENERGY_STEP_M;
-            let (m, d) = (o.round() as i64, (o - o.round()).abs());
-            match best {
-                Some((bm, _, bd)) if bm == m => {
-                    if d < bd {
-                        best = Some((m, k, d));
-                    }
-                }
-                _ => {
-                    if let Some((_, bk, _)) = best {
-                        out.push(made(bk));
-                    }
+/// The landing knots among `landings` at which a trial of `span` knots, its landing the
+/// `lead`-th, has its strain energy made at a point, `offset[q − q0]` knot q's offset
+/// from it: the knot nearest each multiple of [`ENERGY_STEP_M`] of the landing's offset,
+/// the first and last whose trial reaches it ([`SCAN_REACH_M`]), and beyond those, the
+/// knots whose trial no longer does.
+fn energy_knots(
+    offset: &[f64],
+    q0: usize,
+    landings: std::ops::Range<usize>,
+    lead: usize,
+    span: usize,
+) -> Vec<Made> {
+    // The knots that reach the point, a run (the offset moves one way).
+    let Some(a) = offset.iter().position(|o| o.abs() <= SCAN_REACH_M) else {
+        return Vec::new();
+    };
+    let b = a + offset[a..]
+        .iter()
+        .take_while(|o| o.abs() <= SCAN_REACH_M)
+        .count()
+        - 1;
+    let (qa, qb) = (q0 + a, q0 + b);
+    // Landings whose trial (knots landing − lead to landing − lead + span − 1) meets them.
+    let lo = landings.start.max((qa + lead + 1).saturating_sub(span));
+    let hi = (landings.end.saturating_sub(1)).min(qb + lead);
+    if lo > hi {
+        return Vec::new();
+    }
+    let mut out: Vec<Made> = Vec::new();
+    let made = |knot| Made {
+        knot,
+        unreached: false,
+    };
+    if lo > landings.start {
+        out.push(Made {
+            knot: lo - 1,
+            unreached: true,
+        });
+    }
+    out.push(made(lo));
+    // The knot nearest each multiple of the step (the offsets move one way).
+    let mut best: Option<(i64, usize, f64)> = None;
+    for k in lo + 1..hi {
+        let o = offset[k - q0] / ENERGY_STEP_M;
+        let (m, d) = (o.round() as i64, (o - o.round()).abs());
+        match best {
+            Some((bm, _, bd)) if bm == m => {
+                if d < bd {
                     best = Some((m, k, d));
                 }
             }
+            _ => {
+                if let Some((_, bk, _)) = best {
+                    out.push(made(bk));
+                }
+                best = Some((m, k, d));
+            }
         }
-        if let Some((_, bk, _)) = best {
-            out.push(made(bk));
-        }
-        if hi > lo {
-            out.push(made(hi));
-        }
-        if hi + 1 < landings.end {
-            out.push(Made {
-                knot: hi + 1,
-                unreached: true,
-            });
-        }
-        out
     }
+    if let Some((_, bk, _)) = best {
+        out.push(made(bk));
+    }
+    if hi > lo {
+        out.push(made(hi));
+    }
+    if hi + 1 < landings.end {
+        out.push(Made {
+            knot: hi + 1,
+            unreached: true,
+        });
+    }
+    out
 }
 
 /// A point's strain energy along a trial's landing knots, from its values where made:
@@ -409,9 +414,27 @@ impl EnergyCurve {
     }
 
     /// The energy at landing knot `k`.
+    #[cfg(test)]
     fn at(&self, k: usize) -> f64 {
         let x = k as f64;
-        let j = self.knots.partition_point(|&q| q <= x);
+        self.in_segment(self.knots.partition_point(|&q| q <= x), x)
+    }
+
+    /// Adds the energy at each of the ascending landing knots `ks` to `sums`, walking the
+    /// made knots once.
+    fn add_at(&self, ks: &[usize], sums: &mut [f64]) {
+        let mut j = 0;
+        for (&k, sum) in ks.iter().zip(sums) {
+            let x = k as f64;
+            while j < self.knots.len() && self.knots[j] <= x {
+                j += 1;
+            }
+            *sum += self.in_segment(j, x);
+        }
+    }
+
+    /// The energy at `x`, with `j` the first made knot past it.
+    fn in_segment(&self, j: usize, x: f64) -> f64 {
         if j == 0 {
             return 0.0;
         }

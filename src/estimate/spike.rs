@@ -15,7 +15,7 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use super::assembly::{dot, Columns, PointSignal};
+use super::assembly::{dot, knot_intervals, Columns, PointSignal};
 use super::flat::FlatFit;
 use super::flat_map::{self, FlatMap};
 use super::pulse::PulseTable;
@@ -770,11 +770,13 @@ pub(super) fn misfit(
                     continue;
                 };
                 let knot = |j: usize| j.checked_sub(*k0).and_then(|k| beta.get(k)).copied();
-                for (b, c) in (seg.first..seg.end()).zip(&seg.values) {
-                    let (j, f) = (b / m, (b % m) as f64 / m as f64);
-                    let v = (1.0 - f) * knot(j).unwrap_or(0.0) + f * knot(j + 1).unwrap_or(0.0);
-                    if let Some(x) = r.get_mut(b) {
-                        *x -= c * v;
+                // A knot interval's rows at once, between knots j and j + 1.
+                for (j, rows) in knot_intervals(seg.first..seg.end().min(r.len()), m) {
+                    let (a, c) = (knot(j).unwrap_or(0.0), knot(j + 1).unwrap_or(0.0));
+                    let values = &seg.values[rows.start - seg.first..rows.end - seg.first];
+                    for ((b, x), v) in rows.clone().zip(&mut r[rows]).zip(values) {
+                        let f = (b % m) as f64 / m as f64;
+                        *x -= v * ((1.0 - f) * a + f * c);
                     }
                 }
             }

@@ -25,7 +25,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::assembly::{block_columns, point_signals, Columns, Rail, Segment};
+use super::assembly::{block_columns, knot_intervals, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
 use super::flat::{TURN_MAX_M, TURN_MIN_M};
 use super::out_of_round::{Line, OutOfRound};
@@ -1127,13 +1127,9 @@ fn gram(cols: &Columns, knots: &Knots, m: usize, rows: &[usize], first: usize) -
             for &(i2, s2) in &segs[..=k] {
                 let (r1, r2) = (rows(si), rows(s2));
                 let (lo, hi) = (r1.start.max(r2.start), r1.end.min(r2.end));
-                for j in (lo < hi)
-                    .then(|| lo / m..(hi - 1) / m + 1)
-                    .into_iter()
-                    .flatten()
-                {
+                for (j, rows) in knot_intervals(lo..hi, m) {
                     let mut sum = [0.0; 3];
-                    for b in (j * m).max(lo)..((j + 1) * m).min(hi) {
+                    for b in rows {
                         let c = si.values[b - si.first] * s2.values[b - s2.first];
                         let (w0, w1) = w[b % m];
                         sum[0] += w0 * w0 * c;
@@ -1166,14 +1162,21 @@ fn projection(cols: &Columns, residual: &[Vec<f64>], knots: &Knots, m: usize) ->
     let w = knot_weights(m);
     for (p, res) in residual.iter().enumerate() {
         for (i, s) in point_segments(cols, p) {
-            for b in s.first.min(res.len())..s.end().min(res.len()) {
-                let (j, (w0, w1)) = (b / m, w[b % m]);
-                let x = s.values[b - s.first] * res[b];
-                if let Some(u) = knots.at(i, j) {
-                    rhs[u] += w0 * x;
+            let rows = s.first.min(res.len())..s.end().min(res.len());
+            // A knot interval's rows at once: each is shared by knots j and j + 1.
+            for (j, rows) in knot_intervals(rows, m) {
+                let mut sum = [0.0; 2];
+                for b in rows {
+                    let x = s.values[b - s.first] * res[b];
+                    let (w0, w1) = w[b % m];
+                    sum[0] += w0 * x;
+                    sum[1] += w1 * x;
                 }
-                if let (Some(u), true) = (knots.at(i, j + 1), w1 > 0.0) {
-                    rhs[u] += w1 * x;
+                if let Some(u) = knots.at(i, j) {
+                    rhs[u] += sum[0];
+                }
+                if let Some(u) = knots.at(i, j + 1) {
+                    rhs[u] += sum[1];
                 }
             }
         }

@@ -404,6 +404,26 @@ mod tests {
     }
 
     #[test]
+    fn a_wide_band_is_factored_and_solved() {
+        // kd = 11, the wheel-force history's band (the rail's is 3): its factor solves,
+        // on a matrix positive definite by its diagonal.
+        let (n, kd) = (60, 11);
+        let mut a = test_matrix(n, kd);
+        for i in 0..n {
+            a.add(i, i, 2.0);
+        }
+        let f = a.cholesky().unwrap();
+        let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
+        let mut x = b.clone();
+        f.solve_in_place(&mut x);
+        let mut r = vec![0.0; n];
+        a.mul(&x, &mut r);
+        for (ri, bi) in r.iter().zip(&b) {
+            assert!((ri - bi).abs() < 1e-12, "{ri} vs {bi}");
+        }
+    }
+
+    #[test]
     fn windowed_solve_matches_full_solve_near_the_load() {
         let n = 400;
         let a = test_matrix(n, 3);

@@ -890,20 +890,45 @@ pub(super) fn most_smoothing<T>(
     target: impl Fn(f64) -> f64,
     solve: impl Fn(f64) -> Result<(T, f64), EstimateError>,
 ) -> Result<T, EstimateError> {
+    let best = solve(least)?;
+    let target = target(best.1);
+    bisect_decades(least, target, Some(best.0), solve)
+}
+
+/// [`most_smoothing`] for a target that does not hang on the least-smoothed residual:
+/// that fit is made only where no decade above it stays within the target (under noise,
+/// one factorisation of four saved).
+pub(super) fn most_smoothing_within<T>(
+    least: f64,
+    target: f64,
+    solve: impl Fn(f64) -> Result<(T, f64), EstimateError>,
+) -> Result<T, EstimateError> {
+    bisect_decades(least, target, None, solve)
+}
+
+/// The bisection of [`most_smoothing`] over decades 1 to [`SMOOTHING_DECADES`], `best` the
+/// least-smoothed solution where already made (made at the end where no decade is within).
+fn bisect_decades<T>(
+    least: f64,
+    target: f64,
+    mut best: Option<T>,
+    solve: impl Fn(f64) -> Result<(T, f64), EstimateError>,
+) -> Result<T, EstimateError> {
     let weight = |d: i32| least * 10f64.powi(d);
     let (mut lo, mut hi) = (0, SMOOTHING_DECADES + 1);
-    let mut best = solve(weight(0))?;
-    let target = target(best.1);
     while hi - lo > 1 {
         let mid = (lo + hi) / 2;
         let trial = solve(weight(mid))?;
         if trial.1 > target {
             hi = mid;
         } else {
-            (lo, best) = (mid, trial);
+            (lo, best) = (mid, Some(trial.0));
         }
     }
-    Ok(best.0)
+    match best {
+        Some(b) => Ok(b),
+        None => Ok(solve(weight(0))?.0),
+    }
 }
 
 /// The site's chain at `rate` (None: unfiltered).
@@ -1242,7 +1267,7 @@ fn fit_rail(
     // noise's (rows × σ², σ from the rows' first differences), at least `smoothing`. The
     // residual grows with the weight, so the decade is found by bisection.
     let target = rows as f64 * noise_var * DISCREPANCY;
-    let rhs = most_smoothing(spec.smoothing, |_| target, solve)?;
+    let rhs = most_smoothing_within(spec.smoothing, target, solve)?;
     let history = knots
         .range
         .iter()
@@ -1250,4 +1275,31 @@ fn fit_rail(
         .map(|(i, r)| r.map(|(k, _)| (k, knots.index[i].iter().map(|&u| rhs[u]).collect())))
         .collect();
     Ok((history, noise_var))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{most_smoothing, most_smoothing_within, SMOOTHING_DECADES};
+    use std::cell::Cell;
+
+    #[test]
+    fn the_smoothing_is_the_same_decade_with_one_fit_fewer_where_the_target_is_fixed() {
+        // A residual that grows with the weight: the target admits decades 0..=d.
+        for d in 0..=SMOOTHING_DECADES {
+            let least = 0.01;
+            let target = least * 10f64.powi(d) * 1.5;
+            let (with, within) = (Cell::new(0), Cell::new(0));
+            let fit = |made: &Cell<usize>, w: f64| {
+                made.set(made.get() + 1);
+                Ok(((w / least).log10().round() as i32, w))
+            };
+            let a = most_smoothing(least, |_| target, |w| fit(&with, w)).unwrap();
+            let b = most_smoothing_within(least, target, |w| fit(&within, w)).unwrap();
+            assert_eq!((a, b), (d, d), "target admitting decade {d}");
+            // Bisection over decades 1..=6 takes three fits; the least-smoothed one is
+            // made as well only where the answer is it.
+            let fewer = if d == 0 { 0 } else { 1 };
+            assert_eq!(within.get() + fewer, with.get(), "decade {d}");
+        }
+    }
 }

@@ -683,20 +683,6 @@ pub fn blend_dot(x: &[f64], z: &[f64], w: f64, y: &[f64]) -> f64 {
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + rest
 }
 
-/// Σx² with four partial sums.
-#[inline]
-pub fn sum_sq(x: &[f64]) -> f64 {
-    let mut acc = [0.0; 4];
-    let c = x.chunks_exact(4);
-    let rest: f64 = c.remainder().iter().map(|v| v * v).sum();
-    for a in c {
-        for k in 0..4 {
-            acc[k] += a[k] * a[k];
-        }
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + rest
-}
-
 /// Σx with four partial sums.
 #[inline]
 pub fn sum(x: &[f64]) -> f64 {
@@ -733,7 +719,7 @@ pub fn dot(x: &[f64], y: &[f64]) -> f64 {
 
 #[cfg(test)]
 mod tests {
-    use super::{blend_dot, dot, sum, sum_sq};
+    use super::{blend_dot, dot, sum};
 
     #[test]
     fn the_partial_sums_agree_with_plain_sums_at_every_remainder() {
@@ -748,12 +734,10 @@ mod tests {
             let plain_blend: f64 = (x.iter().zip(z).zip(&y))
                 .map(|((a, c), b)| ((1.0 - w) * a + w * c) * b)
                 .sum();
-            let plain_sq: f64 = x.iter().map(|a| a * a).sum();
             let plain_sum: f64 = x.iter().sum();
             for (got, want, what) in [
                 (dot(x, &y), plain_dot, "dot"),
                 (blend_dot(x, z, w, &y), plain_blend, "blend_dot"),
-                (sum_sq(x), plain_sq, "sum_sq"),
                 (sum(x), plain_sum, "sum"),
             ] {
                 assert!(

@@ -29,7 +29,7 @@
 //! with a baseline, raised it to 20.6 but gave two of 1008 round wheels a flat of noise
 //! (`railwim wheel-campaign --flats 0 --seeds 1,…,7`) and cost three times as much; not kept.
 
-use super::assembly::{blend_dot, dot, sum_sq};
+use super::assembly::{blend_dot, dot};
 use super::flat::{hat_mean, SEARCH_S, TURN_MAX_M, TURN_MIN_M};
 use super::flat_map::FlatMap;
 use super::spike::{Answers, RailFit};
@@ -279,7 +279,7 @@ impl RailFit<'_> {
                 *s += gj * ((1.0 - w) * x + w * z);
             }
         }
-        sum_sq(strain)
+        dot(strain, strain)
     }
 }
 

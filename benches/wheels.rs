@@ -80,6 +80,7 @@ fn main() {
         rate: 10_000.0,
         cutoff: 1500.0,
         vehicle: 2,
+        forces: Default::default(),
     };
     let a = AlarmConfig::default();
     let levels = WarningLevels {

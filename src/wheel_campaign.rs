@@ -38,6 +38,8 @@ pub struct WheelCampaignSpec {
     pub cutoff: f64,
     /// The defect of the train's `vehicle` (0-based), whose first flat is set to each length.
     pub vehicle: usize,
+    /// The force histories' settings (`[wheel_forces]`).
+    pub forces: WheelForceSpec,
 }
 
 /// The wheel alarms' warning levels a defect-free wheel must stay under (a station's
@@ -114,8 +116,7 @@ pub fn run(
     };
     // The track's pulse answers for the site's chain, made before the first pass is
     // timed, as a station makes them at its start.
-    let forces = WheelForceSpec::default();
-    crate::estimate::wheel_force::prepare(bank, spec.rate, Some(spec.cutoff), &forces)?;
+    crate::estimate::wheel_force::prepare(bank, spec.rate, Some(spec.cutoff), &spec.forces)?;
     // Without noise a seed draws nothing: one pass a cell.
     let seeds = if spec.noise {
         &spec.seeds[..]
@@ -224,8 +225,7 @@ fn one(
     };
     let pass = simulate(&train, layout, &sim, &|_| {})?;
     let started = std::time::Instant::now();
-    let (_, wheels) =
-        estimate_wheel_forces(bank, &pass.recording, config, &WheelForceSpec::default())?;
+    let (_, wheels) = estimate_wheel_forces(bank, &pass.recording, config, &spec.forces)?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
     let is_flat = |w: &WheelForceEstimate| w.axle == axle && w.side == side;
     // The train's other defects, as this pass has them, are not defect-free wheels; nor is

@@ -12,10 +12,11 @@ use crate::estimate::axles::{coarse_kinematics, weigh_from_strain};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::weigh_checked;
 use crate::estimate::fit::estimate_wheel_forces;
-use crate::estimate::wheel_force::{self, WheelForceEstimate, WheelForceSpec};
+use crate::estimate::wheel_force::{self, WheelForceEstimate};
 use crate::estimate::{estimate, AxleSource, EstimationConfig, Method, PassEstimate};
 use crate::io::recording::read_pass;
 use crate::pass::PassRecording;
+use crate::station::wheels::{self, WheelConditionReport};
 
 #[derive(Debug, Args)]
 pub struct EstimateArgs {
@@ -93,6 +94,10 @@ struct Output<'a> {
     /// With `--wheel-forces`: every wheel's force history and indicators.
     #[serde(skip_serializing_if = "Option::is_none")]
     wheel_forces: Option<&'a [WheelForceEstimate]>,
+    /// ... and the wheel condition as a station reports it, with its flags (the zone
+    /// shorter than a turn, an impact clipped).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    wheel_condition: Option<&'a WheelConditionReport>,
 }
 
 pub fn run(a: EstimateArgs) -> Result<()> {
@@ -153,7 +158,7 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     } else if a.check_detector {
         weigh_checked(&bank, &pass, &config.estimator)
     } else if a.wheel_forces {
-        estimate_wheel_forces(&bank, &pass, &config.estimator, &WheelForceSpec::default()).map(
+        estimate_wheel_forces(&bank, &pass, &config.estimator, &config.wheel_forces).map(
             |(e, w)| {
                 wheels = w;
                 (e, Vec::new())
@@ -199,6 +204,17 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     let e_max = truth_errors
         .as_ref()
         .map(|e| e.iter().fold(0.0_f64, |m, v| m.max(v.abs())));
+    let condition = a.wheel_forces.then(|| {
+        let points: Vec<f64> = pass.channels.iter().map(|c| c.position_m).collect();
+        let spec = &config.wheel_forces;
+        wheels::report(
+            &wheels,
+            &est,
+            &pass,
+            wheels::zone_m(&points, spec.margin_m),
+            spec.turn_m,
+        )
+    });
     if a.json {
         let out = Output {
             station: &pass.station,
@@ -210,6 +226,7 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             prepare_ms,
             chain_functions: prepared,
             wheel_forces: a.wheel_forces.then_some(wheels.as_slice()),
+            wheel_condition: condition.as_ref(),
         };
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
@@ -226,36 +243,59 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             100.0 * e
         );
     }
-    if a.wheel_forces {
-        println!(
-            "wheel  side   static kN  peak kN  ratio  dynamic RMS kN  impacts  repeat m  \
-             out of round"
-        );
-        for w in &wheels {
-            let line = w.out_of_round.map_or("-".into(), |o| {
-                format!(
-                    "order {} ({:.3} m, {:.0} Hz) {:.2} ± {:.2} kN",
-                    o.order,
-                    o.wavelength_m,
-                    o.frequency_hz,
-                    o.amplitude_n / 1e3,
-                    o.amplitude_u_n / 1e3
-                )
-            });
-            println!(
-                "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}  {:7}  {:8}  {line}",
-                w.axle,
-                w.side.as_str(),
-                w.static_n / 1e3,
-                w.peak_n / 1e3,
-                w.dynamic_ratio,
-                w.dynamic_rms_n / 1e3,
-                w.impacts.len(),
-                w.repeat_m.map_or("-".into(), |r| format!("{r:.3}"))
-            );
-        }
+    if let Some(report) = &condition {
+        print_wheels(&wheels, report);
     }
     Ok(())
+}
+
+/// Each wheel's indicators, its flat and its out-of-round line, then what limits them.
+fn print_wheels(wheels: &[WheelForceEstimate], report: &WheelConditionReport) {
+    println!(
+        "wheel  side   static kN  peak kN  ratio  dynamic RMS kN  impacts  repeat m  flat mm  \
+         out of round"
+    );
+    for w in wheels {
+        let flat = w.flat.map_or("-".into(), |f| {
+            if f.beyond_map {
+                format!(">= {:.0}", f.length_mm)
+            } else {
+                format!("{:.1} ± {:.1}", f.length_mm, f.length_u_mm)
+            }
+        });
+        let line = w.out_of_round.map_or("-".into(), |o| {
+            format!(
+                "order {} ({:.3} m, {:.0} Hz) {:.2} ± {:.2} kN",
+                o.order,
+                o.wavelength_m,
+                o.frequency_hz,
+                o.amplitude_n / 1e3,
+                o.amplitude_u_n / 1e3
+            )
+        });
+        println!(
+            "{:5}  {:5}  {:9.2}  {:7.2}  {:5.3}  {:14.2}  {:7}  {:8}  {flat:7}  {line}",
+            w.axle,
+            w.side.as_str(),
+            w.static_n / 1e3,
+            w.peak_n / 1e3,
+            w.dynamic_ratio,
+            w.dynamic_rms_n / 1e3,
+            w.impacts.len(),
+            w.repeat_m.map_or("-".into(), |r| format!("{r:.3}"))
+        );
+    }
+    let flags = report
+        .flags
+        .iter()
+        .cloned()
+        .chain(report.wheels.iter().flat_map(|w| w.flags.iter().cloned()));
+    for flag in flags {
+        println!(
+            "wheel-condition flag: {}",
+            serde_json::to_string(&flag).unwrap_or_default()
+        );
+    }
 }
 
 /// What a station holds before a pass comes at a wheel-condition site: the flat map, and
@@ -268,7 +308,8 @@ fn prepare_wheel_forces(
     a: &EstimateArgs,
 ) -> Result<()> {
     if let Some(path) = &a.flat_map {
-        let map = super::serve::flat_map_at(path, &config.flat_map, &bank.params)?;
+        let keep = super::serve::OtherSettings::Keep;
+        let map = super::serve::flat_map_at(path, &config.flat_map, &bank.params, keep)?;
         bank.flats.set(std::sync::Arc::new(map));
     }
     let cutoff = config.estimator.cutoff_hz;
@@ -280,7 +321,7 @@ fn prepare_wheel_forces(
     wheel_force::assessable(rate, cutoff)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{}: no wheel forces", a.pass.display()))?;
-    wheel_force::prepare(bank, rate, cutoff, &WheelForceSpec::default())
+    wheel_force::prepare(bank, rate, cutoff, &config.wheel_forces)
         .with_context(|| format!("{}: the track's pulse answers", a.pass.display()))
 }
 

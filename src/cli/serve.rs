@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use clap::{Args, ValueEnum};
 
 use crate::estimate::basis::{BankFileError, BasisBank};
@@ -97,24 +97,65 @@ pub fn station_flat_map(config: &StationConfig, data_dir: &Path, bank: &BasisBan
         return Ok(());
     }
     let path = data_dir.join("flat.map");
-    let map = flat_map_at(&path, &config.flat_map, &config.basis)?;
+    let map = flat_map_at(
+        &path,
+        &config.flat_map,
+        &config.basis,
+        OtherSettings::Rebuild,
+    )?;
     bank.flats.set(std::sync::Arc::new(map));
     Ok(())
 }
 
+/// What to do with a whole map at the path that was built for other settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OtherSettings {
+    /// Build the map asked for over it: the station's own data, or a campaign's.
+    Rebuild,
+    /// Refuse, and keep it: a file the user named, perhaps a station's.
+    Keep,
+}
+
 /// The flat map at `path` when it matches `spec` on the bank's track, else built and
-/// written there.
+/// written there (said on the log and on stderr: a build takes some 20 s). A map of other
+/// settings there is rebuilt or kept as `other` says; a damaged one is rebuilt.
 pub fn flat_map_at(
     path: &Path,
     spec: &crate::estimate::flat_map::FlatMapSpec,
     basis: &crate::estimate::basis::BasisParams,
+    other: OtherSettings,
 ) -> Result<crate::estimate::flat_map::FlatMap> {
     use crate::estimate::flat_map::FlatMap;
-    match FlatMap::load(path, spec, &basis.track, &basis.mesh) {
-        Ok(map) => return Ok(map),
-        Err(e) if path.exists() => tracing::warn!("{e}; rebuilding it"),
-        Err(_) => tracing::info!(map = %path.display(), "no flat map yet; building it"),
+    use crate::estimate::EstimateError;
+    if path.is_dir() {
+        bail!("the flat map {} is a directory", path.display());
     }
+    let why = match FlatMap::load(path, spec, &basis.track, &basis.mesh) {
+        Ok(map) => return Ok(map),
+        Err(e @ EstimateError::FlatMapOfOtherSettings { .. }) if other == OtherSettings::Keep => {
+            bail!(
+                "{e}. It is kept: give another path, or remove it to build one for these settings"
+            )
+        }
+        Err(e) if path.exists() => {
+            tracing::warn!("{e}; rebuilding it");
+            format!("{e}; rebuilding it")
+        }
+        Err(_) => {
+            tracing::info!(map = %path.display(), "no flat map yet; building it");
+            format!("no flat map at {} yet; building it", path.display())
+        }
+    };
+    // The command line's tools log nowhere: they say it on stderr.
+    if !tracing::dispatcher::has_been_set() {
+        eprintln!("note: {why} (some 20 s on 2 cores)");
+    }
+    // Where it will be written is tried before the build, not after it.
+    let mut partial = path.as_os_str().to_owned();
+    partial.push(".partial");
+    std::fs::write(&partial, b"")
+        .and_then(|()| std::fs::remove_file(&partial))
+        .with_context(|| format!("cannot write the flat map at {}", path.display()))?;
     let started = std::time::Instant::now();
     let map = FlatMap::build(spec, &basis.track, &basis.mesh)?;
     tracing::info!(

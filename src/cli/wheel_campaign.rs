@@ -11,6 +11,7 @@ use clap::Args;
 use serde::Serialize;
 
 use crate::estimate::basis::BasisBank;
+use crate::estimate::wheel_force;
 use crate::estimate::EstimationConfig;
 use crate::io::plot::{Heatmaps, Panel, Scale};
 use crate::layout::Layout;
@@ -39,13 +40,28 @@ pub struct WheelCampaignArgs {
     #[arg(long)]
     layout: Option<PathBuf>,
     /// Flat lengths, mm (0: round), comma-separated.
-    #[arg(long, value_delimiter = ',', default_value = "0,20,30,40,60,80,100")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "0,20,30,40,60,80,100"
+    )]
     flats: Vec<f64>,
     /// Speeds, m/s.
-    #[arg(long, value_delimiter = ',', default_value = "10,20,30")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "10,20,30"
+    )]
     speeds: Vec<f64>,
     /// Each wagon's payload, t (loaded and empty).
-    #[arg(long, value_delimiter = ',', default_value = "60,0")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        allow_negative_numbers = true,
+        default_value = "60,0"
+    )]
     payloads: Vec<f64>,
     /// Noise seeds: passes per cell.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
@@ -54,11 +70,11 @@ pub struct WheelCampaignArgs {
     #[arg(long, conflicts_with = "seeds")]
     noise_free: bool,
     /// Sample rate and chain cut-off, Hz.
-    #[arg(long, default_value_t = 10_000.0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 10_000.0)]
     rate: f64,
-    #[arg(long, default_value_t = 1500.0)]
+    #[arg(long, allow_negative_numbers = true, default_value_t = 1500.0)]
     cutoff: f64,
-    /// Estimation configuration (TOML; its `[basis]` and `[flat_map]`).
+    /// Estimation configuration (TOML; its `[basis]`, `[flat_map]` and `[wheel_forces]`).
     #[arg(long)]
     config: Option<PathBuf>,
     /// A basis bank covering the layout's points and the speeds; built if absent.
@@ -112,20 +128,14 @@ pub fn run(a: WheelCampaignArgs) -> Result<()> {
         Some(p) => EstimationConfig::load_files(&[p])?,
         None => EstimationConfig::load_files::<&Path>(&[])?,
     };
-    for (name, v) in [
-        ("--speeds", &a.speeds),
-        ("--flats", &a.flats),
-        ("--payloads", &a.payloads),
-    ] {
-        if v.is_empty() || v.iter().any(|x| !x.is_finite() || *x < 0.0) {
-            bail!("{name}: every value must be a non-negative number");
-        }
-    }
-    if a.seeds.is_empty() {
-        bail!("--seeds: give at least one seed");
-    }
+    check_args(&a)?;
     let bank = station_bank(&a, &config, &layout)?;
-    let map = super::serve::flat_map_at(&a.out.join("flat.map"), &config.flat_map, &bank.params)?;
+    let map = super::serve::flat_map_at(
+        &a.out.join("flat.map"),
+        &config.flat_map,
+        &bank.params,
+        super::serve::OtherSettings::Rebuild,
+    )?;
     bank.flats.set(Arc::new(map));
     let spec = WheelCampaignSpec {
         flats_mm: a.flats.clone(),
@@ -136,6 +146,7 @@ pub fn run(a: WheelCampaignArgs) -> Result<()> {
         rate: a.rate,
         cutoff: a.cutoff,
         vehicle: a.vehicle,
+        forces: config.wheel_forces,
     };
     let alarms = AlarmConfig::default();
     let levels = WarningLevels {
@@ -221,6 +232,65 @@ fn cells(spec: &WheelCampaignSpec, passes: &[WheelPass]) -> Vec<CellRow> {
     }
     out
 }
+
+/// The sweep's lists and the site's chain, checked before any pass is run: each list
+/// non-empty, its values of their kind and each given once (a value given twice would run
+/// and count its cells twice), a payload a railway wagon carries, and a chain that shows
+/// an impact ([`wheel_force::assessable`]).
+fn check_args(a: &WheelCampaignArgs) -> Result<()> {
+    for (name, v) in [
+        ("--speeds", &a.speeds),
+        ("--flats", &a.flats),
+        ("--payloads", &a.payloads),
+    ] {
+        if v.is_empty() || v.iter().any(|x| !x.is_finite() || *x < 0.0) {
+            bail!("{name}: every value must be a non-negative number");
+        }
+        if let Some(x) = v
+            .iter()
+            .enumerate()
+            .find_map(|(k, x)| v[..k].contains(x).then_some(x))
+        {
+            bail!("{name}: {x} is given twice (its cells would be run and counted twice)");
+        }
+    }
+    if a.speeds.contains(&0.0) {
+        bail!("--speeds: a train at 0 m/s does not pass the points");
+    }
+    if let Some(t) = a.payloads.iter().find(|&&t| t > MAX_PAYLOAD_T) {
+        bail!("--payloads: {t} t is beyond any wagon's (at most {MAX_PAYLOAD_T} t)");
+    }
+    if a.seeds.is_empty() {
+        bail!("--seeds: give at least one seed");
+    }
+    if let Some(s) = a
+        .seeds
+        .iter()
+        .enumerate()
+        .find_map(|(k, s)| a.seeds[..k].contains(s).then_some(s))
+    {
+        bail!("--seeds: {s} is given twice (it would draw the same noise twice)");
+    }
+    if !(a.rate.is_finite() && a.rate > 0.0) {
+        bail!(
+            "--rate: {} Hz is no sample rate (a positive number)",
+            a.rate
+        );
+    }
+    if !(a.cutoff.is_finite() && a.cutoff > 0.0 && a.cutoff < 0.5 * a.rate) {
+        bail!(
+            "--cutoff: {} Hz must be positive and below half the sample rate ({} Hz)",
+            a.cutoff,
+            0.5 * a.rate
+        );
+    }
+    wheel_force::assessable(a.rate, Some(a.cutoff))
+        .map_err(|why| anyhow::anyhow!("--rate {} --cutoff {}: {why}", a.rate, a.cutoff))
+}
+
+/// The heaviest payload a wagon is run with, t: four axles of 40 t (heavy haul's) less a
+/// tare of about 20 t.
+const MAX_PAYLOAD_T: f64 = 140.0;
 
 /// The detection probability over speed × flat length, a panel per wagon load, as
 /// `detection.svg` and `detection.png`, with the 90 % contour. A grid of one speed or one
@@ -347,6 +417,7 @@ mod tests {
             rate: 10_000.0,
             cutoff: 1500.0,
             vehicle: 2,
+            forces: Default::default(),
         };
         let mut cells = Vec::new();
         for &flat_mm in &spec.flats_mm {

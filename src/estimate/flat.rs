@@ -71,6 +71,8 @@ pub struct FlatFit {
     pub significance: f64,
     /// Whether the wheel's speed or load lay outside the map's grid.
     pub outside_map: bool,
+    /// Whether the length lay at the grid's longest: the flat may be longer.
+    pub at_map_end: bool,
     /// When the contact force peaked, s from the rows' first.
     pub landing_s: f64,
     /// How long the flat faced the rail before it struck, L/V, s.
@@ -469,8 +471,9 @@ impl RailFit<'_> {
             length_m: length,
             length_u_m,
             significance,
+            outside_map: sh.outside,
             // A flat at the grid's longest may be longer: the map cannot tell.
-            outside_map: sh.outside || length >= longest - 1e-4,
+            at_map_end: length >= longest - 1e-4,
             landing_s: first + best.t0,
             facing_s: length / speed,
         };
@@ -525,6 +528,7 @@ mod tests {
             length_u_m: 0.001,
             significance,
             outside_map: false,
+            at_map_end: false,
             landing_s,
             facing_s: 0.0015,
         }

@@ -11,7 +11,8 @@
 //! the map interpolates linearly, the shapes aligned at their peaks, and a flat of
 //! length 0 is no change at all. The map is hashed with everything it depends on (its
 //! grid, the track, the mesh, the reference wagon), so that a station can tell a map that
-//! does not match its configuration.
+//! does not match its configuration, and its contents are summed, so that a file damaged
+//! or edited since (one that still parses) is told too.
 
 use serde::{Deserialize, Serialize};
 
@@ -30,8 +31,9 @@ pub const REFERENCE_WAGON: &str = include_str!("../../config/flat-map-wagon.toml
 /// Gravity, as the model's statics use it, m/s².
 const G: f64 = 9.81;
 /// The cells' form and what they hold (2: the contact force as each sample period's mean,
-/// `model::integrator`); a map of another is rebuilt.
-pub const MAP_VERSION: u32 = 2;
+/// `model::integrator`; 3: the contents summed, [`FlatMap::contents`]); a map of another
+/// is rebuilt.
+pub const MAP_VERSION: u32 = 3;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
 /// ... and this long before the flat first faces the rail, s.
@@ -138,6 +140,26 @@ pub struct FlatMap {
     cells: Vec<Cell>,
     /// FNV-1a hash of everything the map depends on.
     pub hash: u64,
+    /// FNV-1a sum of its static loads and cells, bit for bit (the JSON keeps every f64's
+    /// bits: serde_json's `float_roundtrip`).
+    #[serde(default)]
+    pub contents: u64,
+}
+
+/// The FNV-1a sum of a map's static loads and cells, bit for bit.
+fn contents_sum(statics_n: &[f64], cells: &[Cell]) -> u64 {
+    let mut bytes: Vec<u8> = Vec::new();
+    for v in statics_n {
+        bytes.extend_from_slice(&v.to_bits().to_le_bytes());
+    }
+    for c in cells {
+        bytes.extend_from_slice(&(c.before as u64).to_le_bytes());
+        bytes.extend_from_slice(&(c.dq.len() as u64).to_le_bytes());
+        for v in &c.dq {
+            bytes.extend_from_slice(&v.to_bits().to_le_bytes());
+        }
+    }
+    fnv1a(&bytes)
 }
 
 /// ΔQ of one flat at one speed and load, interpolated from the map.
@@ -274,13 +296,15 @@ impl FlatMap {
                 }
             }
         }
+        let cells: Vec<Cell> = cells
+            .into_iter()
+            .map(|c| c.expect("every cell was run"))
+            .collect();
         Ok(FlatMap {
             spec: spec.clone(),
+            contents: contents_sum(&statics_n, &cells),
             statics_n,
-            cells: cells
-                .into_iter()
-                .map(|c| c.expect("every cell was run"))
-                .collect(),
+            cells,
             hash: map_hash(spec, track, mesh),
         })
     }
@@ -502,14 +526,21 @@ impl FlatMap {
             || map.cells.iter().any(|c| c.before >= c.dq.len())
             || map.cells.iter().flat_map(|c| &c.dq).any(|v| !v.is_finite())
             || map.statics_n.iter().any(|v| !v.is_finite())
+            || map.statics_n.windows(2).any(|w| w[1] <= w[0])
         {
             return Err(fail(
                 "its cells do not match its grid (a damaged file)".into(),
             ));
         }
         if map.hash != map_hash(spec, track, mesh) || &map.spec != spec {
+            return Err(EstimateError::FlatMapOfOtherSettings {
+                path: path.display().to_string(),
+            });
+        }
+        if map.contents != contents_sum(&map.statics_n, &map.cells) {
             return Err(fail(
-                "it was built for another grid, track, reference wagon or map version".into(),
+                "its contents do not match their sum (a file damaged or edited since it was built)"
+                    .into(),
             ));
         }
         Ok(map)
@@ -658,5 +689,35 @@ mod tests {
         }
         .check()
         .is_err_and(|(field, _)| field == "lengths_mm"));
+    }
+
+    #[test]
+    fn a_map_edited_since_it_was_built_is_refused_though_it_parses_and_keeps_its_hash() {
+        let (spec, map) = small();
+        let p = crate::estimate::basis::BasisParams::default();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("flat.map");
+        let edited = |edit: &dyn Fn(&mut serde_json::Value)| {
+            let mut v = serde_json::to_value(&map).unwrap();
+            edit(&mut v);
+            std::fs::write(&path, serde_json::to_vec(&v).unwrap()).unwrap();
+            FlatMap::load(&path, &spec, &p.track, &p.mesh)
+        };
+        assert_eq!(edited(&|_| {}).unwrap(), map);
+        // One sample of ΔQ halved; the cells swapped.
+        let halved = edited(&|v| {
+            let q = &mut v["cells"][0]["dq"][10];
+            *q = (q.as_f64().unwrap() * 0.5).into();
+        });
+        let swapped = edited(&|v| v["cells"].as_array_mut().unwrap().swap(0, 1));
+        for e in [halved.unwrap_err(), swapped.unwrap_err()] {
+            assert!(e.to_string().contains("damaged or edited"), "{e}");
+        }
+        // A map without its sum is refused too.
+        let e = edited(&|v| {
+            v.as_object_mut().unwrap().remove("contents");
+        })
+        .unwrap_err();
+        assert!(e.to_string().contains("damaged or edited"), "{e}");
     }
 }

@@ -106,6 +106,12 @@ pub enum EstimateError {
     Pulse(#[source] crate::model::ModelError),
     #[error("the flat map: {why}")]
     FlatMap { why: String },
+    /// A whole map, but of other settings than those asked for.
+    #[error(
+        "the flat map: {path}: it was built for another grid, track, reference wagon or map \
+         version"
+    )]
+    FlatMapOfOtherSettings { path: String },
 }
 
 /// Estimation method.
@@ -255,17 +261,50 @@ impl EstimationConfig {
         for (text, origin) in layers {
             l = l.text(text, origin)?;
         }
-        l.build()
+        l.build::<EstimationConfig>()?.checked()
     }
 
     /// The files at `paths`, each laid over the ones before, over the embedded default.
     pub fn load_files<P: AsRef<Path>>(paths: &[P]) -> Result<EstimationConfig, ConfigError> {
-        Self::defaults()?.files(paths)?.build()
+        Self::defaults()?
+            .files(paths)?
+            .build::<EstimationConfig>()?
+            .checked()
+    }
+
+    /// The configuration, where its wheel-condition sections keep their own bounds.
+    fn checked(self) -> Result<EstimationConfig, ConfigError> {
+        wheel_sections(&self.wheel_forces, &self.flat_map).map_err(|(key, message)| {
+            ConfigError::Invalid {
+                what: "configuration",
+                key,
+                message,
+            }
+        })?;
+        Ok(self)
     }
 
     fn defaults() -> Result<Layers, ConfigError> {
         Layers::new("configuration").embedded(Self::DEFAULT_TOML, "config/estimator.toml")
     }
+}
+
+/// Whether `[wheel_forces]` and `[flat_map]` keep their own bounds: else the key at fault
+/// (`wheel_forces.smoothing`) and why. A station's configuration and the command line's
+/// both check them here.
+pub fn wheel_sections(
+    wheel_forces: &wheel_force::WheelForceSpec,
+    flat_map: &flat_map::FlatMapSpec,
+) -> Result<(), (String, String)> {
+    wheel_force::check(wheel_forces).map_err(|e| match e {
+        EstimateError::Setting { field, value, why } => {
+            (format!("wheel_forces.{field}"), format!("= {value} {why}"))
+        }
+        other => ("wheel_forces".to_string(), other.to_string()),
+    })?;
+    flat_map
+        .check()
+        .map_err(|(field, why)| (format!("flat_map.{field}"), why))
 }
 
 /// The estimate of one axle.

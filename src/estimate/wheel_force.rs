@@ -170,6 +170,11 @@ pub struct FlatEstimate {
     /// Whether the wheel's speed or static load lay outside the map's grid (its nearest
     /// edge was taken).
     pub outside_map: bool,
+    /// Whether an impact measured the map's longest flat: the flat is at least
+    /// `length_mm` long, the map cannot tell how much longer, and `length_u_mm` is the
+    /// fit's at that end only.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub beyond_map: bool,
 }
 
 impl FlatEstimate {
@@ -204,6 +209,7 @@ impl FlatEstimate {
             length_u_mm: u * 1e3,
             impacts: fits.len(),
             outside_map: fits.iter().any(|f| f.outside_map),
+            beyond_map: fits.iter().any(|f| f.at_map_end),
         })
     }
 }

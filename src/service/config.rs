@@ -229,6 +229,44 @@ impl StationConfig {
         Ok(self)
     }
 
+    /// Whether each wheel alarm's levels can tell a wheel: a dynamic ratio of peak over
+    /// static at 1 or below is met by every wheel, a flat longer than the flat map's
+    /// longest is never measured (such a flat reads as the longest, `beyond_map`), and a
+    /// force history's knots closer than the site's samples are no knots.
+    fn wheel_levels_can_fire(&self) -> Result<(), (&'static str, String)> {
+        let a = &self.alarms;
+        if a.dynamic_ratio_warning <= 1.0 {
+            let why = format!(
+                "= {} is met by every wheel (peak over static)",
+                a.dynamic_ratio_warning
+            );
+            return Err(("alarms.dynamic_ratio_warning", why));
+        }
+        let longest = self.flat_map.lengths_mm.last().copied().unwrap_or(0.0);
+        for (key, level) in [
+            ("alarms.flat_length_warning_mm", a.flat_length_warning_mm),
+            ("alarms.flat_length_alarm_mm", a.flat_length_alarm_mm),
+        ] {
+            if level > longest {
+                let why = format!("= {level} is beyond the flat map's longest flat ({longest} mm)");
+                return Err((key, why));
+            }
+        }
+        let wf = &self.wheel_forces;
+        let rate = self.layout.sample_rate_hz;
+        for (key, spacing) in [
+            ("wheel_forces.knot_spacing_s", wf.knot_spacing_s),
+            ("wheel_forces.spike_knot_spacing_s", wf.spike_knot_spacing_s),
+        ] {
+            if wf.enabled && spacing * rate < 1.0 {
+                let why =
+                    format!("= {spacing} is shorter than the site's sample period (1/{rate} s)");
+                return Err((key, why));
+            }
+        }
+        Ok(())
+    }
+
     fn validate(&self) -> Result<(), ConfigError> {
         let invalid = |key: &str, message: String| ConfigError::Invalid {
             what: WHAT,
@@ -330,20 +368,15 @@ impl StationConfig {
                 ));
             }
         }
-        crate::estimate::wheel_force::check(&self.wheel_forces).map_err(|e| match e {
-            crate::estimate::EstimateError::Setting { field, value, why } => {
-                invalid(&format!("wheel_forces.{field}"), format!("= {value} {why}"))
-            }
-            other => invalid("wheel_forces", other.to_string()),
-        })?;
+        crate::estimate::wheel_sections(&self.wheel_forces, &self.flat_map)
+            .map_err(|(key, why)| invalid(&key, why))?;
         if self.wheel_forces.enabled {
             let (rate, cutoff) = (self.layout.sample_rate_hz, self.estimator.cutoff_hz);
             crate::estimate::wheel_force::assessable(rate, cutoff)
                 .map_err(|why| invalid("wheel_forces.enabled", format!("= true, but {why}")))?;
         }
-        self.flat_map
-            .check()
-            .map_err(|(field, why)| invalid(&format!("flat_map.{field}"), why))?;
+        self.wheel_levels_can_fire()
+            .map_err(|(key, why)| invalid(key, why))?;
         self.drift
             .validate()
             .map_err(|(key, message)| invalid(&key, message))?;
@@ -461,6 +494,23 @@ mod tests {
     }
 
     #[test]
+    fn a_wheel_condition_site_s_knots_are_no_closer_than_its_samples() {
+        let site = include_str!("../../config/wheel-condition.toml");
+        let ok = StationConfig::from_layers(&[(site, "wheel-condition.toml")], env(&[]));
+        assert!(ok.is_ok(), "{ok:?}");
+        let knots = "[wheel_forces]\nspike_knot_spacing_s = 5.0e-5\n";
+        let e = StationConfig::from_layers(
+            &[(site, "wheel-condition.toml"), (knots, "knots.toml")],
+            env(&[]),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("wheel_forces.spike_knot_spacing_s"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn invalid_values_are_named() {
         for (text, key) in [
             ("[estimator]\ncutoff_hz = 600.0\n", "estimator.cutoff_hz"),
@@ -475,6 +525,20 @@ mod tests {
                 "right_key",
             ),
             ("[passes]\nmessage_wait_s = 0.0\n", "passes.message_wait_s"),
+            // Wheel alarms that every wheel, or none, would raise.
+            (
+                "[alarms]\ndynamic_ratio_warning = 0.5\ndynamic_ratio_alarm = 0.8\n",
+                "alarms.dynamic_ratio_warning",
+            ),
+            (
+                "[alarms]\nflat_length_warning_mm = 150.0\nflat_length_alarm_mm = 200.0\n",
+                "alarms.flat_length_warning_mm",
+            ),
+            (
+                "[alarms]\nflat_length_alarm_mm = 120.0\n",
+                "alarms.flat_length_alarm_mm",
+            ),
+            ("[wheel_forces]\nsmoothing = nan\n", "wheel_forces.smoothing"),
         ] {
             let e = StationConfig::from_toml_str(text, "s.toml", env(&[])).unwrap_err();
             assert!(e.to_string().contains(key), "{text}: {e}");

@@ -184,6 +184,9 @@ pub enum Alarm {
         vehicle: Option<usize>,
         length_mm: f64,
         length_u_mm: f64,
+        /// The flat measured the map's longest: it is at least `length_mm` long.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        beyond_map: bool,
         level: Level,
         limit_mm: f64,
     },
@@ -363,13 +366,21 @@ impl std::fmt::Display for Alarm {
                 vehicle,
                 length_mm,
                 length_u_mm,
+                beyond_map,
                 level,
                 limit_mm,
-            } => write!(
-                f,
-                "{level}: axle {axle} {side}{} has a flat of {length_mm:.0} ± {length_u_mm:.0} mm (limit {limit_mm:.0} mm)",
-                in_vehicle(vehicle)
-            ),
+            } => {
+                let length = if *beyond_map {
+                    format!("at least {length_mm:.0} mm (the flat map's longest)")
+                } else {
+                    format!("{length_mm:.0} ± {length_u_mm:.0} mm")
+                };
+                write!(
+                    f,
+                    "{level}: axle {axle} {side}{} has a flat of {length} (limit {limit_mm:.0} mm)",
+                    in_vehicle(vehicle)
+                )
+            }
         }
     }
 }
@@ -429,6 +440,7 @@ impl AlarmConfig {
                     vehicle: at.2,
                     length_mm: f.length_mm,
                     length_u_mm: f.length_u_mm,
+                    beyond_map: f.beyond_map,
                     level,
                     limit_mm,
                 });

@@ -9,7 +9,7 @@ use super::drift::{self, DriftConfig, DriftUpdate, Sensitivities};
 use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
-use super::wheels::{report, WheelConditionReport, WheelFlag};
+use super::wheels::{report, zone_m, WheelConditionReport, WheelFlag};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::{weigh_checked_on, DetectorFault};
 use crate::estimate::fit::estimate_wheel_forces;
@@ -235,16 +235,6 @@ fn wheel_forces<'a>(
         Err(e) => (Vec::new(), Err(e.to_string())),
     };
     WheelFit { wheels, done, on }
-}
-
-/// The zone watched for impacts: the healthy points' span and `margin` either side, m.
-fn zone_m(points: &[f64], margin: f64) -> f64 {
-    let (lo, hi) = points
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| {
-            (l.min(x), h.max(x))
-        });
-    (hi - lo).max(0.0) + 2.0 * margin
 }
 
 /// The result of a pass that could not be weighed at all.

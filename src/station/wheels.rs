@@ -75,6 +75,17 @@ pub enum WheelFlag {
     NotAssessed { reason: String },
 }
 
+/// The zone watched for impacts: the span of the points at `points` (m along the track)
+/// and `margin` either side, m.
+pub fn zone_m(points: &[f64], margin: f64) -> f64 {
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &x| {
+            (l.min(x), h.max(x))
+        });
+    (hi - lo).max(0.0) + 2.0 * margin
+}
+
 /// Samples in a row at a channel's extreme value that make a clipped impact (the health
 /// check's `saturation_samples` flags a channel held far longer).
 pub const CLIPPED_SAMPLES: usize = 3;

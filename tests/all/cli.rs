@@ -568,4 +568,41 @@ fn the_wheel_campaign_finds_the_flat_and_writes_its_tables() {
     assert!((length - 60.0).abs() < 3.0, "{length}");
     let o = args(&["--seeds", "1,2"]);
     assert_fails_naming(&o, &["--noise-free", "--seeds"]);
+    // A value given twice would run and count its cells twice: refused before any pass.
+    let (out_dir, cfg) = (free.to_str().unwrap(), config.to_str().unwrap());
+    let twice = [
+        "wheel-campaign",
+        "--out",
+        out_dir,
+        "--config",
+        cfg,
+        "--flats",
+        "60,60",
+    ];
+    assert_fails_naming(&railwim(&twice), &["--flats", "60", "twice"]);
+    // The map a user names, built for other settings, is kept and refused, not rebuilt
+    // over; and the configuration's [wheel_forces] is checked.
+    let (pass, bank) = pass_and_bank(dir.path());
+    let map = free.join("flat.map");
+    let before = std::fs::read(&map).unwrap();
+    let estimate = |extra: &[&str]| {
+        let mut a = vec![
+            "estimate",
+            &pass,
+            "--bank",
+            &bank,
+            "--cutoff",
+            "20",
+            "--wheel-forces",
+        ];
+        a.extend_from_slice(extra);
+        railwim(&a)
+    };
+    let o = estimate(&["--flat-map", map.to_str().unwrap()]);
+    assert_fails_naming(&o, &["flat.map", "another grid", "kept"]);
+    assert_eq!(std::fs::read(&map).unwrap(), before);
+    let nan = dir.path().join("nan.toml");
+    std::fs::write(&nan, "[wheel_forces]\nknot_spacing_s = nan\n").unwrap();
+    let o = estimate(&["--config", nan.to_str().unwrap()]);
+    assert_fails_naming(&o, &["wheel_forces.knot_spacing_s", "NaN"]);
 }

@@ -530,6 +530,33 @@ fn noise_free_a_flat_is_measured_and_round_wheels_have_none() {
 }
 
 #[test]
+fn a_flat_longer_than_the_map_s_longest_is_reported_as_at_least_that_long() {
+    // The 60 mm flat on a map that stops at 30 mm: the map cannot tell how much longer it
+    // is than its longest, and says so, where it once read "30 ± 2 mm" as any other.
+    let spec = FlatMapSpec {
+        lengths_mm: vec![10.0, 20.0, 30.0],
+        speeds: vec![17.5, 20.0, 22.5],
+        static_loads_kn: vec![70.0, 95.0, 120.0],
+        ..FlatMapSpec::default()
+    };
+    let bank = bank_10_40().clone();
+    let p = &bank.params;
+    bank.flats.set(std::sync::Arc::new(
+        FlatMap::build(&spec, &p.track, &p.mesh).expect("flat map"),
+    ));
+    let (_, wheels) = wheel_forces(&bank, &pass(true).recording);
+    let flat = wheels
+        .iter()
+        .find(|w| (w.axle, w.side) == (10, Side::Left))
+        .and_then(|w| w.flat)
+        .expect("the flat is found");
+    println!("{flat:?}");
+    // (This wagon's wheel load lies off the map's grid: `outside_map` as well.)
+    assert!(flat.beyond_map, "{flat:?}");
+    assert!((flat.length_mm - 30.0).abs() < 0.02, "{flat:?}");
+}
+
+#[test]
 fn noise_free_a_long_flat_s_bogie_neighbour_has_no_flat_and_its_own_force() {
     // The flat wagon loaded, an 80 mm flat on axle 11 left at 20 m/s, noise-free. Through
     // the rail and the bogie, axle 12 left, 1.8 m behind, shows a strike 10.8 ms after

@@ -22,7 +22,8 @@ use super::trajectory::{trajectories, Timing};
 use super::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use super::zero::{legendre_sums, subtract_zero, zero_gram};
 use super::{
-    AxleEstimate, Drift, EstimateError, EstimatorConfig, FitQuality, Flag, Method, PassEstimate,
+    AxleEstimate, Drift, EstimateError, EstimatorConfig, FitQuality, Flag, ImpactMisfit, Method,
+    PassEstimate,
 };
 use crate::model::vehicle::GRAVITY;
 use crate::pass::{PassRecording, TrainMessage};
@@ -574,7 +575,69 @@ fn weigh_and_hammer(
         terms,
         spec,
     );
+    let mut est = est;
+    if let Ok(wheels) = &forces {
+        explain_misfits(&mut est, wheels, signals, up);
+    }
     Ok((est, fits, Some(forces)))
+}
+
+/// Takes out of `est.flags` each local misfit that a wheel's flat explains, into
+/// `est.impact_misfits`: one of the flat's strikes lands within the misfit's window (2 m
+/// of travel, as [`local_misfit`] takes it) and within the pulse answers' reach of its
+/// point. The weighing's static model cannot follow a strike, so the strain there stands
+/// out of its fit; the force history follows it, and the loads stand (a 40 mm flat's
+/// wheel within 1 % of its round twin's). Only a flat's strikes count: a flat is told by
+/// the map's shape at every point that sees it, so a channel's fault is not one.
+pub fn explain_misfits(
+    est: &mut PassEstimate,
+    wheels: &[WheelForceEstimate],
+    signals: &[PointSignal],
+    up: bool,
+) {
+    let Some(first) = (if up { signals.first() } else { signals.last() }) else {
+        return;
+    };
+    let dir = if up { 1.0 } else { -1.0 };
+    let half_s = 1.0 / est.speed_mps.max(f64::MIN_POSITIVE);
+    let strike = |point: &str, time_s: f64| {
+        let x = signals.iter().find(|s| s.point == point)?.position;
+        wheels.iter().filter(|w| w.flat.is_some()).find_map(|w| {
+            w.impacts
+                .iter()
+                .any(|i| {
+                    let at = first.position + dir * i.past_first_point_m;
+                    (i.time_s - time_s).abs() <= half_s
+                        && (at - x).abs() <= super::flat_scan::SCAN_REACH_M
+                })
+                .then_some((w.axle, w.side))
+        })
+    };
+    let mut kept = Vec::with_capacity(est.flags.len());
+    for flag in std::mem::take(&mut est.flags) {
+        let explained = match &flag {
+            Flag::LocalMisfit {
+                point,
+                time_s,
+                residual_rms_ue,
+                ratio,
+                ..
+            } => strike(point, *time_s).map(|(axle, side)| ImpactMisfit {
+                point: point.clone(),
+                time_s: *time_s,
+                residual_rms_ue: *residual_rms_ue,
+                ratio: *ratio,
+                axle,
+                side,
+            }),
+            _ => None,
+        };
+        match explained {
+            Some(m) => est.impact_misfits.push(m),
+            None => kept.push(flag),
+        }
+    }
+    est.flags = kept;
 }
 
 /// Weighs one pass; with `series`, also each channel's rows and fit.
@@ -1099,6 +1162,7 @@ fn weigh(
         position_corrections_m: Vec::new(),
         axle_source: super::AxleSource::Message,
         detector_faults: Vec::new(),
+        impact_misfits: Vec::new(),
     };
     Ok((est, channel_fits))
 }

@@ -549,6 +549,25 @@ pub struct PassEstimate {
     /// strain's axles).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub detector_faults: Vec<detector::DetectorFault>,
+    /// At a wheel-condition site: the local misfits of the weighing that a wheel's flat
+    /// explains, taken out of `flags` (the static model cannot follow a flat's strike;
+    /// the force history does, and the loads stand: [`fit::explain_misfits`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub impact_misfits: Vec<ImpactMisfit>,
+}
+
+/// A local misfit of the weighing (a [`Flag::LocalMisfit`]) that a wheel's flat explains:
+/// one of the flat's strikes lands within the misfit's window, near its point.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct ImpactMisfit {
+    pub point: String,
+    /// s after the first axle's detector passage, as the flag's.
+    pub time_s: f64,
+    pub residual_rms_ue: f64,
+    pub ratio: f64,
+    /// The flat wheel whose strike it is.
+    pub axle: usize,
+    pub side: crate::pass::Side,
 }
 
 /// Where a pass's axle list came from.

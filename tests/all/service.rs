@@ -1665,6 +1665,8 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
     let (r, _) = replay_and_wait(&client, &pass, ReplayOptions::default(), &mut clock).await;
     let wc = r.wheel_condition.as_ref().expect("a wheel condition");
     assert_eq!(wc.wheels.len(), 2 * r.estimate.as_ref().unwrap().axle_count);
+    // A flat's strike is no fault of the weighing: its loads are the station's result.
+    assert_eq!(r.status, PassStatus::Weighed, "{:?}", r.alarms);
     let flat = wc
         .wheels
         .iter()

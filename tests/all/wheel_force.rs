@@ -453,6 +453,38 @@ fn noisy_pass_at(
 }
 
 #[test]
+fn a_flat_s_strike_is_no_local_misfit_of_the_weighing_where_the_force_history_explains_it() {
+    // The demo's flat wagon as the demo runs it (16 m/s, noise seed 4): the weighing's
+    // static model leaves the 60 mm flat's second strike in its residual at m8 (ratio 3.3
+    // against the limit 2.5), which flagged every demo pass of the wagon `unreliable`
+    // though its loads stand. With the force histories the strike is the flat's.
+    let train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    let sim = noisy_pass_at(&train, 16.0, 4);
+    let bank = bank_10_40().clone();
+    bank.flats.set(flat_map());
+    let misfit = |e: &railwim::estimate::PassEstimate| {
+        e.flags
+            .iter()
+            .filter(|f| matches!(f, railwim::estimate::Flag::LocalMisfit { .. }))
+            .count()
+    };
+    let weighed = estimate(&bank, &sim.recording, &config()).expect("weighing");
+    assert_eq!(misfit(&weighed), 1, "{:?}", weighed.flags);
+    let (est, wheels) = wheel_forces(&bank, &sim.recording);
+    assert_eq!(misfit(&est), 0, "{:?}", est.flags);
+    let m = est
+        .impact_misfits
+        .first()
+        .expect("the strike's misfit kept apart");
+    assert_eq!((m.axle, m.side), (11, Side::Left), "{m:?}");
+    let flat = wheels.iter().find(|w| (w.axle, w.side) == (11, Side::Left));
+    assert!(flat.and_then(|w| w.flat).is_some(), "{flat:?}");
+    // The loads are the weighing's either way.
+    assert_eq!(est.axles, weighed.axles);
+}
+
+#[test]
 fn on_the_flat_map_a_flat_has_its_length_and_its_peak_under_noise() {
     // The map's fit at the landings the scan finds. Measured on seeds 1 and 2: 60 mm came
     // out at 61.2 and 60.0 mm, 40 mm at 39.8 and 39.7 mm, 30 mm at 30.0 and 31.9 mm (each

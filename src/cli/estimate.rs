@@ -62,7 +62,8 @@ pub struct EstimateArgs {
     wheel_forces: bool,
     /// With --wheel-forces: the flat map to measure flats on (`[flat_map]` of the
     /// configuration, on its track); built and written there when the file is missing or
-    /// was built for other settings (about 20 s on 2 cores).
+    /// damaged (about 20 s on 2 cores). A map built for other settings is kept and
+    /// refused: give another path, or remove it.
     #[arg(long, requires = "wheel_forces")]
     flat_map: Option<PathBuf>,
 }

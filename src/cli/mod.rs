@@ -184,8 +184,51 @@ pub fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", chain_message(&e));
             ExitCode::FAILURE
         }
+    }
+}
+
+/// An error and its causes on one line, as `{:#}` writes them, but a cause whose text the
+/// line already holds left out: many errors name their source in their own message
+/// ("{file}: MCAP error: {source}") and mark it as their source too.
+fn chain_message(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
+#[cfg(test)]
+mod tests {
+    use super::chain_message;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("p.mcap: MCAP error: {source}")]
+    struct Named {
+        #[source]
+        source: std::io::Error,
+    }
+
+    #[test]
+    fn a_cause_the_message_already_names_is_written_once() {
+        let crc = || std::io::Error::other("Chunk CRC failed");
+        let e = anyhow::Error::new(Named { source: crc() }).context("cannot weigh p.mcap");
+        assert_eq!(
+            chain_message(&e),
+            "cannot weigh p.mcap: p.mcap: MCAP error: Chunk CRC failed"
+        );
+        // A cause the message does not name is kept.
+        let e = anyhow::Error::new(crc()).context("reading p.mcap");
+        assert_eq!(chain_message(&e), "reading p.mcap: Chunk CRC failed");
     }
 }

@@ -145,7 +145,23 @@ fn check_id(id: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-async fn pass(State(s): Station, Path(id): Path<String>) -> Result<Json<PassResult>, ApiError> {
+/// A route that takes no query parameters refuses one, as `/passes` refuses those it
+/// does not know (a misspelt option must not pass for one taken).
+fn no_query(q: &[(String, String)]) -> Result<(), ApiError> {
+    match q.first() {
+        Some((key, _)) => Err(ApiError::bad(format!(
+            "query parameter {key:?} is unknown: this route takes none"
+        ))),
+        None => Ok(()),
+    }
+}
+
+async fn pass(
+    State(s): Station,
+    Path(id): Path<String>,
+    Query(q): Query<Vec<(String, String)>>,
+) -> Result<Json<PassResult>, ApiError> {
+    no_query(&q)?;
     check_id(&id)?;
     let key = id.clone();
     match s.with_store(move |st| st.pass(&key)).await {
@@ -155,7 +171,12 @@ async fn pass(State(s): Station, Path(id): Path<String>) -> Result<Json<PassResu
     }
 }
 
-async fn recording(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn recording(
+    State(s): Station,
+    Path(id): Path<String>,
+    Query(q): Query<Vec<(String, String)>>,
+) -> Result<Response, ApiError> {
+    no_query(&q)?;
     check_id(&id)?;
     let key = id.clone();
     let r = match s.with_store(move |st| st.pass::<PassResult>(&key)).await {
@@ -189,7 +210,12 @@ async fn recording(State(s): Station, Path(id): Path<String>) -> Result<Response
 
 /// `GET /passes/{id}/wheel-forces`: every wheel's force history over the points, as
 /// stored with the result at a wheel-condition site.
-async fn wheel_forces(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn wheel_forces(
+    State(s): Station,
+    Path(id): Path<String>,
+    Query(q): Query<Vec<(String, String)>>,
+) -> Result<Response, ApiError> {
+    no_query(&q)?;
     check_id(&id)?;
     let key = id.clone();
     match s.with_store(move |st| st.wheel_forces(&key)).await {
@@ -207,7 +233,12 @@ async fn wheel_forces(State(s): Station, Path(id): Path<String>) -> Result<Respo
 
 /// `GET /passes/{id}/plot.svg`: the pass drawn when it was weighed (the train diagram and
 /// every channel against its fit), kept beside its recording and expired with it.
-async fn plot(State(s): Station, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn plot(
+    State(s): Station,
+    Path(id): Path<String>,
+    Query(q): Query<Vec<(String, String)>>,
+) -> Result<Response, ApiError> {
+    no_query(&q)?;
     check_id(&id)?;
     let file = crate::station::result::plot_file(&id);
     match tokio::fs::read(s.recordings.join(&file)).await {

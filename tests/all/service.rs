@@ -341,6 +341,12 @@ async fn a_replayed_pass_is_weighed_published_stored_served_and_recorded() {
     assert_eq!(code, 400);
     let (code, _) = station.get_json("/alarms?colour=red").await;
     assert_eq!(code, 400);
+    // A route of one pass takes no parameters: a misspelt option is not taken for one.
+    let (code, e) = station
+        .get_json(&format!("/passes/{id}?wheel_forces=true"))
+        .await;
+    assert_eq!(code, 400, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("wheel_forces"), "{e}");
     let (code, _) = station.get_json("/passes/demo-999/recording").await;
     assert_eq!(code, 404);
 

@@ -208,13 +208,15 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     let condition = a.wheel_forces.then(|| {
         let points: Vec<f64> = pass.channels.iter().map(|c| c.position_m).collect();
         let spec = &config.wheel_forces;
-        wheels::report(
-            &wheels,
-            &est,
-            &pass,
-            wheels::zone_m(&points, spec.margin_m),
-            spec.turn_m,
-        )
+        let zone = wheels::zone_m(&points, spec.margin_m);
+        let mut report = wheels::report(&wheels, &est, &pass, zone, spec.turn_m);
+        if from_strain {
+            // The forces are fitted on the message's axles only.
+            report.flags.push(wheels::WheelFlag::NotAssessed {
+                reason: "weighed on the strain's axles: the recording has no axle message".into(),
+            });
+        }
+        report
     });
     if a.json {
         let out = Output {

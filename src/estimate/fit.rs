@@ -582,13 +582,17 @@ fn weigh_and_hammer(
     Ok((est, fits, Some(forces)))
 }
 
-/// Takes out of `est.flags` each local misfit that a wheel's flat explains, into
-/// `est.impact_misfits`: one of the flat's strikes lands within the misfit's window (2 m
-/// of travel, as [`local_misfit`] takes it) and within the pulse answers' reach of its
-/// point. The weighing's static model cannot follow a strike, so the strain there stands
-/// out of its fit; the force history follows it, and the loads stand (a 40 mm flat's
-/// wheel within 1 % of its round twin's). Only a flat's strikes count: a flat is told by
-/// the map's shape at every point that sees it, so a channel's fault is not one.
+/// The estimate's local misfit where a wheel's flat explains it: every stretch of the
+/// weighing's residual over the limit (`est.misfits`) in whose window (2 m of travel, as
+/// [`local_misfit`] takes it) one of a measured flat's strikes lands, within the pulse
+/// answers' reach of its point. The weighing's static model cannot follow a strike, so
+/// the strain there stands out of its fit; the force history follows it, and the loads
+/// stand (the demo's flat wagon's within 1 % of its round twin's). Where every stretch
+/// over the limit is a flat's, the flag moves to `est.impact_misfits` with the wheel
+/// named; where one is not, the worst of those is the flag (a fault elsewhere in the pass
+/// stays flagged, though the flat's stretch was worse). Only a flat's strikes count: a
+/// flat is told by the map's shape at every point that sees it, so a channel's fault is
+/// not one.
 pub fn explain_misfits(
     est: &mut PassEstimate,
     wheels: &[WheelForceEstimate],
@@ -613,31 +617,40 @@ pub fn explain_misfits(
                 .then_some((w.axle, w.side))
         })
     };
-    let mut kept = Vec::with_capacity(est.flags.len());
-    for flag in std::mem::take(&mut est.flags) {
-        let explained = match &flag {
-            Flag::LocalMisfit {
-                point,
-                time_s,
-                residual_rms_ue,
-                ratio,
-                ..
-            } => strike(point, *time_s).map(|(axle, side)| ImpactMisfit {
-                point: point.clone(),
-                time_s: *time_s,
-                residual_rms_ue: *residual_rms_ue,
-                ratio: *ratio,
-                axle,
-                side,
-            }),
-            _ => None,
-        };
-        match explained {
-            Some(m) => est.impact_misfits.push(m),
-            None => kept.push(flag),
+    let explained = |f: &Flag| match f {
+        Flag::LocalMisfit {
+            point,
+            time_s,
+            residual_rms_ue,
+            ratio,
+            ..
+        } => strike(point, *time_s).map(|(axle, side)| ImpactMisfit {
+            point: point.clone(),
+            time_s: *time_s,
+            residual_rms_ue: *residual_rms_ue,
+            ratio: *ratio,
+            axle,
+            side,
+        }),
+        _ => None,
+    };
+    let Some(k) = est
+        .flags
+        .iter()
+        .position(|f| matches!(f, Flag::LocalMisfit { .. }))
+    else {
+        return;
+    };
+    let Some(worst) = explained(&est.flags[k]) else {
+        return;
+    };
+    est.impact_misfits.push(worst);
+    match est.misfits.iter().find(|f| explained(f).is_none()) {
+        Some(unexplained) => est.flags[k] = unexplained.clone(),
+        None => {
+            est.flags.remove(k);
         }
     }
-    est.flags = kept;
 }
 
 /// Weighs one pass; with `series`, also each channel's rows and fit.
@@ -1112,9 +1125,8 @@ fn weigh(
     }
     // fits[0] is the averaged fit, which keeps its residual series.
     let series = fits[0].residual.as_deref().unwrap_or(&[]);
-    if let Some(m) = local_misfit(&setup, series, msg.speed_mps, config) {
-        flags.push(m);
-    }
+    let misfits = local_misfit(&setup, series, msg.speed_mps, config);
+    flags.extend(misfits.first().cloned());
     for a in &axles {
         if a.wheel_load_n < config.min_wheel_load_n {
             flags.push(Flag::ImplausibleLoad {
@@ -1163,6 +1175,7 @@ fn weigh(
         axle_source: super::AxleSource::Message,
         detector_faults: Vec::new(),
         impact_misfits: Vec::new(),
+        misfits,
     };
     Ok((est, channel_fits))
 }
@@ -1192,16 +1205,17 @@ fn channel_fits(setup: &FitSetup, rails: &[RailFit]) -> Vec<ChannelFit> {
     out
 }
 
-/// The worst stretch of the averaged fit's residual: RMS over windows of 2 m of travel,
-/// against the median window (the noise floor, at least `residual_floor_ue`). A missing
-/// axle, a phantom one or a sensor fault leaves a structured residual in a few windows
-/// that the global residual hides in a long pass.
+/// The stretches of the averaged fit's residual over the limit, the worst first: RMS over
+/// windows of 2 m of travel, against the median window (the noise floor, at least
+/// `residual_floor_ue`). A missing axle, a phantom one or a sensor fault leaves a
+/// structured residual in a few windows that the global residual hides in a long pass.
+/// The worst is the estimate's flag; the others are kept for [`explain_misfits`].
 fn local_misfit(
     setup: &FitSetup,
     series: &[Vec<f64>],
     speed: f64,
     config: &EstimatorConfig,
-) -> Option<Flag> {
+) -> Vec<Flag> {
     let mut windows: Vec<(f64, usize, usize)> = Vec::new(); // (rms, point, centre sample)
     for (p, (r, s)) in series.iter().zip(setup.signals).enumerate() {
         let w = ((2.0 / speed) * s.rate).round().max(8.0) as usize;
@@ -1223,24 +1237,32 @@ fn local_misfit(
         }
     }
     if windows.is_empty() {
-        return None;
+        return Vec::new();
     }
     let mut rms: Vec<f64> = windows.iter().map(|w| w.0).collect();
     let mid = rms.len() / 2;
     let (_, median, _) = rms.select_nth_unstable_by(mid, f64::total_cmp);
     let floor = median.max(config.residual_floor_ue);
-    let worst = windows.iter().max_by(|a, b| a.0.total_cmp(&b.0))?;
-    let ratio = worst.0 / floor;
-    (ratio > config.max_local_residual_ratio).then(|| {
-        let s = &setup.signals[worst.1];
-        Flag::LocalMisfit {
-            point: s.point.clone(),
-            time_s: s.start + worst.2 as f64 / s.rate,
-            residual_rms_ue: worst.0,
-            ratio,
-            limit: config.max_local_residual_ratio,
-        }
-    })
+    let limit = config.max_local_residual_ratio;
+    let mut over: Vec<(usize, &(f64, usize, usize))> = windows
+        .iter()
+        .enumerate()
+        .filter(|(_, w)| w.0 / floor > limit)
+        .collect();
+    // The worst first; of equals, the last (as `max_by` took it).
+    over.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0).then(b.0.cmp(&a.0)));
+    over.into_iter()
+        .map(|(_, &(rms, p, centre))| {
+            let s = &setup.signals[p];
+            Flag::LocalMisfit {
+                point: s.point.clone(),
+                time_s: s.start + centre as f64 / s.rate,
+                residual_rms_ue: rms,
+                ratio: rms / floor,
+                limit,
+            }
+        })
+        .collect()
 }
 
 /// The estimator settings checked, the first bad one named.

@@ -554,6 +554,11 @@ pub struct PassEstimate {
     /// the force history does, and the loads stand: [`fit::explain_misfits`]).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub impact_misfits: Vec<ImpactMisfit>,
+    /// Every stretch of the weighing's residual over the local-misfit limit, the worst
+    /// first (that one is the flag): what [`fit::explain_misfits`] weighs, not published.
+    #[serde(skip)]
+    #[schemars(skip)]
+    pub misfits: Vec<Flag>,
 }
 
 /// A local misfit of the weighing (a [`Flag::LocalMisfit`]) that a wheel's flat explains:

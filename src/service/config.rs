@@ -232,9 +232,13 @@ impl StationConfig {
     /// Whether each wheel alarm's levels can tell a wheel: a dynamic ratio of peak over
     /// static at 1 or below is met by every wheel, a flat longer than the flat map's
     /// longest is never measured (such a flat reads as the longest, `beyond_map`), and a
-    /// force history's knots closer than the site's samples are no knots.
+    /// force history's knots closer than the site's samples are no knots. Checked where the
+    /// wheel forces are fitted.
     fn wheel_levels_can_fire(&self) -> Result<(), (&'static str, String)> {
-        let a = &self.alarms;
+        let (a, wf) = (&self.alarms, &self.wheel_forces);
+        if !wf.enabled {
+            return Ok(());
+        }
         if a.dynamic_ratio_warning <= 1.0 {
             let why = format!(
                 "= {} is met by every wheel (peak over static)",
@@ -247,18 +251,20 @@ impl StationConfig {
             ("alarms.flat_length_warning_mm", a.flat_length_warning_mm),
             ("alarms.flat_length_alarm_mm", a.flat_length_alarm_mm),
         ] {
-            if level > longest {
-                let why = format!("= {level} is beyond the flat map's longest flat ({longest} mm)");
+            if level >= longest {
+                let why = format!(
+                    "= {level} is not below the flat map's longest flat ({longest} mm), as which \
+                     a longer one reads"
+                );
                 return Err((key, why));
             }
         }
-        let wf = &self.wheel_forces;
         let rate = self.layout.sample_rate_hz;
         for (key, spacing) in [
             ("wheel_forces.knot_spacing_s", wf.knot_spacing_s),
             ("wheel_forces.spike_knot_spacing_s", wf.spike_knot_spacing_s),
         ] {
-            if wf.enabled && spacing * rate < 1.0 {
+            if spacing * rate < 1.0 {
                 let why =
                     format!("= {spacing} is shorter than the site's sample period (1/{rate} s)");
                 return Err((key, why));
@@ -494,20 +500,36 @@ mod tests {
     }
 
     #[test]
-    fn a_wheel_condition_site_s_knots_are_no_closer_than_its_samples() {
+    fn a_wheel_condition_site_refuses_alarms_no_wheel_or_every_wheel_raises() {
         let site = include_str!("../../config/wheel-condition.toml");
         let ok = StationConfig::from_layers(&[(site, "wheel-condition.toml")], env(&[]));
         assert!(ok.is_ok(), "{ok:?}");
-        let knots = "[wheel_forces]\nspike_knot_spacing_s = 5.0e-5\n";
-        let e = StationConfig::from_layers(
-            &[(site, "wheel-condition.toml"), (knots, "knots.toml")],
-            env(&[]),
-        )
-        .unwrap_err();
-        assert!(
-            e.to_string().contains("wheel_forces.spike_knot_spacing_s"),
-            "{e}"
-        );
+        for (text, key) in [
+            (
+                "[wheel_forces]\nspike_knot_spacing_s = 5.0e-5\n",
+                "wheel_forces.spike_knot_spacing_s",
+            ),
+            (
+                "[alarms]\ndynamic_ratio_warning = 0.5\ndynamic_ratio_alarm = 0.8\n",
+                "alarms.dynamic_ratio_warning",
+            ),
+            (
+                "[alarms]\nflat_length_warning_mm = 150.0\nflat_length_alarm_mm = 200.0\n",
+                "alarms.flat_length_warning_mm",
+            ),
+            // A flat at the map's longest, 100 mm, is what a longer one reads as.
+            (
+                "[alarms]\nflat_length_alarm_mm = 100.0\n",
+                "alarms.flat_length_alarm_mm",
+            ),
+        ] {
+            let layers = [(site, "wheel-condition.toml"), (text, "site.toml")];
+            let e = StationConfig::from_layers(&layers, env(&[])).unwrap_err();
+            assert!(e.to_string().contains(key), "{text}: {e}");
+        }
+        // Where no wheel force is fitted, no wheel alarm's level is held against it.
+        let plain = "[alarms]\nflat_length_alarm_mm = 120.0\n";
+        assert!(StationConfig::from_toml_str(plain, "plain.toml", env(&[])).is_ok());
     }
 
     #[test]
@@ -525,19 +547,6 @@ mod tests {
                 "right_key",
             ),
             ("[passes]\nmessage_wait_s = 0.0\n", "passes.message_wait_s"),
-            // Wheel alarms that every wheel, or none, would raise.
-            (
-                "[alarms]\ndynamic_ratio_warning = 0.5\ndynamic_ratio_alarm = 0.8\n",
-                "alarms.dynamic_ratio_warning",
-            ),
-            (
-                "[alarms]\nflat_length_warning_mm = 150.0\nflat_length_alarm_mm = 200.0\n",
-                "alarms.flat_length_warning_mm",
-            ),
-            (
-                "[alarms]\nflat_length_alarm_mm = 120.0\n",
-                "alarms.flat_length_alarm_mm",
-            ),
             ("[wheel_forces]\nsmoothing = nan\n", "wheel_forces.smoothing"),
         ] {
             let e = StationConfig::from_toml_str(text, "s.toml", env(&[])).unwrap_err();

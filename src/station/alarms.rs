@@ -425,9 +425,14 @@ impl AlarmConfig {
                     limit,
                 });
             }
+            // A flat beyond the map's longest is longer than any level the map can tell.
             let flat = w.flat.and_then(|f| {
                 Level::of(
-                    f.length_mm,
+                    if f.beyond_map {
+                        f64::INFINITY
+                    } else {
+                        f.length_mm
+                    },
                     self.flat_length_warning_mm,
                     self.flat_length_alarm_mm,
                 )

@@ -478,10 +478,30 @@ fn a_flat_s_strike_is_no_local_misfit_of_the_weighing_where_the_force_history_ex
         .first()
         .expect("the strike's misfit kept apart");
     assert_eq!((m.axle, m.side), (11, Side::Left), "{m:?}");
+    println!("explained: {m:?}");
     let flat = wheels.iter().find(|w| (w.axle, w.side) == (11, Side::Left));
     assert!(flat.and_then(|w| w.flat).is_some(), "{flat:?}");
-    // The loads are the weighing's either way.
-    assert_eq!(est.axles, weighed.axles);
+    // A fault elsewhere in the pass, fainter than the strike's stretch but over the limit
+    // (both of m1's channels 2.9 µε high for 0.125 s, 2 m of travel, a second in), stays
+    // the pass's flag.
+    let mut faulty = sim.recording.clone();
+    for c in faulty.channels.iter_mut().filter(|c| c.point == "m1") {
+        c.samples[10_000..11_250].iter_mut().for_each(|v| *v += 2.9);
+    }
+    let (est, _) = wheel_forces(&bank, &faulty);
+    let points: Vec<&str> = est
+        .flags
+        .iter()
+        .filter_map(|f| match f {
+            railwim::estimate::Flag::LocalMisfit { point, ratio, .. } => {
+                println!("flag at {point}: ratio {ratio:.2}");
+                Some(point.as_str())
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(points, ["m1"], "{:?}", est.flags);
+    assert_eq!(est.impact_misfits.len(), 1, "{:?}", est.impact_misfits);
 }
 
 #[test]

@@ -587,7 +587,7 @@ fn weigh_and_hammer(
 /// [`local_misfit`] takes it) one of a measured flat's strikes lands, within the pulse
 /// answers' reach of its point. The weighing's static model cannot follow a strike, so
 /// the strain there stands out of its fit; the force history follows it, and the loads
-/// stand (the demo's flat wagon's within 1 % of its round twin's). Where every stretch
+/// stand (a wheel with a 40 mm flat at 20 m/s within 1 % of its round twin's). Where every stretch
 /// over the limit is a flat's, the flag moves to `est.impact_misfits` with the wheel
 /// named; where one is not, the worst of those is the flag (a fault elsewhere in the pass
 /// stays flagged, though the flat's stretch was worse). Only a flat's strikes count: a

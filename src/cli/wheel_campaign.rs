@@ -246,11 +246,7 @@ fn check_args(a: &WheelCampaignArgs) -> Result<()> {
         if v.is_empty() || v.iter().any(|x| !x.is_finite() || *x < 0.0) {
             bail!("{name}: every value must be a non-negative number");
         }
-        if let Some(x) = v
-            .iter()
-            .enumerate()
-            .find_map(|(k, x)| v[..k].contains(x).then_some(x))
-        {
+        if let Some(x) = given_twice(v) {
             bail!("{name}: {x} is given twice (its cells would be run and counted twice)");
         }
     }
@@ -263,12 +259,7 @@ fn check_args(a: &WheelCampaignArgs) -> Result<()> {
     if a.seeds.is_empty() {
         bail!("--seeds: give at least one seed");
     }
-    if let Some(s) = a
-        .seeds
-        .iter()
-        .enumerate()
-        .find_map(|(k, s)| a.seeds[..k].contains(s).then_some(s))
-    {
+    if let Some(s) = given_twice(&a.seeds) {
         bail!("--seeds: {s} is given twice (it would draw the same noise twice)");
     }
     if !(a.rate.is_finite() && a.rate > 0.0) {
@@ -286,6 +277,13 @@ fn check_args(a: &WheelCampaignArgs) -> Result<()> {
     }
     wheel_force::assessable(a.rate, Some(a.cutoff))
         .map_err(|why| anyhow::anyhow!("--rate {} --cutoff {}: {why}", a.rate, a.cutoff))
+}
+
+/// The first value of `v` that an earlier one repeats.
+fn given_twice<T: PartialEq>(v: &[T]) -> Option<&T> {
+    v.iter()
+        .enumerate()
+        .find_map(|(k, x)| v[..k].contains(x).then_some(x))
 }
 
 /// The heaviest payload a wagon is run with, t: four axles of 40 t (heavy haul's) less a

@@ -118,14 +118,16 @@ pub enum OtherSettings {
 
 /// The flat map at `path` when it matches `spec` on the bank's track, else built and
 /// written there (said on the log and on stderr: a build takes some 20 s). A map of other
-/// settings there is rebuilt or kept as `other` says; a damaged one is rebuilt.
+/// settings there, or of a later railwim's map version, is rebuilt or kept as `other`
+/// says; a damaged one, or one of an older version (of no use to this railwim or a later
+/// one), is rebuilt.
 pub fn flat_map_at(
     path: &Path,
     spec: &crate::estimate::flat_map::FlatMapSpec,
     basis: &crate::estimate::basis::BasisParams,
     other: OtherSettings,
 ) -> Result<crate::estimate::flat_map::FlatMap> {
-    use crate::estimate::flat_map::FlatMap;
+    use crate::estimate::flat_map::{FlatMap, MAP_VERSION};
     use crate::estimate::EstimateError;
     if path.is_dir() {
         bail!("the flat map {} is a directory", path.display());
@@ -136,6 +138,11 @@ pub fn flat_map_at(
             bail!(
                 "{e}. It is kept: give another path, or remove it to build one for these settings"
             )
+        }
+        Err(e @ EstimateError::FlatMapOfAnotherVersion { version, .. })
+            if version > MAP_VERSION && other == OtherSettings::Keep =>
+        {
+            bail!("{e}. It is kept: give another path, or remove it to build one for this railwim")
         }
         Err(e) if path.exists() => {
             tracing::warn!("{e}; rebuilding it");
@@ -270,5 +277,54 @@ async fn shutdown_signal() {
     #[cfg(not(unix))]
     {
         let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{flat_map_at, OtherSettings};
+    use crate::estimate::basis::BasisParams;
+    use crate::estimate::flat_map::{FlatMapSpec, MAP_VERSION};
+
+    /// A map file's version, rewritten to `version`.
+    fn set_version(path: &std::path::Path, version: u32) {
+        let mut v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+        v["version"] = version.into();
+        std::fs::write(path, serde_json::to_vec(&v).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn a_named_map_of_an_older_version_is_rebuilt_and_one_of_a_later_version_is_kept() {
+        let spec = FlatMapSpec {
+            lengths_mm: vec![40.0, 100.0],
+            speeds: vec![20.0],
+            static_loads_kn: vec![95.0],
+            ..FlatMapSpec::default()
+        };
+        let basis = BasisParams::default();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("flat.map");
+        let built = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap();
+        assert_eq!(built.version, MAP_VERSION);
+        // An older map is of no use to any railwim that would read the path: rebuilt.
+        set_version(&path, MAP_VERSION - 1);
+        let again = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap();
+        assert_eq!(again, built);
+        let on_disk =
+            crate::estimate::flat_map::FlatMap::load(&path, &spec, &basis.track, &basis.mesh);
+        assert_eq!(on_disk.unwrap(), built);
+        // A later railwim's map, named by the user, is kept; the station's own is rebuilt.
+        set_version(&path, MAP_VERSION + 1);
+        let before = std::fs::read(&path).unwrap();
+        let e = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap_err();
+        let e = format!("{e:#}");
+        assert!(
+            e.contains(&format!("map version {}", MAP_VERSION + 1)) && e.contains("kept"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+        let rebuilt = flat_map_at(&path, &spec, &basis, OtherSettings::Rebuild).unwrap();
+        assert_eq!(rebuilt, built);
     }
 }

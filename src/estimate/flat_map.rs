@@ -31,9 +31,9 @@ pub const REFERENCE_WAGON: &str = include_str!("../../config/flat-map-wagon.toml
 /// Gravity, as the model's statics use it, m/s².
 const G: f64 = 9.81;
 /// The cells' form and what they hold (2: the contact force as each sample period's mean,
-/// `model::integrator`; 3: the contents summed, [`FlatMap::contents`]); a map of another
-/// is rebuilt.
-pub const MAP_VERSION: u32 = 3;
+/// `model::integrator`; 3: the contents summed, [`FlatMap::contents`]; 4: the version kept
+/// in the map, [`FlatMap::version`]). A map of an older one is rebuilt.
+pub const MAP_VERSION: u32 = 4;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
 /// ... and this long before the flat first faces the rail, s.
@@ -134,6 +134,9 @@ struct Cell {
 /// The flat map: cells `[(length · speeds + speed) · loads + load]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FlatMap {
+    /// The [`MAP_VERSION`] it was built by (0: before version 4, which first kept it).
+    #[serde(default)]
+    pub version: u32,
     pub spec: FlatMapSpec,
     /// The static wheel load of each load of the grid, as the model gives it, N.
     pub statics_n: Vec<f64>,
@@ -301,6 +304,7 @@ impl FlatMap {
             .map(|c| c.expect("every cell was run"))
             .collect();
         Ok(FlatMap {
+            version: MAP_VERSION,
             spec: spec.clone(),
             contents: contents_sum(&statics_n, &cells),
             statics_n,
@@ -516,6 +520,13 @@ impl FlatMap {
         };
         let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
         let map: FlatMap = serde_json::from_slice(&bytes).map_err(|e| fail(e.to_string()))?;
+        // Before its grid: another version's cells may hold another form.
+        if map.version != MAP_VERSION {
+            return Err(EstimateError::FlatMapOfAnotherVersion {
+                path: path.display().to_string(),
+                version: map.version,
+            });
+        }
         let (nl, nv, np) = (
             map.spec.lengths_mm.len(),
             map.spec.speeds.len(),
@@ -689,6 +700,32 @@ mod tests {
         }
         .check()
         .is_err_and(|(field, _)| field == "lengths_mm"));
+    }
+
+    #[test]
+    fn a_map_of_another_version_is_told_from_one_of_other_settings() {
+        let (spec, map) = small();
+        let p = crate::estimate::basis::BasisParams::default();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("flat.map");
+        let mut v = serde_json::to_value(&map).unwrap();
+        assert_eq!(v["version"], MAP_VERSION);
+        // Built before the version was kept (no field), and by a later railwim.
+        for (version, edit) in [(0, None), (MAP_VERSION + 1, Some(MAP_VERSION + 1))] {
+            match edit {
+                Some(n) => v["version"] = n.into(),
+                None => {
+                    v.as_object_mut().unwrap().remove("version");
+                }
+            }
+            std::fs::write(&path, serde_json::to_vec(&v).unwrap()).unwrap();
+            let e = FlatMap::load(&path, &spec, &p.track, &p.mesh).unwrap_err();
+            assert!(
+                matches!(e, EstimateError::FlatMapOfAnotherVersion { version: n, .. } if n == version),
+                "{e}"
+            );
+            assert!(e.to_string().contains(&format!("version {version}")), "{e}");
+        }
     }
 
     #[test]

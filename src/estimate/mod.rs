@@ -112,6 +112,14 @@ pub enum EstimateError {
          version"
     )]
     FlatMapOfOtherSettings { path: String },
+    /// A map written by another railwim, in another form (version 0: before the version
+    /// was kept in the map).
+    #[error(
+        "the flat map: {path}: it is of map version {version}, and this railwim reads \
+         version {}",
+        flat_map::MAP_VERSION
+    )]
+    FlatMapOfAnotherVersion { path: String, version: u32 },
 }
 
 /// Estimation method.

@@ -233,8 +233,13 @@ impl<'a> Search<'a> {
         let e = g.iter().rposition(|&v| v != 0.0).map_or(a, |k| k + 1);
         let gs = &g[a..e];
         let b = &self.w.rhs.as_slice()[a..e];
-        let ng = self.w.n.view((a, a), (e - a, e - a)) * nalgebra::DVector::from_column_slice(gs);
-        let r = self.w.yy - 2.0 * dot(gs, b) + dot(gs, ng.as_slice());
+        // gᵀN·g, N symmetric: each of its columns' part against g.
+        let n = &self.w.n;
+        let gng: f64 = (a..e)
+            .zip(gs)
+            .map(|(c, &gc)| gc * dot(&n.column(c).as_slice()[a..e], gs))
+            .sum();
+        let r = self.w.yy - 2.0 * dot(gs, b) + gng;
         // z = Uᵀ(b − N g)
         let z = Vector2::new(
             self.ub[0] - dot(&self.nu[0][a..e], gs),

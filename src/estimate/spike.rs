@@ -774,8 +774,9 @@ pub(super) fn misfit(
                 for (j, rows) in knot_intervals(seg.first..seg.end().min(r.len()), m) {
                     let (a, c) = (knot(j).unwrap_or(0.0), knot(j + 1).unwrap_or(0.0));
                     let values = &seg.values[rows.start - seg.first..rows.end - seg.first];
+                    // Row b's share of knot j + 1, (b − j·m) / m.
                     for ((b, x), v) in rows.clone().zip(&mut r[rows]).zip(values) {
-                        let f = (b % m) as f64 / m as f64;
+                        let f = (b - j * m) as f64 / m as f64;
                         *x -= v * ((1.0 - f) * a + f * c);
                     }
                 }

@@ -1160,9 +1160,9 @@ fn gram(cols: &Columns, knots: &Knots, m: usize, rows: &[usize], first: usize) -
                 let (lo, hi) = (r1.start.max(r2.start), r1.end.min(r2.end));
                 for (j, rows) in knot_intervals(lo..hi, m) {
                     let mut sum = [0.0; 3];
-                    for b in rows {
+                    // Row b's weights are w[b − j·m] (an interval's rows are within one).
+                    for (b, &(w0, w1)) in rows.clone().zip(&w[rows.start - j * m..]) {
                         let c = si.values[b - si.first] * s2.values[b - s2.first];
-                        let (w0, w1) = w[b % m];
                         sum[0] += w0 * w0 * c;
                         sum[1] += w0 * w1 * c;
                         sum[2] += w1 * w1 * c;
@@ -1197,9 +1197,8 @@ fn projection(cols: &Columns, residual: &[Vec<f64>], knots: &Knots, m: usize) ->
             // A knot interval's rows at once: each is shared by knots j and j + 1.
             for (j, rows) in knot_intervals(rows, m) {
                 let mut sum = [0.0; 2];
-                for b in rows {
+                for (b, &(w0, w1)) in rows.clone().zip(&w[rows.start - j * m..]) {
                     let x = s.values[b - s.first] * res[b];
-                    let (w0, w1) = w[b % m];
                     sum[0] += w0 * x;
                     sum[1] += w1 * x;
                 }

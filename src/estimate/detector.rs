@@ -21,7 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use super::axles::{detect, weigh_from_strain, DetectedAxles, StrainWeighing};
 use super::basis::BasisBank;
-use super::fit::{estimate_with_fits_and_forces, Weighed, WheelForces};
+use super::fit::{
+    estimate_wheel_forces, estimate_with_fits_and_forces, explain_misfits, Weighed, WheelForces,
+};
 use super::trajectory::{trajectories, Timing};
 use super::wheel_force::WheelForceSpec;
 use super::{ChannelFit, EstimateError, EstimatorConfig, PassEstimate};
@@ -215,9 +217,8 @@ pub struct Checked {
     pub fits: Vec<ChannelFit>,
     /// The axles it was weighed on, as a message: the pass's own, or the strain's.
     pub train: TrainMessage,
-    /// Every wheel's force history where asked and fitted on the same weighing: on the
-    /// pass's own message. None where the strain's axles were weighed (fit them on
-    /// `train`).
+    /// Every wheel's force history where asked, on the axles of `train` (None where not
+    /// asked).
     pub wheels: Option<WheelForces>,
 }
 
@@ -238,23 +239,31 @@ pub fn weigh_checked_on(
     };
     let own = || estimate_with_fits_and_forces(bank, pass, config, forces);
     if pass.train.axle_distances_m.is_empty() {
-        let (estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
+        let (mut estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
+        let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
         return Ok(Checked {
             estimate,
             fits,
             train: found.message,
-            wheels: None,
+            wheels,
         });
     }
     if !config.detector.enabled {
         return own().map(on_pass);
     }
+    // The detection and the weighing on the message at once, sharing the cores: where
+    // the message agrees with the strain (nearly every pass), its weighing stands. Where
+    // it does not, that weighing (and its wheels' forces) was made for nothing.
+    let (found, weighed) = rayon::join(
+        || detect(bank, pass, config.cutoff_hz, &config.detection),
+        own,
+    );
     // A strain the detection cannot read (a quiet or short window): the message stands.
-    let Ok(found) = detect(bank, pass, config.cutoff_hz, &config.detection) else {
-        return own().map(on_pass);
+    let Ok(found) = found else {
+        return weighed.map(on_pass);
     };
     if compare(&pass.train, &found, &config.detector)?.is_empty() {
-        return own().map(on_pass);
+        return weighed.map(on_pass);
     }
     // Peaks the message does not have may be side lobes of heavy axles: the fit on the
     // strain's axles, which drops the loadless, has the last word.
@@ -262,12 +271,11 @@ pub fn weigh_checked_on(
     let mut faults = compare(&pass.train, &weighing.found, &config.detector)?;
     // A message axle the strain's peaks lack may be a light axle the filter missed: the
     // fit on the message has the last word, and an axle that carries load is no phantom.
-    let mut on_message = None;
-    if faults
+    let weighed = if faults
         .iter()
         .any(|f| matches!(f, DetectorFault::PhantomAxle { .. }))
     {
-        let weighed = own()?;
+        let weighed = weighed?;
         faults.retain(|f| match f {
             DetectorFault::PhantomAxle { axle } => weighed
                 .0
@@ -276,20 +284,43 @@ pub fn weigh_checked_on(
                 .is_none_or(|a| a.wheel_load_n < config.min_wheel_load_n),
             _ => true,
         });
-        on_message = Some(weighed);
-    }
+        Ok(weighed)
+    } else {
+        weighed
+    };
     if faults.is_empty() {
-        return match on_message {
-            Some(weighed) => Ok(on_pass(weighed)),
-            None => own().map(on_pass),
-        };
+        return weighed.map(on_pass);
     }
     let (mut estimate, fits, found) = weighing.finish(bank, pass)?;
     estimate.detector_faults = faults;
+    let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
     Ok(Checked {
         estimate,
         fits,
         train: found.message,
-        wheels: None,
+        wheels,
     })
+}
+
+/// Every wheel's force history on the strain's axles `found` (the pass weighed on them
+/// as its message, on every sample: the strain's weighing keeps no such columns), and a
+/// flat's strike in `estimate`'s local misfit told as on a message
+/// ([`super::fit::explain_misfits`]).
+fn on_the_strain(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    spec: &WheelForceSpec,
+    found: &DetectedAxles,
+    estimate: &mut PassEstimate,
+) -> WheelForces {
+    let on = PassRecording {
+        train: found.message.clone(),
+        ..pass.clone()
+    };
+    let (_, wheels) = estimate_wheel_forces(bank, &on, config, spec)?;
+    let signals = super::assembly::point_signals(bank, &on)?;
+    let up = on.train.direction == crate::pass::Direction::Up;
+    explain_misfits(estimate, &wheels, &signals, up);
+    Ok(wheels)
 }

@@ -12,7 +12,6 @@ use super::result::{recording_file, PassResult, PassStatus};
 use super::wheels::{report, zone_m, WheelConditionReport, WheelFlag};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::{weigh_checked_on, DetectorFault};
-use crate::estimate::fit::estimate_wheel_forces;
 use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use crate::estimate::{ChannelFit, EstimatorConfig};
 use crate::layout::LayoutSection;
@@ -103,7 +102,7 @@ pub fn weigh_pass(
                 let e = c.estimate;
                 fits = c.fits;
                 if config.wheel_forces.enabled {
-                    let fit = wheel_forces(config, bank, &rec, c.train, c.wheels);
+                    let fit = wheel_forces(&rec, c.train, c.wheels);
                     let zone = zone_m(&healthy, config.wheel_forces.margin_m);
                     let turn = config.wheel_forces.turn_m;
                     let mut report = report(&fit.wheels, &e, &fit.on, zone, turn);
@@ -210,11 +209,8 @@ struct WheelFit<'a> {
 }
 
 /// Every wheel's force history on the healthy points of `rec` and the axles the pass was
-/// weighed on (`train`): `fitted` where the weighing fitted them, else fitted on `train`
-/// (the strain's axles), weighing the pass again.
+/// weighed on (`train`), as the weighing `fitted` them.
 fn wheel_forces<'a>(
-    config: &Weighing,
-    bank: &BasisBank,
     rec: &'a PassRecording,
     train: crate::pass::TrainMessage,
     fitted: Option<crate::estimate::fit::WheelForces>,
@@ -227,12 +223,13 @@ fn wheel_forces<'a>(
             ..rec.clone()
         })
     };
-    let fitted = fitted.unwrap_or_else(|| {
-        estimate_wheel_forces(bank, &on, config.estimator, config.wheel_forces).map(|(_, w)| w)
-    });
     let (wheels, done) = match fitted {
-        Ok(w) => (w, Ok(())),
-        Err(e) => (Vec::new(), Err(e.to_string())),
+        Some(Ok(w)) => (w, Ok(())),
+        Some(Err(e)) => (Vec::new(), Err(e.to_string())),
+        None => (
+            Vec::new(),
+            Err("the wheel forces were not fitted".to_string()),
+        ),
     };
     WheelFit { wheels, done, on }
 }

@@ -502,6 +502,38 @@ fn a_flat_s_strike_is_no_local_misfit_of_the_weighing_where_the_force_history_ex
         .collect();
     assert_eq!(points, ["m1"], "{:?}", est.flags);
     assert_eq!(est.impact_misfits.len(), 1, "{:?}", est.impact_misfits);
+    // A message without the last axle: the strain's twelve are weighed, their forces
+    // fitted on them, and the strike is the flat's there too.
+    let mut short = sim.recording.clone();
+    short.train.axle_distances_m.pop();
+    if let Some(v) = &mut short.train.axle_times_ns {
+        v.pop();
+    }
+    if let Some(v) = &mut short.train.axle_speeds_mps {
+        v.pop();
+    }
+    let spec = WheelForceSpec::default();
+    let c = railwim::estimate::detector::weigh_checked_on(&bank, &short, &config(), Some(&spec))
+        .expect("weighed on the strain's axles");
+    assert_eq!(c.train.axle_distances_m.len(), 12);
+    assert!(
+        c.estimate.detector_faults.iter().any(|f| matches!(
+            f,
+            railwim::estimate::detector::DetectorFault::MissingAxle { axle: 12, .. }
+        )),
+        "{:?}",
+        c.estimate.detector_faults
+    );
+    assert_eq!(misfit(&c.estimate), 0, "{:?}", c.estimate.flags);
+    let m = c
+        .estimate
+        .impact_misfits
+        .first()
+        .expect("the strike's misfit");
+    assert_eq!((m.axle, m.side), (11, Side::Left), "{m:?}");
+    let wheels = c.wheels.expect("asked").expect("fitted");
+    let flat = wheels.iter().find(|w| (w.axle, w.side) == (11, Side::Left));
+    assert!(flat.and_then(|w| w.flat).is_some(), "{flat:?}");
 }
 
 #[test]

@@ -24,6 +24,7 @@
 use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
 
+use super::assembly::dot;
 use super::flat_map::{FlatMap, ImpactShape, AFTER_S, LEAD_S};
 use super::spike::{RailFit, Spike, Window};
 use super::trajectory::AxleTrajectory;
@@ -375,10 +376,6 @@ fn mat_vec(w: &Window, x: &[f64]) -> Vec<f64> {
     (&w.n * nalgebra::DVector::from_column_slice(x))
         .as_slice()
         .to_vec()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 impl RailFit<'_> {

@@ -25,7 +25,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::assembly::{block_columns, knot_intervals, point_signals, Columns, Rail, Segment};
+use super::assembly::{block_columns, dot, knot_intervals, point_signals, Columns, Rail, Segment};
 use super::basis::BasisBank;
 use super::flat::{TURN_MAX_M, TURN_MIN_M};
 use super::out_of_round::{Line, OutOfRound};
@@ -954,10 +954,6 @@ pub(super) fn chain_at(
 }
 /// The residual the smoothing may leave, over the noise's expected rows × σ².
 const DISCREPANCY: f64 = 1.0;
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
 
 /// The settings' own bounds: positive, finite, knots no coarser than [`MAX_KNOT_S`] (a
 /// coarser history cannot show an impact, and an impact's refit over its knots would

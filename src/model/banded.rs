@@ -115,26 +115,37 @@ impl SymBand {
         }
     }
 
-    /// Banded Cholesky A = L·Lᵀ.
+    /// Banded Cholesky A = L·Lᵀ, right-looking: each column of L, once its pivot is
+    /// known, is taken from the rows below it within the band, each row's run a contiguous
+    /// update (no chain of dependent operations as long as the band). Every entry gets
+    /// the same operations in the same order as in the row-by-row (left-looking) form:
+    /// its products less in the order of their column, then the pivot's division.
     pub fn cholesky(&self) -> Result<BandCholesky, BandError> {
         let (n, kd) = (self.n, self.kd);
         let w = kd + 1;
         let mut l = self.data.clone();
-        for i in 0..n {
-            let lo = i.saturating_sub(kd);
-            for j in lo..=i {
-                let lo_j = j.saturating_sub(kd);
-                let mut s = l[i * w + kd - (i - j)];
-                for k in lo.max(lo_j)..j {
-                    s -= l[i * w + kd - (i - k)] * l[j * w + kd - (j - k)];
-                }
-                if i == j {
-                    if s <= 0.0 || !s.is_finite() {
-                        return Err(BandError::NotPositiveDefinite { row: i, pivot: s });
-                    }
-                    l[i * w + kd] = s.sqrt();
-                } else {
-                    l[i * w + kd - (i - j)] = s / l[j * w + kd];
+        let mut col = vec![0.0; kd];
+        for j in 0..n {
+            let pivot = l[j * w + kd];
+            if pivot <= 0.0 || !pivot.is_finite() {
+                return Err(BandError::NotPositiveDefinite { row: j, pivot });
+            }
+            let ljj = pivot.sqrt();
+            l[j * w + kd] = ljj;
+            // Column j below the diagonal, rows j + 1 ..= j + m: entry (i, j) of the strip.
+            let m = kd.min(n - 1 - j);
+            for (t, c) in col[..m].iter_mut().enumerate() {
+                let at = (j + 1 + t) * w + kd - (t + 1);
+                l[at] /= ljj;
+                *c = l[at];
+            }
+            // Row i's entries in columns j + 1 ..= i, less L(i, j)·L(k, j).
+            for t in 0..m {
+                let i = j + 1 + t;
+                let lij = col[t];
+                let run = &mut l[i * w + kd - t..=i * w + kd];
+                for (a, &c) in run.iter_mut().zip(&col[..=t]) {
+                    *a -= lij * c;
                 }
             }
         }
@@ -320,15 +331,15 @@ impl BandCholesky {
         let l = &self.l;
         let d = &self.inv_diag;
         let hi = hi.min(self.n);
-        // Forward: L·y = b. Row i of L holds L[i][i−kd..=i].
-        for i in first..hi {
-            let row = &l[i * w..i * w + kd];
-            let lo_i = i.saturating_sub(kd).max(first);
-            let mut s = b[i];
-            for j in lo_i..i {
-                s -= row[kd - (i - j)] * b[j];
+        // Forward: L·y = b, by columns: y[j] once its row's products are in, then taken
+        // from the rows below it (the same operations in the same order as row by row,
+        // without a chain as long as the band).
+        for j in first..hi {
+            let yj = b[j] * d[j];
+            b[j] = yj;
+            for i in j + 1..(j + 1 + kd).min(hi) {
+                b[i] -= l[i * w + kd - (i - j)] * yj;
             }
-            b[i] = s * d[i];
         }
         // Backward: Lᵀ·x = y, column i of Lᵀ below the diagonal is row entries of L.
         for i in (lo..hi).rev() {
@@ -425,16 +436,23 @@ mod tests {
 
     #[test]
     fn windowed_solve_matches_full_solve_near_the_load() {
+        // The rail's band, and a wide one (its own loops: dot products and column updates),
+        // whose influence reaches further: a window as many bands wide.
         let n = 400;
-        let a = test_matrix(n, 3);
-        let f = a.cholesky().unwrap();
-        let mut full = vec![0.0; n];
-        full[200] = 1.0;
-        let mut win = full.clone();
-        f.solve_in_place(&mut full);
-        f.solve_window(&mut win, 200, 120, 280);
-        for i in 150..250 {
-            assert!((full[i] - win[i]).abs() < 1e-14, "row {i}");
+        for (kd, (lo, hi)) in [(3, (120, 280)), (11, (40, 360))] {
+            let mut a = test_matrix(n, kd);
+            for i in 0..n {
+                a.add(i, i, 2.0 * (kd / 4) as f64);
+            }
+            let f = a.cholesky().unwrap();
+            let mut full = vec![0.0; n];
+            full[200] = 1.0;
+            let mut win = full.clone();
+            f.solve_in_place(&mut full);
+            f.solve_window(&mut win, 200, lo, hi);
+            for i in 150..250 {
+                assert!((full[i] - win[i]).abs() < 1e-14, "kd {kd}, row {i}");
+            }
         }
     }
 

@@ -136,7 +136,9 @@ pub fn report(
 }
 
 /// The channels clipped at a wheel's impacts: of the rail the wheel runs on, at the
-/// point nearest it, over the 2 ms about the impact.
+/// point nearest it, from 1 ms before the impact to [`STRIKE_STRAIN_S`] after it (the
+/// strike's strain peaks after its force: on the demo's flat wagon 2.3 ms after, right
+/// over m8).
 fn clipped(w: &WheelForceEstimate, rec: &PassRecording) -> Vec<WheelFlag> {
     let mut out: Vec<WheelFlag> = Vec::new();
     let t0 = rec.train.first_axle_time_ns as i128;
@@ -167,13 +169,14 @@ fn clipped(w: &WheelForceEstimate, rec: &PassRecording) -> Vec<WheelFlag> {
         };
         let t = t0 + (imp.time_s * 1e9) as i128 - ch.start_ns as i128;
         let k = (t as f64 * 1e-9 * ch.sample_rate_hz).round();
-        let half = (1e-3 * ch.sample_rate_hz).ceil() as usize;
+        let before = (1e-3 * ch.sample_rate_hz).ceil() as usize;
+        let after = (STRIKE_STRAIN_S * ch.sample_rate_hz).ceil() as usize;
         if k < 0.0 {
             continue;
         }
         let k = k as usize;
-        let window = &ch.samples
-            [k.saturating_sub(half).min(ch.samples.len())..(k + half + 1).min(ch.samples.len())];
+        let n = ch.samples.len();
+        let window = &ch.samples[k.saturating_sub(before).min(n)..(k + after + 1).min(n)];
         if held_at_extreme(window, &ch.samples) {
             let flag = WheelFlag::ImpactSaturated {
                 point: ch.point.clone(),
@@ -230,6 +233,10 @@ fn held_at_extreme(window: &[f64], all: &[f64]) -> bool {
 
 /// A clipped run's entry and exit steps are at least this many of the channel's counts.
 pub const STEEP_COUNTS: f64 = 5.0;
+/// A strike's strain is looked at for clipping this long after its force, s: the pulse
+/// answers' length at the wheel-condition site ([`crate::estimate::flat_scan::SCAN_ANSWER_S`],
+/// 99 % of their energy).
+pub const STRIKE_STRAIN_S: f64 = crate::estimate::flat_scan::SCAN_ANSWER_S;
 
 #[cfg(test)]
 mod tests {

@@ -833,3 +833,120 @@ fn an_out_of_round_wheel_has_its_order_wavelength_and_amplitude_and_round_ones_n
         assert_eq!(found, 1, "seed {seed:?}: the polygonal wheel's line");
     }
 }
+
+/// The channel of `rec` nearest impact `imp` of a wheel on rail `rail` (the train running
+/// up), and the sample nearest it in time.
+fn at_impact(
+    rec: &PassRecording,
+    rail: Side,
+    imp: &railwim::estimate::wheel_force::Impact,
+) -> (usize, usize) {
+    let first = rec
+        .channels
+        .iter()
+        .map(|c| c.position_m)
+        .fold(f64::INFINITY, f64::min);
+    let at = first + imp.past_first_point_m;
+    let (c, ch) = rec
+        .channels
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.side == rail)
+        .min_by(|a, b| {
+            (a.1.position_m - at)
+                .abs()
+                .total_cmp(&(b.1.position_m - at).abs())
+        })
+        .unwrap();
+    let t = rec.train.first_axle_time_ns as f64 + imp.time_s * 1e9 - ch.start_ns as f64;
+    (c, (t * 1e-9 * ch.sample_rate_hz).round() as usize)
+}
+
+#[test]
+fn an_impact_clipped_by_its_amplifier_is_flagged_and_the_same_pass_unclipped_is_not() {
+    // The demo's flat wagon (16 m/s, noise seed 4) with a 100 mm flat 20° on, whose
+    // second strike lands over m8 (64.53 m): its strain there, 3 ms after the force's
+    // peak, some 390–404 µε, passes every other wheel's at m8 (the locomotive's 254 µε).
+    // m8 held halfway between, as an amplifier at the end of its range holds it: the
+    // station's report names m8, left; the same pass unclipped has no such flag.
+    use railwim::station::wheels::{report, zone_m, WheelFlag, STRIKE_STRAIN_S};
+    let mut train =
+        railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
+    let flat = &mut train.vehicles[2].defects[0].flats[0];
+    (flat.length_m, flat.angle_deg) = (0.1, flat.angle_deg - 20.0);
+    let sim = noisy_pass_at(&train, 16.0, 4);
+    assert_eq!(sim.recording.train.direction, railwim::pass::Direction::Up);
+    let bank = bank_10_40().clone();
+    bank.flats.set(flat_map());
+    let spec = WheelForceSpec::default();
+    let points: Vec<f64> = layout("wheel-condition")
+        .points
+        .iter()
+        .map(|p| p.position)
+        .collect();
+    let zone = zone_m(&points, spec.margin_m);
+    let saturated = |rec: &PassRecording| {
+        let (est, wheels) = wheel_forces(&bank, rec);
+        let r = report(&wheels, &est, rec, zone, spec.turn_m);
+        // Each wheel's flags: (axle, side, point, rail) of a clipped impact.
+        let flags: Vec<(usize, Side, String, Side)> = r
+            .wheels
+            .iter()
+            .flat_map(|w| {
+                w.flags.iter().filter_map(|f| match f {
+                    WheelFlag::ImpactSaturated { point, rail } => {
+                        Some((w.axle, w.side, point.clone(), *rail))
+                    }
+                    _ => None,
+                })
+            })
+            .collect();
+        (flags, wheels)
+    };
+    let (none, wheels) = saturated(&sim.recording);
+    assert!(none.is_empty(), "{none:?}");
+    let flat = wheels
+        .iter()
+        .find(|w| (w.axle, w.side) == (11, Side::Left))
+        .unwrap();
+    let strike = flat.impacts.last().expect("the flat's impacts");
+    let (c, k) = at_impact(&sim.recording, Side::Left, strike);
+    let mut clipped = sim.recording.clone();
+    let rate = clipped.channels[c].sample_rate_hz;
+    let samples = &mut clipped.channels[c].samples;
+    // The strike's extreme where the report looks, against the channel's own elsewhere.
+    let near = k - (1e-3 * rate).ceil() as usize..k + (STRIKE_STRAIN_S * rate).ceil() as usize + 1;
+    let peak = samples[near.clone()]
+        .iter()
+        .copied()
+        .max_by(|a, b| a.abs().total_cmp(&b.abs()))
+        .unwrap();
+    // The amplifier's range halfway between the channel's extreme elsewhere (the other
+    // wheels' static strain) and the strike's.
+    let elsewhere = samples
+        .iter()
+        .enumerate()
+        .filter(|(j, _)| !near.contains(j))
+        .map(|(_, &v)| v * peak.signum())
+        .fold(f64::NEG_INFINITY, f64::max);
+    assert!(
+        peak.abs() > elsewhere,
+        "the strike ({peak:.1} µε) is the channel's extreme ({elsewhere:.1} elsewhere)"
+    );
+    let cap = 0.5 * (peak + elsewhere * peak.signum());
+    let beyond = |v: f64| if cap > 0.0 { v > cap } else { v < cap };
+    let held = samples.iter().filter(|&&v| beyond(v)).count();
+    assert!(held >= 3, "{held} samples beyond {cap:.1} µε");
+    samples
+        .iter_mut()
+        .for_each(|v| *v = if cap > 0.0 { v.min(cap) } else { v.max(cap) });
+    println!("channel {c} held at {cap:.1} µε for {held} samples");
+    let (flags, _) = saturated(&clipped);
+    let ch = &clipped.channels[c];
+    assert_eq!(ch.point, "m8");
+    assert_eq!(
+        flags,
+        [(11, Side::Left, ch.point.clone(), Side::Left)],
+        "{flags:?}"
+    );
+}

@@ -140,7 +140,7 @@ pub fn flat_map_at(
             )
         }
         Err(e @ EstimateError::FlatMapOfAnotherVersion { version, .. })
-            if version > MAP_VERSION && other == OtherSettings::Keep =>
+            if version > u64::from(MAP_VERSION) && other == OtherSettings::Keep =>
         {
             bail!("{e}. It is kept: give another path, or remove it to build one for this railwim")
         }
@@ -286,11 +286,16 @@ mod tests {
     use crate::estimate::basis::BasisParams;
     use crate::estimate::flat_map::{FlatMapSpec, MAP_VERSION};
 
-    /// A map file's version, rewritten to `version`.
-    fn set_version(path: &std::path::Path, version: u32) {
+    /// A map file rewritten as of `version`: its hash another (the version is hashed), and a
+    /// later one's spec with a field this railwim does not know.
+    fn set_version(path: &std::path::Path, version: u64) {
         let mut v: serde_json::Value =
             serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
         v["version"] = version.into();
+        v["hash"] = 1.into();
+        if version > u64::from(MAP_VERSION) {
+            v["spec"]["wheel_gauges"] = 2.into();
+        }
         std::fs::write(path, serde_json::to_vec(&v).unwrap()).unwrap();
     }
 
@@ -308,22 +313,24 @@ mod tests {
         let built = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap();
         assert_eq!(built.version, MAP_VERSION);
         // An older map is of no use to any railwim that would read the path: rebuilt.
-        set_version(&path, MAP_VERSION - 1);
+        set_version(&path, u64::from(MAP_VERSION) - 1);
         let again = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap();
         assert_eq!(again, built);
         let on_disk =
             crate::estimate::flat_map::FlatMap::load(&path, &spec, &basis.track, &basis.mesh);
         assert_eq!(on_disk.unwrap(), built);
         // A later railwim's map, named by the user, is kept; the station's own is rebuilt.
-        set_version(&path, MAP_VERSION + 1);
-        let before = std::fs::read(&path).unwrap();
-        let e = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap_err();
-        let e = format!("{e:#}");
-        assert!(
-            e.contains(&format!("map version {}", MAP_VERSION + 1)) && e.contains("kept"),
-            "{e}"
-        );
-        assert_eq!(std::fs::read(&path).unwrap(), before);
+        for later in [u64::from(MAP_VERSION) + 1, 1 << 40] {
+            set_version(&path, later);
+            let before = std::fs::read(&path).unwrap();
+            let e = flat_map_at(&path, &spec, &basis, OtherSettings::Keep).unwrap_err();
+            let e = format!("{e:#}");
+            assert!(
+                e.contains(&format!("map version {later}")) && e.contains("kept"),
+                "{e}"
+            );
+            assert_eq!(std::fs::read(&path).unwrap(), before);
+        }
         let rebuilt = flat_map_at(&path, &spec, &basis, OtherSettings::Rebuild).unwrap();
         assert_eq!(rebuilt, built);
     }

@@ -223,7 +223,7 @@ pub struct Checked {
 }
 
 /// [`weigh_checked`], with the axle list the pass was weighed on, and with `forces`, the
-/// wheels' force histories where that list is the pass's own.
+/// wheels' force histories on that list (the pass's own message, or the strain's axles).
 pub fn weigh_checked_on(
     bank: &BasisBank,
     pass: &PassRecording,

@@ -519,14 +519,20 @@ impl FlatMap {
             why: format!("{}: {e}", path.display()),
         };
         let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
-        let map: FlatMap = serde_json::from_slice(&bytes).map_err(|e| fail(e.to_string()))?;
-        // Before its grid: another version's cells may hold another form.
-        if map.version != MAP_VERSION {
+        // The version first, read alone: another version's map may not parse as this one's.
+        #[derive(Deserialize)]
+        struct Version {
+            #[serde(default)]
+            version: u64,
+        }
+        let v: Version = serde_json::from_slice(&bytes).map_err(|e| fail(e.to_string()))?;
+        if v.version != u64::from(MAP_VERSION) {
             return Err(EstimateError::FlatMapOfAnotherVersion {
                 path: path.display().to_string(),
-                version: map.version,
+                version: v.version,
             });
         }
+        let map: FlatMap = serde_json::from_slice(&bytes).map_err(|e| fail(e.to_string()))?;
         let (nl, nv, np) = (
             map.spec.lengths_mm.len(),
             map.spec.speeds.len(),
@@ -710,10 +716,19 @@ mod tests {
         let path = dir.path().join("flat.map");
         let mut v = serde_json::to_value(&map).unwrap();
         assert_eq!(v["version"], MAP_VERSION);
-        // Built before the version was kept (no field), and by a later railwim.
-        for (version, edit) in [(0, None), (MAP_VERSION + 1, Some(MAP_VERSION + 1))] {
+        // Built before the version was kept (no field; its hash another, as MAP_VERSION is
+        // hashed), and by a later railwim (its spec with a field this one does not know):
+        // told by the version before the hash or the form.
+        v["hash"] = 1.into();
+        for (version, edit) in [
+            (0, None),
+            (u64::from(MAP_VERSION) + 1, Some(MAP_VERSION + 1)),
+        ] {
             match edit {
-                Some(n) => v["version"] = n.into(),
+                Some(n) => {
+                    v["version"] = n.into();
+                    v["spec"]["wheel_gauges"] = 2.into();
+                }
                 None => {
                     v.as_object_mut().unwrap().remove("version");
                 }

@@ -119,7 +119,7 @@ pub enum EstimateError {
          version {}",
         flat_map::MAP_VERSION
     )]
-    FlatMapOfAnotherVersion { path: String, version: u32 },
+    FlatMapOfAnotherVersion { path: String, version: u64 },
 }
 
 /// Estimation method.

@@ -456,6 +456,69 @@ mod tests {
         }
     }
 
+    /// The row-by-row (left-looking) factor and row-form forward solve that the
+    /// right-looking factor and the solve by columns replace.
+    fn left_looking(a: &SymBand, b: &mut [f64]) -> Vec<f64> {
+        let (n, kd, w) = (a.n, a.kd, a.kd + 1);
+        let mut l = a.data.clone();
+        for i in 0..n {
+            let lo = i.saturating_sub(kd);
+            for j in lo..=i {
+                let mut s = l[i * w + kd - (i - j)];
+                for k in lo.max(j.saturating_sub(kd))..j {
+                    s -= l[i * w + kd - (i - k)] * l[j * w + kd - (j - k)];
+                }
+                l[i * w + kd - (i - j)] = if i == j { s.sqrt() } else { s / l[j * w + kd] };
+            }
+        }
+        for i in 0..n {
+            let mut s = b[i];
+            for j in i.saturating_sub(kd)..i {
+                s -= l[i * w + kd - (i - j)] * b[j];
+            }
+            b[i] = s * (1.0 / l[i * w + kd]);
+        }
+        l
+    }
+
+    #[test]
+    fn the_factor_and_the_forward_solve_are_bit_for_bit_the_row_by_row_ones() {
+        for (n, kd) in [(1, 0), (5, 3), (60, 11), (7, 9), (40, 24)] {
+            let mut a = test_matrix(n, kd);
+            for i in 0..n {
+                a.add(i, i, 1.0 + kd as f64);
+            }
+            let f = a.cholesky().unwrap();
+            let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();
+            let mut want = b.clone();
+            let l = left_looking(&a, &mut want);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&f.l), bits(&l), "n {n}, kd {kd}: the factor");
+            // The forward half alone: a window whose backward half is empty (lo = hi).
+            // (lo = hi also keeps kd = 3 off its unrolled solve.)
+            let mut got = b.clone();
+            f.solve_window(&mut got, 0, n, n);
+            assert_eq!(bits(&got), bits(&want), "n {n}, kd {kd}: the forward solve");
+        }
+        assert!(SymBand::zeros(0, 2).cholesky().is_ok());
+    }
+
+    #[test]
+    fn a_pivot_made_negative_by_the_updates_is_reported_with_its_value() {
+        // [[1, 2], [2, 1]]: the second pivot 1 − 2² = −3.
+        let mut a = SymBand::zeros(2, 1);
+        a.add(0, 0, 1.0);
+        a.add(1, 0, 2.0);
+        a.add(1, 1, 1.0);
+        assert_eq!(
+            a.cholesky().unwrap_err(),
+            BandError::NotPositiveDefinite {
+                row: 1,
+                pivot: -3.0
+            }
+        );
+    }
+
     #[test]
     fn indefinite_matrix_is_reported() {
         let mut a = SymBand::zeros(3, 1);

@@ -61,10 +61,11 @@ pub struct EstimateArgs {
     #[arg(long, conflicts_with_all = ["axles_from_strain", "check_detector"])]
     wheel_forces: bool,
     /// With --wheel-forces: the flat map to measure flats on (`[flat_map]` of the
-    /// configuration, on its track); built and written there when the file is missing,
-    /// damaged or of an older railwim's map version (about 20 s on 2 cores). A map built
-    /// for other settings, or by a later railwim, is kept and refused: give another path,
-    /// or remove it.
+    /// configuration, on its track); built and written there when the file is missing, a
+    /// map whose contents do not check, or of an older railwim's map version (about 20 s
+    /// on 2 cores). A map built for other settings or by a later railwim, and any file
+    /// that is no flat map (not JSON, or without a map's spec and cells), is kept and
+    /// refused: give another path, or remove it.
     #[arg(long, requires = "wheel_forces")]
     flat_map: Option<PathBuf>,
 }

@@ -118,9 +118,10 @@ pub enum OtherSettings {
 
 /// The flat map at `path` when it matches `spec` on the bank's track, else built and
 /// written there (said on the log and on stderr: a build takes some 20 s). A map of other
-/// settings there, or of a later railwim's map version, is rebuilt or kept as `other`
-/// says; a damaged one, or one of an older version (of no use to this railwim or a later
-/// one), is rebuilt.
+/// settings there, of a later railwim's map version, or a file that is no flat map at all
+/// (not JSON, or without a map's spec and cells), is rebuilt or kept as `other` says; a
+/// damaged map, or one of an older version (of no use to this railwim or a later one), is
+/// rebuilt. Anything but a regular file is refused.
 pub fn flat_map_at(
     path: &Path,
     spec: &crate::estimate::flat_map::FlatMapSpec,
@@ -143,6 +144,13 @@ pub fn flat_map_at(
             if version > u64::from(MAP_VERSION) && other == OtherSettings::Keep =>
         {
             bail!("{e}. It is kept: give another path, or remove it to build one for this railwim")
+        }
+        // A file named by mistake (a recording, the bank) is never built over; nor is
+        // anything but a regular file, wherever it is.
+        Err(e @ EstimateError::NotAFlatMap { .. })
+            if other == OtherSettings::Keep || !path.is_file() =>
+        {
+            bail!("{e}. It is kept: give another path, or remove it to build a map there")
         }
         Err(e) if path.exists() => {
             tracing::warn!("{e}; rebuilding it");
@@ -333,5 +341,53 @@ mod tests {
         }
         let rebuilt = flat_map_at(&path, &spec, &basis, OtherSettings::Rebuild).unwrap();
         assert_eq!(rebuilt, built);
+    }
+
+    #[test]
+    fn a_file_that_is_no_flat_map_is_never_built_over_where_the_user_named_it() {
+        let spec = FlatMapSpec {
+            lengths_mm: vec![40.0],
+            speeds: vec![20.0],
+            static_loads_kn: vec![95.0],
+            ..FlatMapSpec::default()
+        };
+        let basis = BasisParams::default();
+        let dir = tempfile::tempdir().unwrap();
+        // A recording or a bank named by mistake, another JSON file, a truncated map.
+        let (mcap, json, empty) = (
+            dir.path().join("pass.mcap"),
+            dir.path().join("report.json"),
+            dir.path().join("empty.json"),
+        );
+        std::fs::write(&mcap, b"\x89MCAP0\r\n....").unwrap();
+        std::fs::write(&json, br#"{"axles": [1, 2]}"#).unwrap();
+        std::fs::write(&empty, b"{\"version\": 4, \"spec\": {").unwrap();
+        for path in [&mcap, &json, &empty] {
+            let before = std::fs::read(path).unwrap();
+            let e = flat_map_at(path, &spec, &basis, OtherSettings::Keep).unwrap_err();
+            let e = format!("{e:#}");
+            assert!(e.contains("is not a flat map") && e.contains("kept"), "{e}");
+            assert_eq!(std::fs::read(path).unwrap(), before, "{}", path.display());
+        }
+        // The station's own path is its own: built over.
+        let map = flat_map_at(&json, &spec, &basis, OtherSettings::Rebuild).unwrap();
+        assert_eq!(map.version, MAP_VERSION);
+        // Anything but a regular file is refused at once, in either case: a device that
+        // never ends, a pipe that would hang.
+        let zero = dir.path().join("zero");
+        std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+        let fifo = dir.path().join("fifo");
+        let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+        let mut special = vec![zero];
+        if made.is_ok_and(|s| s.success()) {
+            special.push(fifo);
+        }
+        for path in &special {
+            for other in [OtherSettings::Keep, OtherSettings::Rebuild] {
+                let e = flat_map_at(path, &spec, &basis, other).unwrap_err();
+                let e = format!("{e:#}");
+                assert!(e.contains("not a regular file"), "{e}");
+            }
+        }
     }
 }

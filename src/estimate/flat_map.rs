@@ -34,6 +34,8 @@ const G: f64 = 9.81;
 /// `model::integrator`; 3: the contents summed, [`FlatMap::contents`]; 4: the version kept
 /// in the map, [`FlatMap::version`]). A map of an older one is rebuilt.
 pub const MAP_VERSION: u32 = 4;
+/// A file larger than this is no flat map, bytes (the shipped grid's is 11.5 MB).
+pub const MAX_MAP_BYTES: u64 = 1 << 30;
 /// A cell keeps this long after the peak, s: the landing's ringing has decayed within it.
 pub const AFTER_S: f64 = 0.015;
 /// ... and this long before the flat first faces the rail, s.
@@ -518,14 +520,35 @@ impl FlatMap {
         let fail = |e: String| EstimateError::FlatMap {
             why: format!("{}: {e}", path.display()),
         };
+        let not_a_map = |why: String| EstimateError::NotAFlatMap {
+            path: path.display().to_string(),
+            why,
+        };
+        // Only a regular file of a map's size is read: a pipe would hang, a device never end.
+        let meta = std::fs::metadata(path).map_err(|e| fail(e.to_string()))?;
+        if !meta.is_file() {
+            return Err(not_a_map("it is not a regular file".into()));
+        }
+        if meta.len() > MAX_MAP_BYTES {
+            return Err(not_a_map(format!(
+                "{} bytes, more than a flat map's {MAX_MAP_BYTES}",
+                meta.len()
+            )));
+        }
         let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
-        // The version first, read alone: another version's map may not parse as this one's.
+        // What it is first, read alone: a flat map of any version has its spec and cells,
+        // and another version's may not parse as this one's.
         #[derive(Deserialize)]
-        struct Version {
+        struct Head {
             #[serde(default)]
             version: u64,
+            spec: Option<serde::de::IgnoredAny>,
+            cells: Option<serde::de::IgnoredAny>,
         }
-        let v: Version = serde_json::from_slice(&bytes).map_err(|e| fail(e.to_string()))?;
+        let v: Head = serde_json::from_slice(&bytes).map_err(|e| not_a_map(e.to_string()))?;
+        if v.spec.is_none() || v.cells.is_none() {
+            return Err(not_a_map("it has no `spec` and `cells`".into()));
+        }
         if v.version != u64::from(MAP_VERSION) {
             return Err(EstimateError::FlatMapOfAnotherVersion {
                 path: path.display().to_string(),

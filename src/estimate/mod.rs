@@ -120,6 +120,10 @@ pub enum EstimateError {
         flat_map::MAP_VERSION
     )]
     FlatMapOfAnotherVersion { path: String, version: u64 },
+    /// A file that is no flat map of any version (not JSON, no spec and cells, not a
+    /// regular file): perhaps another file named by mistake.
+    #[error("the flat map: {path} is not a flat map ({why})")]
+    NotAFlatMap { path: String, why: String },
 }
 
 /// Estimation method.

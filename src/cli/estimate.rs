@@ -8,10 +8,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde::Serialize;
 
-use crate::estimate::axles::{coarse_kinematics, weigh_from_strain};
+use crate::estimate::axles::coarse_kinematics;
 use crate::estimate::basis::BasisBank;
-use crate::estimate::detector::weigh_checked;
-use crate::estimate::fit::estimate_wheel_forces;
+use crate::estimate::detector::{weigh_checked_on, weigh_on_strain, Checked};
 use crate::estimate::wheel_force::{self, WheelForceEstimate};
 use crate::estimate::{estimate, AxleSource, EstimationConfig, Method, PassEstimate};
 use crate::io::recording::read_pass;
@@ -57,8 +56,10 @@ pub struct EstimateArgs {
     check_detector: bool,
     /// Also fit every wheel's dynamic force while it is over the points (a wheel-condition
     /// site: 5 kHz or more behind a chain of 500 Hz or more), and give each wheel's peak,
-    /// dynamic ratio and force history.
-    #[arg(long, conflicts_with_all = ["axles_from_strain", "check_detector"])]
+    /// dynamic ratio and force history, on the axles the pass is weighed on. A pass whose
+    /// weighing does not explain its signal (`poor-fit`: with --check-detector, a wrong
+    /// message is caught first) and a wheel without load are not assessed.
+    #[arg(long)]
     wheel_forces: bool,
     /// With --wheel-forces: the flat map to measure flats on (`[flat_map]` of the
     /// configuration, on its track); built and written there when the file is missing, a
@@ -150,27 +151,32 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
             .with_context(|| format!("cannot weigh {}", a.pass.display()))?
     };
-    if a.wheel_forces && !from_strain && !a.check_detector {
+    if a.wheel_forces {
         prepare_wheel_forces(&bank, &pass, &config, &a)?;
     }
     let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let started = Instant::now();
-    let mut wheels = Vec::new();
+    let forces = a.wheel_forces.then_some(&config.wheel_forces);
     let weighed = if from_strain {
-        weigh_from_strain(&bank, &pass, &config.estimator).map(|(e, f, _)| (e, f))
-    } else if a.check_detector {
-        weigh_checked(&bank, &pass, &config.estimator)
-    } else if a.wheel_forces {
-        estimate_wheel_forces(&bank, &pass, &config.estimator, &config.wheel_forces).map(
-            |(e, w)| {
-                wheels = w;
-                (e, Vec::new())
-            },
-        )
+        weigh_on_strain(&bank, &pass, &config.estimator, forces)
+    } else if a.check_detector || a.wheel_forces {
+        let mut estimator = config.estimator.clone();
+        estimator.detector.enabled = a.check_detector;
+        weigh_checked_on(&bank, &pass, &estimator, forces)
     } else {
-        estimate(&bank, &pass, &config.estimator).map(|e| (e, Vec::new()))
+        estimate(&bank, &pass, &config.estimator).map(|estimate| Checked {
+            estimate,
+            fits: Vec::new(),
+            train: pass.train.clone(),
+            wheels: None,
+        })
     };
-    let (est, fits) = weighed.with_context(|| format!("cannot weigh {}", a.pass.display()))?;
+    let Checked {
+        estimate: est,
+        fits,
+        train,
+        wheels: fitted,
+    } = weighed.with_context(|| format!("cannot weigh {}", a.pass.display()))?;
     let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
     if let Some(path) = &a.plot {
         plot(&bank, &pass, &config, (&est, &fits), path)
@@ -207,19 +213,18 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     let e_max = truth_errors
         .as_ref()
         .map(|e| e.iter().fold(0.0_f64, |m, v| m.max(v.abs())));
-    let condition = a.wheel_forces.then(|| {
-        let points: Vec<f64> = pass.channels.iter().map(|c| c.position_m).collect();
-        let spec = &config.wheel_forces;
-        let zone = wheels::zone_m(&points, spec.margin_m);
-        let mut report = wheels::report(&wheels, &est, &pass, zone, spec.turn_m);
-        if from_strain {
-            // The forces are fitted on the message's axles only.
-            report.flags.push(wheels::WheelFlag::NotAssessed {
-                reason: "weighed on the strain's axles: the recording has no axle message".into(),
-            });
+    let (wheels, condition) = match a.wheel_forces {
+        true => {
+            let min = config.estimator.min_wheel_load_n;
+            let spec = &config.wheel_forces;
+            let (w, report) = wheels::assess(&pass, &est, train, fitted, spec, min);
+            (w, Some(report))
         }
-        report
-    });
+        false => (Vec::new(), None),
+    };
+    if let Some(hint) = check_hint(&est, from_strain || a.check_detector) {
+        eprintln!("note: {}: {hint}", a.pass.display());
+    }
     if a.json {
         let out = Output {
             station: &pass.station,
@@ -252,6 +257,27 @@ pub fn run(a: EstimateArgs) -> Result<()> {
         print_wheels(&wheels, report);
     }
     Ok(())
+}
+
+/// Where a pass weighed on its message as it is bears the marks of a wrong message (a
+/// poor fit, a stretch unexplained, a loadless axle, an axle the strain puts elsewhere),
+/// the advice to check it as a station does; nothing where it was `checked`.
+fn check_hint(est: &PassEstimate, checked: bool) -> Option<&'static str> {
+    use crate::estimate::Flag;
+    let suspect = est.flags.iter().any(|f| {
+        matches!(
+            f,
+            Flag::PoorFit { .. }
+                | Flag::LocalMisfit { .. }
+                | Flag::ImplausibleLoad { .. }
+                | Flag::DetectorMismatch { .. }
+        )
+    });
+    (suspect && !checked).then_some(
+        "the weighing is flagged as a wrong axle message leaves it; pass --check-detector \
+         to check the message against the strain and weigh on the strain's axles where it \
+         disagrees",
+    )
 }
 
 /// Each wheel's indicators, its flat and its out-of-round line, then what limits them.

@@ -37,7 +37,10 @@ pub struct DetectorCheck {
     pub enabled: bool,
     /// Two axles match when they reach the middle of the station within this travel, m.
     pub match_tolerance_m: f64,
-    /// The message's speed may differ from the strain's by this fraction.
+    /// The message's speed may differ from the strain's by this fraction: 0.3 %, ten
+    /// times the worst the strain gave over the campaign grid (0.03 %). At 1 % off, the
+    /// weighing on the message is flagged (an axle 74 mm from where the strain puts it)
+    /// and six round wheels seem to hammer (dynamic ratio over 1.5).
     pub speed_tolerance: f64,
 }
 
@@ -46,7 +49,7 @@ impl Default for DetectorCheck {
         DetectorCheck {
             enabled: true,
             match_tolerance_m: 0.4,
-            speed_tolerance: 0.01,
+            speed_tolerance: 0.003,
         }
     }
 }
@@ -239,14 +242,7 @@ pub fn weigh_checked_on(
     };
     let own = || estimate_with_fits_and_forces(bank, pass, config, forces);
     if pass.train.axle_distances_m.is_empty() {
-        let (mut estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
-        let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
-        return Ok(Checked {
-            estimate,
-            fits,
-            train: found.message,
-            wheels,
-        });
+        return weigh_on_strain(bank, pass, config, forces);
     }
     if !config.detector.enabled {
         return own().map(on_pass);
@@ -293,6 +289,24 @@ pub fn weigh_checked_on(
     }
     let (mut estimate, fits, found) = weighing.finish(bank, pass)?;
     estimate.detector_faults = faults;
+    let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
+    Ok(Checked {
+        estimate,
+        fits,
+        train: found.message,
+        wheels,
+    })
+}
+
+/// A pass weighed on the axles in its strain alone, whatever its message says (a pass
+/// without one is weighed so), and with `forces`, the wheels' force histories on them.
+pub fn weigh_on_strain(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    forces: Option<&WheelForceSpec>,
+) -> Result<Checked, EstimateError> {
+    let (mut estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
     let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
     Ok(Checked {
         estimate,

@@ -387,13 +387,17 @@ impl std::fmt::Display for Alarm {
 
 impl AlarmConfig {
     /// The wheel alarms of a pass's wheel condition: peak force, dynamic ratio and flat
-    /// length, each at its warning or alarm level.
+    /// length, each at its warning or alarm level; none on a pass or a wheel not
+    /// assessed.
     pub fn check_wheels(
         &self,
         report: &crate::station::wheels::WheelConditionReport,
     ) -> Vec<Alarm> {
         let mut out = Vec::new();
-        for w in &report.wheels {
+        if !report.assessed() {
+            return out;
+        }
+        for w in report.wheels.iter().filter(|w| w.assessed()) {
             let at = (w.axle, w.side, w.vehicle);
             let peak = Level::of(
                 w.peak_kn,

@@ -9,7 +9,7 @@ use super::drift::{self, DriftConfig, DriftUpdate, Sensitivities};
 use super::health::channel_faults;
 use super::passes::{AssembledPass, PassFlag};
 use super::result::{recording_file, PassResult, PassStatus};
-use super::wheels::{report, zone_m, WheelConditionReport, WheelFlag};
+use super::wheels::{assess, WheelConditionReport};
 use crate::estimate::basis::BasisBank;
 use crate::estimate::detector::{weigh_checked_on, DetectorFault};
 use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
@@ -102,14 +102,9 @@ pub fn weigh_pass(
                 let e = c.estimate;
                 fits = c.fits;
                 if config.wheel_forces.enabled {
-                    let fit = wheel_forces(&rec, c.train, c.wheels);
-                    let zone = zone_m(&healthy, config.wheel_forces.margin_m);
-                    let turn = config.wheel_forces.turn_m;
-                    let mut report = report(&fit.wheels, &e, &fit.on, zone, turn);
-                    if let Err(why) = fit.done {
-                        report.flags.push(WheelFlag::NotAssessed { reason: why });
-                    }
-                    wheels = Some((fit.wheels, report));
+                    let min = config.estimator.min_wheel_load_n;
+                    let spec = config.wheel_forces;
+                    wheels = Some(assess(&rec, &e, c.train, c.wheels, spec, min));
                 }
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
@@ -196,42 +191,6 @@ pub fn weigh_pass(
         fits,
         wheel_forces: histories,
     }
-}
-
-/// The wheels' force fit of a pass: the histories, whether the fit ran (a failure is
-/// said in the report, never a silent number), and the recording it ran on (the healthy
-/// points, with the axles the pass was weighed on: the times and points of its impacts;
-/// the pass's own, not a copy, where it was weighed on its own message).
-struct WheelFit<'a> {
-    wheels: Vec<WheelForceEstimate>,
-    done: Result<(), String>,
-    on: std::borrow::Cow<'a, PassRecording>,
-}
-
-/// Every wheel's force history on the healthy points of `rec` and the axles the pass was
-/// weighed on (`train`), as the weighing `fitted` them.
-fn wheel_forces<'a>(
-    rec: &'a PassRecording,
-    train: crate::pass::TrainMessage,
-    fitted: Option<crate::estimate::fit::WheelForces>,
-) -> WheelFit<'a> {
-    let on = if train == rec.train {
-        std::borrow::Cow::Borrowed(rec)
-    } else {
-        std::borrow::Cow::Owned(PassRecording {
-            train,
-            ..rec.clone()
-        })
-    };
-    let (wheels, done) = match fitted {
-        Some(Ok(w)) => (w, Ok(())),
-        Some(Err(e)) => (Vec::new(), Err(e.to_string())),
-        None => (
-            Vec::new(),
-            Err("the wheel forces were not fitted".to_string()),
-        ),
-    };
-    WheelFit { wheels, done, on }
 }
 
 /// The result of a pass that could not be weighed at all.

@@ -1,14 +1,18 @@
 //! The wheel condition of a weighed pass (#17): each wheel's indicators as the pass result
 //! carries them (peak force, dynamic ratio, RMS of the dynamic part, impacts and their
 //! repeat once a turn), made from the estimator's force histories, and what limits them:
-//! a zone shorter than a wheel's turn, a channel clipped at an impact.
+//! a zone shorter than a wheel's turn, a channel clipped at an impact, a weighing that
+//! does not explain the signal, a wheel without load.
+
+use std::borrow::Cow;
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::estimate::wheel_force::WheelForceEstimate;
-use crate::estimate::PassEstimate;
-use crate::pass::{PassRecording, Side};
+use crate::estimate::fit::WheelForces;
+use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
+use crate::estimate::{Flag, PassEstimate};
+use crate::pass::{PassRecording, Side, TrainMessage};
 
 /// The wheel condition of one pass (`wheel_condition` in the pass result).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -71,7 +75,10 @@ pub enum WheelFlag {
     ZoneShorterThanTurn { zone_m: f64, turn_m: f64 },
     /// A channel held its extreme value at the wheel's impact: the peak is a lower bound.
     ImpactSaturated { point: String, rail: Side },
-    /// The force fit failed on this pass: no wheel figures, and why.
+    /// The figures cannot be trusted, and why: of the whole pass where the force fit
+    /// failed (no wheel figures) or the weighing does not explain the signal; of one wheel
+    /// where it carries no load. No flat, no out-of-round line and no alarm is given on
+    /// them.
     NotAssessed { reason: String },
 }
 
@@ -86,6 +93,97 @@ pub fn zone_m(points: &[f64], margin: f64) -> f64 {
     (hi - lo).max(0.0) + 2.0 * margin
 }
 
+/// The wheel condition of a pass weighed as `est` on the axles of `train` (the pass's
+/// own message, or the strain's), from the force fit on them (`fitted`; None where it
+/// was not asked), on the channels of `rec`: each wheel's force history and the report.
+/// Nothing is given as a wheel's condition that the weighing does not stand behind: a
+/// pass whose weighing leaves the signal unexplained ([`Flag::PoorFit`]: a wrong speed
+/// or axle list in its message) is not assessed, nor is a wheel lighter than
+/// `min_wheel_load_n` (a phantom axle's, whose dynamic ratio is a ratio of noise).
+pub fn assess(
+    rec: &PassRecording,
+    est: &PassEstimate,
+    train: TrainMessage,
+    fitted: Option<WheelForces>,
+    spec: &WheelForceSpec,
+    min_wheel_load_n: f64,
+) -> (Vec<WheelForceEstimate>, WheelConditionReport) {
+    let (mut wheels, failed) = match fitted {
+        Some(Ok(w)) => (w, None),
+        Some(Err(e)) => (Vec::new(), Some(e.to_string())),
+        None => (Vec::new(), Some("the wheel forces were not fitted".into())),
+    };
+    let unexplained = est.flags.iter().find_map(|f| match f {
+        Flag::PoorFit {
+            relative_residual,
+            limit,
+        } => Some(format!(
+            "the weighing does not explain the signal (its residual is {:.0} % of it, \
+             limit {:.0} %): the wheels' forces on it are not theirs",
+            100.0 * relative_residual,
+            100.0 * limit
+        )),
+        _ => None,
+    });
+    let light = |w: &WheelForceEstimate| w.static_n < min_wheel_load_n;
+    for w in wheels.iter_mut() {
+        if unexplained.is_some() || light(w) {
+            w.flat = None;
+            w.out_of_round = None;
+        }
+    }
+    // The impacts' times and points are the axles' the pass was weighed on.
+    let on = if train == rec.train {
+        Cow::Borrowed(rec)
+    } else {
+        Cow::Owned(PassRecording {
+            train,
+            ..rec.clone()
+        })
+    };
+    let points: Vec<f64> = rec.channels.iter().map(|c| c.position_m).collect();
+    let zone = zone_m(&points, spec.margin_m);
+    let mut report = report(&wheels, est, &on, zone, spec.turn_m);
+    let pass_level = failed.into_iter().chain(unexplained);
+    report
+        .flags
+        .extend(pass_level.map(|reason| WheelFlag::NotAssessed { reason }));
+    for (c, w) in report.wheels.iter_mut().zip(&wheels) {
+        if light(w) {
+            c.flags.push(WheelFlag::NotAssessed {
+                reason: format!(
+                    "the wheel carries {:.1} kN, under the {:.1} kN of a wheel on the rail \
+                     (a phantom axle?)",
+                    w.static_n / 1e3,
+                    min_wheel_load_n / 1e3
+                ),
+            });
+        }
+    }
+    (wheels, report)
+}
+
+impl WheelConditionReport {
+    /// Whether the pass's wheel figures stand (no pass-level [`WheelFlag::NotAssessed`]).
+    pub fn assessed(&self) -> bool {
+        !self.flags.iter().any(WheelFlag::not_assessed)
+    }
+}
+
+impl WheelCondition {
+    /// Whether this wheel's figures stand, on their own (see also
+    /// [`WheelConditionReport::assessed`]).
+    pub fn assessed(&self) -> bool {
+        !self.flags.iter().any(WheelFlag::not_assessed)
+    }
+}
+
+impl WheelFlag {
+    fn not_assessed(&self) -> bool {
+        matches!(self, WheelFlag::NotAssessed { .. })
+    }
+}
+
 /// Samples in a row at a channel's extreme value that make a clipped impact (the health
 /// check's `saturation_samples` flags a channel held far longer).
 pub const CLIPPED_SAMPLES: usize = 3;
@@ -93,7 +191,7 @@ pub const CLIPPED_SAMPLES: usize = 3;
 /// The report of a pass: `wheels` from the estimator, vehicles from `est`, the zone of
 /// length `zone_m` against a turn of `turn_m`, and each impact checked for clipping in
 /// the channels of `rec` at the points a wheel stands over.
-pub fn report(
+fn report(
     wheels: &[WheelForceEstimate],
     est: &PassEstimate,
     rec: &PassRecording,

@@ -239,6 +239,50 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
         .map(|w| (w["axle"].as_u64().unwrap(), w["side"].as_str().unwrap()))
         .collect();
     assert_eq!(hammering, [(10, "left")]);
+    // Its message's speed 5 % high: not assessed, and the advice to check the message;
+    // checked, the strain's axles weigh and the flat wheel alone hammers.
+    railwim::io::recording::write_pass(
+        std::path::Path::new(&path("fast.mcap")),
+        &message_speed_off(&pass(true).recording, 1.05, false),
+        &Default::default(),
+    )
+    .unwrap();
+    let (fast_mcap, bank_bin) = (path("fast.mcap"), path("bank.bin"));
+    let fast = |check: &[&str]| {
+        let args = [
+            &["estimate", &fast_mcap, "--bank", &bank_bin],
+            &["--cutoff", "1500", "--wheel-forces", "--json"][..],
+            check,
+        ]
+        .concat();
+        let out = crate::cli::railwim(&args);
+        let err = crate::cli::stderr(&out);
+        assert!(out.status.success(), "{err}");
+        let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        (json, err)
+    };
+    let (json, err) = fast(&[]);
+    let flags = &json["wheel_condition"]["flags"];
+    assert_eq!(flags[0]["flag"], "not-assessed", "{flags}");
+    assert!(
+        err.contains("fast.mcap") && err.contains("--check-detector"),
+        "{err}"
+    );
+    let (json, err) = fast(&["--check-detector"]);
+    assert!(!err.contains("--check-detector"), "{err}");
+    assert_eq!(
+        json["estimate"]["detector_faults"][0]["fault"],
+        "other-train"
+    );
+    assert!(json["wheel_condition"].get("flags").is_none(), "{json}");
+    let hammering: Vec<(u64, &str)> = json["wheel_forces"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["dynamic_ratio"].as_f64().unwrap() > 1.5)
+        .map(|w| (w["axle"].as_u64().unwrap(), w["side"].as_str().unwrap()))
+        .collect();
+    assert_eq!(hammering, [(10, "left")]);
     // The paper's weighing chain, 1 kHz behind 20 Hz, cannot show an impact: said so.
     let weighing = simulate(
         &benchmark_train(),
@@ -869,7 +913,7 @@ fn an_impact_clipped_by_its_amplifier_is_flagged_and_the_same_pass_unclipped_is_
     // peak, some 390–404 µε, passes every other wheel's at m8 (the locomotive's 254 µε).
     // m8 held halfway between, as an amplifier at the end of its range holds it: the
     // station's report names m8, left; the same pass unclipped has no such flag.
-    use railwim::station::wheels::{report, zone_m, WheelFlag, STRIKE_STRAIN_S};
+    use railwim::station::wheels::{assess, WheelFlag, STRIKE_STRAIN_S};
     let mut train =
         railwim::model::vehicle::TrainSpec::load(&fixture("trains/flat-wagon.toml")).unwrap();
     let flat = &mut train.vehicles[2].defects[0].flats[0];
@@ -879,15 +923,10 @@ fn an_impact_clipped_by_its_amplifier_is_flagged_and_the_same_pass_unclipped_is_
     let bank = bank_10_40().clone();
     bank.flats.set(flat_map());
     let spec = WheelForceSpec::default();
-    let points: Vec<f64> = layout("wheel-condition")
-        .points
-        .iter()
-        .map(|p| p.position)
-        .collect();
-    let zone = zone_m(&points, spec.margin_m);
+    let min = config().min_wheel_load_n;
     let saturated = |rec: &PassRecording| {
         let (est, wheels) = wheel_forces(&bank, rec);
-        let r = report(&wheels, &est, rec, zone, spec.turn_m);
+        let (wheels, r) = assess(rec, &est, rec.train.clone(), Some(Ok(wheels)), &spec, min);
         // Each wheel's flags: (axle, side, point, rail) of a clipped impact.
         let flags: Vec<(usize, Side, String, Side)> = r
             .wheels
@@ -949,4 +988,128 @@ fn an_impact_clipped_by_its_amplifier_is_flagged_and_the_same_pass_unclipped_is_
         [(11, Side::Left, ch.point.clone(), Side::Left)],
         "{flags:?}"
     );
+}
+
+/// `rec` with its message's speed `factor` times the train's, and with `spacing`, its
+/// axle distances too (as a detector that measures the axles' times right and the speed
+/// wrong gives them); the detector's axle times and speeds dropped.
+fn message_speed_off(rec: &PassRecording, factor: f64, spacing: bool) -> PassRecording {
+    let mut off = rec.clone();
+    off.train.speed_mps *= factor;
+    if spacing {
+        off.train
+            .axle_distances_m
+            .iter_mut()
+            .for_each(|d| *d *= factor);
+    }
+    off.train.axle_times_ns = None;
+    off.train.axle_speeds_mps = None;
+    off.train.detectors = None;
+    off
+}
+
+/// The wheels whose dynamic ratio is over 1.5 in `report`, and which of them it assesses.
+fn hammering(report: &railwim::station::wheels::WheelConditionReport) -> Vec<(usize, Side)> {
+    report
+        .wheels
+        .iter()
+        .filter(|w| w.dynamic_ratio > 1.5 && w.assessed())
+        .map(|w| (w.axle, w.side))
+        .collect()
+}
+
+#[test]
+fn a_wrong_axle_message_gives_no_wheel_condition_and_checked_the_strain_s_axles_do() {
+    use railwim::estimate::detector::{weigh_checked_on, DetectorFault};
+    use railwim::station::alarms::{Alarm, AlarmConfig};
+    use railwim::station::wheels::assess;
+    let bank = bank_10_40();
+    let rec = &pass(true).recording;
+    let spec = WheelForceSpec::default();
+    let assessed = |rec: &PassRecording, check: bool| {
+        let mut config = config();
+        config.detector.enabled = check;
+        let c = weigh_checked_on(bank, rec, &config, Some(&spec)).expect("weighed");
+        let min = config.min_wheel_load_n;
+        let (_, report) = assess(rec, &c.estimate, c.train, c.wheels, &spec, min);
+        (c.estimate, report)
+    };
+    let wheel_alarms = |report: &railwim::station::wheels::WheelConditionReport| -> Vec<usize> {
+        AlarmConfig::default()
+            .check_wheels(report)
+            .iter()
+            .filter_map(|a| match a {
+                Alarm::WheelImpact { axle, .. }
+                | Alarm::WheelDynamicRatio { axle, .. }
+                | Alarm::WheelFlat { axle, .. } => Some(*axle),
+                _ => None,
+            })
+            .collect()
+    };
+    // The flat wheel's pass with its message's speed 5 % high, its axle distances kept:
+    // weighed on it as it is, the fit cannot follow the strain (residual 88 % of the
+    // signal), and the forces on it, every wheel but one hammering, are no wheel's.
+    let fast = message_speed_off(rec, 1.05, false);
+    let (est, report) = assessed(&fast, false);
+    println!("as it is: {:?}\n{:?}", est.flags, report.flags);
+    assert!(est
+        .flags
+        .iter()
+        .any(|f| matches!(f, railwim::estimate::Flag::PoorFit { .. })));
+    assert!(!report.assessed());
+    assert!(report
+        .wheels
+        .iter()
+        .all(|w| w.flat.is_none() && w.out_of_round.is_none()));
+    assert_eq!(wheel_alarms(&report), Vec::<usize>::new());
+    // Checked against the strain, it is none of this train's axles (2 of 12 match where
+    // the message puts them), the pass is weighed on the strain's axles, and the flat
+    // wheel alone hammers.
+    let (est, report) = assessed(&fast, true);
+    assert!(
+        matches!(est.detector_faults[..], [DetectorFault::OtherTrain { .. }]),
+        "{:?}",
+        est.detector_faults
+    );
+    assert!(report.assessed(), "{:?}", report.flags);
+    assert_eq!(hammering(&report), [(10, Side::Left)]);
+    // A detector that times the axles right and gets the speed 1 % high gives the
+    // distances 1 % long too: the axles match, and the speed is wrong. Within the old 1 %
+    // tolerance, weighed on it, axle 6 was put 74 mm from where the strain puts it and
+    // six round wheels hammered. Now it is a wrong speed, and the strain's axles weigh.
+    let (est, report) = assessed(&message_speed_off(rec, 1.01, true), true);
+    assert!(
+        matches!(est.detector_faults[..], [DetectorFault::WrongSpeed { .. }]),
+        "{:?}",
+        est.detector_faults
+    );
+    assert_eq!(hammering(&report), [(10, Side::Left)]);
+    // Within the tolerance (0.25 % off), weighed on the message, only the flat wheel.
+    let (est, report) = assessed(&message_speed_off(rec, 1.0025, true), true);
+    assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
+    assert_eq!(est.axle_source, railwim::estimate::AxleSource::Message);
+    assert_eq!(hammering(&report), [(10, Side::Left)]);
+    // A phantom axle 6 m behind the last, unchecked: its wheels carry no load and are not
+    // assessed (their dynamic ratio would be a ratio of noise) and raise no alarm; the
+    // train's own wheels are assessed.
+    let mut phantom = rec.clone();
+    let last = *phantom.train.axle_distances_m.last().unwrap();
+    phantom.train.axle_distances_m.push(last + 6.0);
+    let spacing_ns = (6.0 / phantom.train.speed_mps * 1e9) as u64;
+    if let Some(t) = &mut phantom.train.axle_times_ns {
+        t.push(t.last().unwrap() + spacing_ns);
+    }
+    if let Some(v) = &mut phantom.train.axle_speeds_mps {
+        v.push(*v.last().unwrap());
+    }
+    phantom.train.detectors = None;
+    let (est, report) = assessed(&phantom, false);
+    let ghosts: Vec<_> = report.wheels.iter().filter(|w| w.axle == 13).collect();
+    println!("phantom wheels: {ghosts:?}");
+    assert!(!ghosts.is_empty());
+    assert!(ghosts.iter().all(|w| !w.assessed() && w.flat.is_none()));
+    assert!(report.assessed(), "{:?}", report.flags);
+    assert_eq!(hammering(&report), [(10, Side::Left)], "{:?}", est.flags);
+    let alarms = wheel_alarms(&report);
+    assert!(alarms.iter().all(|&a| a == 10), "{alarms:?}");
 }

@@ -3,7 +3,8 @@
 //! The modules are layered in the order data flows through them; each imports only those
 //! below it:
 //! 1. [`pass`] (the pass: strain channels, the speed/axle message), [`layout`] (measure
-//!    points, wheel detector, channels) and [`config`] (the one layered-TOML loader);
+//!    points, wheel detector, channels), [`config`] (the one layered-TOML loader) and
+//!    [`file`] (writing a file whole);
 //! 2. [`model`]: the physics of paper section 3 (rail on discrete sleepers, multibody
 //!    train, wheel–rail contact, measurement chain), which produces synthetic passes;
 //! 3. [`estimate`]: the estimator of section 4, from the basis bank to the loads, and
@@ -21,6 +22,7 @@ pub mod campaign;
 pub mod cli;
 pub mod config;
 pub mod estimate;
+pub mod file;
 pub mod io;
 pub mod layout;
 pub mod model;

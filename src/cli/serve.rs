@@ -166,10 +166,7 @@ pub fn flat_map_at(
         eprintln!("note: {why} (some 20 s on 2 cores)");
     }
     // Where it will be written is tried before the build, not after it.
-    let mut partial = path.as_os_str().to_owned();
-    partial.push(".partial");
-    std::fs::write(&partial, b"")
-        .and_then(|()| std::fs::remove_file(&partial))
+    crate::file::check_writable(path)
         .with_context(|| format!("cannot write the flat map at {}", path.display()))?;
     let started = std::time::Instant::now();
     let map = FlatMap::build(spec, &basis.track, &basis.mesh)?;

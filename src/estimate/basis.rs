@@ -500,9 +500,8 @@ struct BankHeader {
 }
 
 impl BasisBank {
-    /// Writes the bank (to `<path>.partial`, then renamed into place).
+    /// Writes the bank whole ([`crate::file::write_whole`]).
     pub fn save(&self, path: &std::path::Path) -> Result<(), BankFileError> {
-        use std::io::Write;
         let io = |action, source| BankFileError::Io {
             action,
             path: path.display().to_string(),
@@ -525,13 +524,7 @@ impl BasisBank {
         }
         let sum = fnv1a(&bytes);
         bytes.extend_from_slice(&sum.to_le_bytes());
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".partial");
-        let tmp = std::path::PathBuf::from(tmp);
-        let mut f = std::fs::File::create(&tmp).map_err(|e| io("create", e))?;
-        f.write_all(&bytes).map_err(|e| io("write", e))?;
-        f.sync_all().map_err(|e| io("sync", e))?;
-        std::fs::rename(&tmp, path).map_err(|e| io("rename", e))
+        crate::file::write_whole(path, &bytes).map_err(|e| io("write", e))
     }
 
     /// Reads a bank written by [`BasisBank::save`], checking its checksum, structure and

@@ -497,16 +497,14 @@ fn run_cell(
 }
 
 impl FlatMap {
-    /// Writes the map as JSON (to `<path>.partial`, then renamed into place).
+    /// Writes the map as JSON, whole ([`crate::file::write_whole`]: a link's target
+    /// replaced, a temporary of its own beside it).
     pub fn save(&self, path: &std::path::Path) -> Result<(), EstimateError> {
         let fail = |what: &str, e: String| EstimateError::FlatMap {
             why: format!("{what} {}: {e}", path.display()),
         };
         let text = serde_json::to_vec(self).map_err(|e| fail("encoding", e.to_string()))?;
-        let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".partial");
-        std::fs::write(&tmp, text).map_err(|e| fail("writing", e.to_string()))?;
-        std::fs::rename(&tmp, path).map_err(|e| fail("renaming into", e.to_string()))
+        crate::file::write_whole(path, &text).map_err(|e| fail("writing", e.to_string()))
     }
 
     /// Reads a map written by [`FlatMap::save`] and checks it against what it must have

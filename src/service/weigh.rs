@@ -327,7 +327,7 @@ pub(super) async fn publish(shared: &Arc<Shared>, result: &PassResult) {
     }
 }
 
-/// Writes the raw pass with its result (to `.partial`, synced, renamed), then names the
+/// Writes the raw pass with its result (whole: `crate::file`), then names the
 /// file in the store; a recording that fails is cleared there.
 async fn record(
     shared: &Arc<Shared>,
@@ -346,7 +346,7 @@ async fn record(
         let drawn = result.estimate.as_ref().map(|e| {
             let alarmed = result.alarms.iter().filter_map(Alarm::axle).collect();
             let svg = pass_figure(e, &fits, &alarmed, limit).svg();
-            write_whole(&plot, svg.as_bytes()).map_err(|e| e.to_string())
+            crate::file::write_whole(&plot, svg.as_bytes()).map_err(|e| e.to_string())
         });
         let origin = p.raw.train.first_axle_time_ns;
         let fit = |f| ChannelFitPayload::new(&result.station, &result.pass_id, origin, f);
@@ -403,18 +403,6 @@ async fn record(
     if let Err(e) = named {
         output_failed(shared, "store", &id, &e.to_string());
     }
-}
-
-/// Writes `bytes` to `path` whole: to `.partial`, synced, renamed.
-fn write_whole(path: &std::path::Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let mut partial = path.as_os_str().to_owned();
-    partial.push(".partial");
-    let partial = std::path::PathBuf::from(partial);
-    let mut f = std::fs::File::create(&partial)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    std::fs::rename(&partial, path)
 }
 
 /// An output that failed: logged, counted, and kept for `/health`.

@@ -5,8 +5,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The layer of each top-level module (`src/lib.rs`), bottom first.
-const LAYERS: [(&str, u8); 11] = [
+const LAYERS: [(&str, u8); 12] = [
     ("pass", 1),
+    ("file", 1),
     ("layout", 1),
     ("config", 1),
     ("model", 2),

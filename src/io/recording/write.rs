@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
 use std::io::{BufWriter, Seek, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use schemars::JsonSchema;
 use serde::Serialize;
@@ -96,8 +96,9 @@ impl Default for WriteOptions {
 
 /// Write a pass to `path` as an MCAP file.
 ///
-/// The file is written to `<path>.partial` in the same directory, synced, and renamed into
-/// place, so `path` either does not change or holds a complete recording.
+/// The file is written whole ([`crate::file`]): to a temporary of its own beside it
+/// (`….partial`), synced, and renamed onto `path` (or its link's target), so `path` either
+/// does not change or holds a complete recording.
 pub fn write_pass(
     path: &Path,
     pass: &PassRecording,
@@ -114,10 +115,13 @@ pub fn write_pass_with_result(
     result: Option<&ResultMessage>,
 ) -> Result<(), RecordingError> {
     validate_for_writing(pass, opts)?;
-    let mut partial = path.as_os_str().to_owned();
-    partial.push(".partial");
-    let partial = PathBuf::from(partial);
-    let result = write_file(&partial, path, pass, opts, result);
+    let io_err = |source| RecordingError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let target = crate::file::target(path).map_err(io_err)?;
+    let (partial, file) = crate::file::create_beside(&target).map_err(io_err)?;
+    let result = write_file((&partial, file), &target, pass, opts, result);
     if result.is_err() {
         // Best effort: the error being reported is the one that matters.
         let _ = std::fs::remove_file(&partial);
@@ -125,8 +129,10 @@ pub fn write_pass_with_result(
     result
 }
 
+/// Writes the recording into the temporary `partial` (its path and the file, new), then
+/// renames it onto `path`.
 fn write_file(
-    partial: &Path,
+    (partial, file): (&Path, File),
     path: &Path,
     pass: &PassRecording,
     opts: &WriteOptions,
@@ -136,7 +142,6 @@ fn write_file(
         let p = p.to_path_buf();
         move |source| RecordingError::Io { path: p, source }
     };
-    let file = File::create(partial).map_err(io_err(partial))?;
     let sink = write_mcap(
         BufWriter::new(file),
         pass,

@@ -1,9 +1,10 @@
 //! Writing a file whole: to a temporary beside it under a name no other writer uses,
 //! synced, then renamed onto it. The path holds the old file or the new one, never a
 //! part; two writers of the same file at once each leave a whole one (the last rename
-//! wins); a file of the user's own named `<path>.partial` is never touched; and a path
-//! that is a symbolic link has its target replaced, the link kept. A temporary that is
-//! left behind (a crash between its creation and its rename) ends in `.partial`.
+//! wins); a file of the user's own named `<path>.partial` is never touched; a path that
+//! is a symbolic link has its target replaced, the link kept; and anything but a regular
+//! file (a device, a pipe) is refused. A temporary that is left behind (a crash between
+//! its creation and its rename) ends in `.partial`, and [`remove_stale`] clears it.
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Write};
@@ -15,7 +16,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 const MAX_LINKS: usize = 40;
 
 /// The file a write to `path` replaces: `path` itself, or where its chain of symbolic
-/// links ends (which need not exist yet).
+/// links ends (which need not exist yet). Anything there but a regular file is refused:
+/// a device or a pipe would be replaced by the file (as root, `/dev/null` itself).
 pub fn target(path: &Path) -> io::Result<PathBuf> {
     let mut at = path.to_path_buf();
     for _ in 0..MAX_LINKS {
@@ -27,6 +29,17 @@ pub fn target(path: &Path) -> io::Result<PathBuf> {
                     _ => next,
                 };
             }
+            Ok(m) if !m.is_file() => {
+                let linked = if at == path {
+                    String::new()
+                } else {
+                    format!(" (where {} leads)", path.display())
+                };
+                return Err(io::Error::other(format!(
+                    "{}{linked} is not a regular file: it is not written over",
+                    at.display()
+                )));
+            }
             _ => return Ok(at),
         }
     }
@@ -36,11 +49,14 @@ pub fn target(path: &Path) -> io::Result<PathBuf> {
     )))
 }
 
+/// How many names [`create_beside`] tries before it gives up.
+const MAX_TRIES: u32 = 1000;
+
 /// A new, empty temporary file beside `target`, named `<target>.<pid>-<n>.partial`, and
 /// its path: created afresh (never an existing file opened), so no two writers share one.
 pub fn create_beside(target: &Path) -> io::Result<(PathBuf, File)> {
     static NEXT: AtomicU64 = AtomicU64::new(0);
-    loop {
+    for _ in 0..MAX_TRIES {
         let mut name = target.as_os_str().to_owned();
         let n = NEXT.fetch_add(1, Ordering::Relaxed);
         name.push(format!(".{}-{n}.partial", std::process::id()));
@@ -49,7 +65,66 @@ pub fn create_beside(target: &Path) -> io::Result<(PathBuf, File)> {
             Ok(f) => return Ok((tmp, f)),
             // Another process of the same id (a container's) left one: the next name.
             Err(e) if e.kind() == io::ErrorKind::AlreadyExists => continue,
-            Err(e) => return Err(e),
+            Err(e) => {
+                return Err(io::Error::new(
+                    e.kind(),
+                    format!("cannot create a file beside {}: {e}", target.display()),
+                ))
+            }
+        }
+    }
+    Err(io::Error::other(format!(
+        "no free temporary name beside {} in {MAX_TRIES} tries",
+        target.display()
+    )))
+}
+
+/// Renames the written, synced temporary `tmp` onto `target`, keeping the mode of a file
+/// there, and syncs the directory, so that the rename itself outlasts a power cut.
+pub fn replace(tmp: &Path, target: &Path) -> io::Result<()> {
+    if let Ok(m) = std::fs::metadata(target) {
+        std::fs::set_permissions(tmp, m.permissions())?;
+    }
+    std::fs::rename(tmp, target)?;
+    let dir = match target.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    File::open(dir)?.sync_all()
+}
+
+/// Removes what writers of `target` that no longer run left beside it (a crash between a
+/// temporary's creation and its rename): `<target>.<pid>-<n>.partial` of a pid without a
+/// process. Linux only (`/proc`); elsewhere nothing is removed.
+pub fn remove_stale(target: &Path) {
+    let (Some(dir), Some(name)) = (target.parent(), target.file_name()) else {
+        return;
+    };
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    if !Path::new("/proc/self").exists() {
+        return;
+    }
+    let prefix = format!("{}.", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = file
+            .strip_prefix(&prefix)
+            .and_then(|r| r.strip_suffix(".partial"))
+            .and_then(|r| r.split_once('-'))
+            .and_then(|(pid, n)| n.parse::<u64>().is_ok().then_some(pid))
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if !Path::new(&format!("/proc/{pid}")).exists() {
+            let _ = std::fs::remove_file(e.path());
         }
     }
 }
@@ -66,7 +141,7 @@ pub fn write_whole_with<E: From<io::Error>>(
         .and_then(|()| f.sync_all().map_err(E::from))
         .and_then(|()| {
             drop(f);
-            std::fs::rename(&tmp, &target).map_err(E::from)
+            replace(&tmp, &target).map_err(E::from)
         });
     if done.is_err() {
         // Best effort: the error being reported is the one that matters.
@@ -147,6 +222,51 @@ mod tests {
         let got = std::fs::read(&path).unwrap();
         assert!(bodies.contains(&got));
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn a_device_or_a_pipe_is_never_written_over_even_through_a_link() {
+        use std::os::unix::fs::FileTypeExt;
+        let dir = tempfile::tempdir().unwrap();
+        let link = dir.path().join("null.map");
+        std::os::unix::fs::symlink("/dev/null", &link).unwrap();
+        let e = write_whole(&link, b"x").unwrap_err().to_string();
+        assert!(
+            e.contains("/dev/null") && e.contains("not a regular file"),
+            "{e}"
+        );
+        assert!(std::fs::metadata("/dev/null")
+            .unwrap()
+            .file_type()
+            .is_char_device());
+        let e = check_writable(Path::new("/dev/null"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn a_replaced_file_keeps_its_mode_and_a_dead_writer_s_temporary_is_removed() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("basis.bank");
+        std::fs::write(&path, b"old").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        write_whole(&path, b"new").unwrap();
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600);
+        // A pid far above Linux's largest (4 194 304) runs no process; ours does.
+        let dead = dir.path().join("basis.bank.4294967295-0.partial");
+        let live = dir
+            .path()
+            .join(format!("basis.bank.{}-7.partial", std::process::id()));
+        let other = dir.path().join("basis.bank.partial");
+        for p in [&dead, &live, &other] {
+            std::fs::write(p, b"").unwrap();
+        }
+        remove_stale(&path);
+        assert!(!dead.exists() && live.exists() && other.exists());
     }
 
     #[test]

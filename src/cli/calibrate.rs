@@ -111,7 +111,8 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
         .collect();
     StationConfig::from_layers(&refs, std::iter::empty())
         .context("the calibrated configuration does not load (a bug)")?;
-    std::fs::write(&a.out, &text).with_context(|| format!("cannot write {}", a.out.display()))?;
+    crate::file::write_whole(&a.out, text.as_bytes())
+        .with_context(|| format!("cannot write {}", a.out.display()))?;
     print!("{}", report(&cal, wall));
     println!(
         "wrote {}: run `railwim serve {} --config {}`",

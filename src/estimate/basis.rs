@@ -524,7 +524,9 @@ impl BasisBank {
         }
         let sum = fnv1a(&bytes);
         bytes.extend_from_slice(&sum.to_le_bytes());
-        crate::file::write_whole(path, &bytes).map_err(|e| io("write", e))
+        crate::file::write_whole(path, &bytes).map_err(|e| io("write", e))?;
+        crate::file::remove_stale(path);
+        Ok(())
     }
 
     /// Reads a bank written by [`BasisBank::save`], checking its checksum, structure and

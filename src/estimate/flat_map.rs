@@ -504,7 +504,9 @@ impl FlatMap {
             why: format!("{what} {}: {e}", path.display()),
         };
         let text = serde_json::to_vec(self).map_err(|e| fail("encoding", e.to_string()))?;
-        crate::file::write_whole(path, &text).map_err(|e| fail("writing", e.to_string()))
+        crate::file::write_whole(path, &text).map_err(|e| fail("writing", e.to_string()))?;
+        crate::file::remove_stale(path);
+        Ok(())
     }
 
     /// Reads a map written by [`FlatMap::save`] and checks it against what it must have

@@ -346,7 +346,8 @@ async fn record(
         let drawn = result.estimate.as_ref().map(|e| {
             let alarmed = result.alarms.iter().filter_map(Alarm::axle).collect();
             let svg = pass_figure(e, &fits, &alarmed, limit).svg();
-            crate::file::write_whole(&plot, svg.as_bytes()).map_err(|e| e.to_string())
+            crate::file::write_whole(&plot, svg.as_bytes())
+                .map_err(|e| format!("{}: {e}", plot.display()))
         });
         let origin = p.raw.train.first_axle_time_ns;
         let fit = |f| ChannelFitPayload::new(&result.station, &result.pass_id, origin, f);

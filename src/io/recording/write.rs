@@ -155,7 +155,7 @@ fn write_file(
     })?;
     file.sync_all().map_err(io_err(partial))?;
     drop(file);
-    std::fs::rename(partial, path).map_err(io_err(path))
+    crate::file::replace(partial, path).map_err(io_err(path))
 }
 
 /// Write a pass as MCAP to any seekable sink, and hand the sink back.

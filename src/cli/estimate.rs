@@ -1,7 +1,7 @@
 //! `railwim estimate`: weigh a recorded pass offline and print a per-axle table (or JSON),
 //! with the errors against the ground truth for a simulated pass (paper Table 10).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
@@ -56,9 +56,10 @@ pub struct EstimateArgs {
     check_detector: bool,
     /// Also fit every wheel's dynamic force while it is over the points (a wheel-condition
     /// site: 5 kHz or more behind a chain of 500 Hz or more), and give each wheel's peak,
-    /// dynamic ratio and force history, on the axles the pass is weighed on. A pass whose
-    /// weighing does not explain its signal (`poor-fit`: with --check-detector, a wrong
-    /// message is caught first) and a wheel without load are not assessed.
+    /// dynamic ratio and force history, on the axles the pass is weighed on: as a station,
+    /// the message is checked against the strain first (unless the configuration's
+    /// `[estimator.detector]` is off). A pass weighed on a message unchecked whose weighing
+    /// is flagged as a wrong message leaves it, and a wheel without load, are not assessed.
     #[arg(long)]
     wheel_forces: bool,
     /// With --wheel-forces: the flat map to measure flats on (`[flat_map]` of the
@@ -99,7 +100,7 @@ struct Output<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
     wheel_forces: Option<&'a [WheelForceEstimate]>,
     /// ... and the wheel condition as a station reports it, with its flags (the zone
-    /// shorter than a turn, an impact clipped).
+    /// shorter than a turn, an impact clipped, not assessed).
     #[serde(skip_serializing_if = "Option::is_none")]
     wheel_condition: Option<&'a WheelConditionReport>,
 }
@@ -129,6 +130,9 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             );
         }
     }
+    // The message checked against the strain: asked, or where the wheels' forces are
+    // fitted (as a station fits them), unless the configuration turns the check off.
+    let checking = a.check_detector || (a.wheel_forces && config.estimator.detector.enabled);
     let bank = match &a.bank {
         Some(p) => {
             let bank = BasisBank::load(p)?;
@@ -138,91 +142,34 @@ pub fn run(a: EstimateArgs) -> Result<()> {
             }
             bank
         }
-        None => build_bank(&config, &pass, a.axles_from_strain || a.check_detector)?,
+        None => build_bank(&config, &pass, a.axles_from_strain || checking)?,
     };
-    let from_strain = a.axles_from_strain || pass.train.axle_distances_m.is_empty();
-    // The chain functions this pass needs, made before the clock starts, as a station's
-    // bank holds them (their cost is reported apart); from the strain, they are made as
-    // the axles are found.
-    let started = Instant::now();
-    let prepared = if from_strain {
-        0
-    } else {
-        crate::estimate::fit::prepare(&bank, &pass, &config.estimator)
-            .with_context(|| format!("cannot weigh {}", a.pass.display()))?
-    };
-    if a.wheel_forces {
-        prepare_wheel_forces(&bank, &pass, &config, &a)?;
-    }
-    let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
-    let started = Instant::now();
-    let forces = a.wheel_forces.then_some(&config.wheel_forces);
-    let weighed = if from_strain {
-        weigh_on_strain(&bank, &pass, &config.estimator, forces)
-    } else if a.check_detector || a.wheel_forces {
-        let mut estimator = config.estimator.clone();
-        estimator.detector.enabled = a.check_detector;
-        weigh_checked_on(&bank, &pass, &estimator, forces)
-    } else {
-        estimate(&bank, &pass, &config.estimator).map(|estimate| Checked {
-            estimate,
-            fits: Vec::new(),
-            train: pass.train.clone(),
-            wheels: None,
-        })
-    };
-    let Checked {
-        estimate: est,
-        fits,
-        train,
-        wheels: fitted,
-    } = weighed.with_context(|| format!("cannot weigh {}", a.pass.display()))?;
-    let estimate_ms = started.elapsed().as_secs_f64() * 1e3;
-    if let Some(path) = &a.plot {
-        plot(&bank, &pass, &config, (&est, &fits), path)
-            .with_context(|| format!("cannot draw {} into {}", a.pass.display(), path.display()))?;
-    }
-    if let Some(t) = &pass.truth {
-        if t.axles.len() != est.axles.len() && est.axle_source == AxleSource::Strain {
-            eprintln!(
-                "warning: {}: the ground truth has {} axles, the strain showed {}; no errors against the truth",
-                a.pass.display(),
-                t.axles.len(),
-                est.axles.len()
-            );
-        } else if t.axles.len() != est.axles.len() {
-            bail!(
-                "{}: the ground truth has {} axles but the weighed list {}",
-                a.pass.display(),
-                t.axles.len(),
-                est.axles.len()
-            );
-        }
-    }
-    let truth_errors = pass
-        .truth
-        .as_ref()
-        .filter(|t| t.axles.len() == est.axles.len())
-        .map(|t| {
-            est.axles
-                .iter()
-                .zip(&t.axles)
-                .map(|(e, t)| (e.wheel_load_n - t.mean_wheel_load_n()) / t.mean_wheel_load_n())
-                .collect::<Vec<f64>>()
-        });
-    let e_max = truth_errors
-        .as_ref()
-        .map(|e| e.iter().fold(0.0_f64, |m, v| m.max(v.abs())));
+    let timed = weigh(&bank, &pass, &config, &a, checking)?;
+    let (mut checked, prepared) = (timed.checked, timed.prepared);
+    let (prepare_ms, estimate_ms) = (timed.prepare_ms, timed.estimate_ms);
     let (wheels, condition) = match a.wheel_forces {
         true => {
             let min = config.estimator.min_wheel_load_n;
-            let spec = &config.wheel_forces;
-            let (w, report) = wheels::assess(&pass, &est, train, fitted, spec, min);
+            let (w, report) = wheels::assess(&pass, &mut checked, &config.wheel_forces, min);
             (w, Some(report))
         }
         false => (Vec::new(), None),
     };
-    if let Some(hint) = check_hint(&est, from_strain || a.check_detector) {
+    let Checked {
+        estimate: est,
+        fits,
+        verified,
+        ..
+    } = checked;
+    if let Some(path) = &a.plot {
+        plot(&bank, &pass, &config, (&est, &fits), path)
+            .with_context(|| format!("cannot draw {} into {}", a.pass.display(), path.display()))?;
+    }
+    let truth_errors = truth_errors(&pass, &est, &a.pass);
+    let e_max = truth_errors
+        .as_ref()
+        .map(|e| e.iter().fold(0.0_f64, |m, v| m.max(v.abs())));
+    if let Some(hint) = check_hint(&est, verified) {
         eprintln!("note: {}: {hint}", a.pass.display());
     }
     if a.json {
@@ -259,24 +206,106 @@ pub fn run(a: EstimateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Where a pass weighed on its message as it is bears the marks of a wrong message (a
-/// poor fit, a stretch unexplained, a loadless axle, an axle the strain puts elsewhere),
-/// the advice to check it as a station does; nothing where it was `checked`.
+/// A pass weighed as asked, with the chain functions made for it and the times of both.
+struct Timed {
+    checked: Checked,
+    prepared: usize,
+    prepare_ms: f64,
+    estimate_ms: f64,
+}
+
+/// Weighs the pass as `a` asks: on the strain's axles, on the message checked against them
+/// (`checking`), or on the message as it is; with `--wheel-forces`, every wheel's force
+/// history too. The chain functions and the wheel forces' pulse answers are made first,
+/// as a station holds them, and timed apart.
+fn weigh(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimationConfig,
+    a: &EstimateArgs,
+    checking: bool,
+) -> Result<Timed> {
+    let from_strain = a.axles_from_strain || pass.train.axle_distances_m.is_empty();
+    let started = Instant::now();
+    let prepared = match crate::estimate::fit::prepare(bank, pass, &config.estimator) {
+        _ if from_strain => 0,
+        Ok(n) => n,
+        // A message the check will find wrong (a speed no train has) is no reason to stop.
+        Err(_) if checking => 0,
+        Err(e) => return Err(e).with_context(|| format!("cannot weigh {}", a.pass.display())),
+    };
+    if a.wheel_forces {
+        prepare_wheel_forces(bank, pass, config, a)?;
+    }
+    let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
+    let started = Instant::now();
+    let forces = a.wheel_forces.then_some(&config.wheel_forces);
+    let weighed = if from_strain {
+        weigh_on_strain(bank, pass, &config.estimator, forces)
+    } else if checking || a.wheel_forces {
+        let mut estimator = config.estimator.clone();
+        estimator.detector.enabled = checking;
+        weigh_checked_on(bank, pass, &estimator, forces)
+    } else {
+        estimate(bank, pass, &config.estimator).map(|estimate| Checked {
+            estimate,
+            fits: Vec::new(),
+            train: pass.train.clone(),
+            wheels: None,
+            verified: false,
+        })
+    };
+    let checked = weighed.with_context(|| format!("cannot weigh {}", a.pass.display()))?;
+    Ok(Timed {
+        checked,
+        prepared,
+        prepare_ms,
+        estimate_ms: started.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// For a simulated pass, (N̂ − N)/N of each axle against the ground truth; none, with a
+/// warning, where the axles weighed are not the truth's (a message that lacks one or has
+/// one more, or the strain's axles).
+fn truth_errors(pass: &PassRecording, est: &PassEstimate, path: &Path) -> Option<Vec<f64>> {
+    let t = pass.truth.as_ref()?;
+    if t.axles.len() != est.axles.len() {
+        let weighed = match est.axle_source {
+            AxleSource::Strain => "the strain showed",
+            AxleSource::Message => "the axle message has",
+        };
+        eprintln!(
+            "warning: {}: the ground truth has {} axles, {weighed} {}; no errors against the truth",
+            path.display(),
+            t.axles.len(),
+            est.axles.len()
+        );
+        return None;
+    }
+    let errors = est
+        .axles
+        .iter()
+        .zip(&t.axles)
+        .map(|(e, t)| (e.wheel_load_n - t.mean_wheel_load_n()) / t.mean_wheel_load_n());
+    Some(errors.collect())
+}
+
+/// Where a pass weighed on its message as it is bears marks a wrong message leaves (a
+/// poor fit, a loadless axle, an axle the strain puts elsewhere: not a stretch of misfit,
+/// which a flat's strike also leaves), the advice to check it as a station does; nothing
+/// where the axle list was checked against the strain or found in it.
 fn check_hint(est: &PassEstimate, checked: bool) -> Option<&'static str> {
     use crate::estimate::Flag;
     let suspect = est.flags.iter().any(|f| {
         matches!(
             f,
-            Flag::PoorFit { .. }
-                | Flag::LocalMisfit { .. }
-                | Flag::ImplausibleLoad { .. }
-                | Flag::DetectorMismatch { .. }
+            Flag::PoorFit { .. } | Flag::ImplausibleLoad { .. } | Flag::DetectorMismatch { .. }
         )
     });
     (suspect && !checked).then_some(
-        "the weighing is flagged as a wrong axle message leaves it; pass --check-detector \
-         to check the message against the strain and weigh on the strain's axles where it \
-         disagrees",
+        "the weighing is flagged as a wrong axle message can leave it; pass \
+         --check-detector to check the message against the strain and weigh on the \
+         strain's axles where it disagrees",
     )
 }
 
@@ -377,6 +406,11 @@ fn build_bank(config: &EstimationConfig, pass: &PassRecording, strain: bool) -> 
             .clone()
             .unwrap_or_else(|| vec![msg.speed_mps])
     };
+    if strain {
+        // The strain's speeds cover the pass; a message's that no train has is the
+        // check's to report.
+        speeds.retain(|v| v.is_finite() && *v > 0.0);
+    }
     if strain || speeds.is_empty() {
         let k = coarse_kinematics(pass).context("cannot find the train's speed in the strain")?;
         speeds.extend([
@@ -519,6 +553,6 @@ fn plot(
         .filter_map(crate::station::alarms::Alarm::axle)
         .collect();
     let figure = crate::io::plot::pass::pass_figure(est, fits, &alarmed, alarms.axle_limit());
-    std::fs::write(path, figure.svg())?;
+    crate::file::write_whole(path, figure.svg().as_bytes())?;
     Ok(())
 }

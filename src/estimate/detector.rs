@@ -37,10 +37,9 @@ pub struct DetectorCheck {
     pub enabled: bool,
     /// Two axles match when they reach the middle of the station within this travel, m.
     pub match_tolerance_m: f64,
-    /// The message's speed may differ from the strain's by this fraction: 0.3 %, ten
-    /// times the worst the strain gave over the campaign grid (0.03 %). At 1 % off, the
-    /// weighing on the message is flagged (an axle 74 mm from where the strain puts it)
-    /// and six round wheels seem to hammer (dynamic ratio over 1.5).
+    /// The message's speed may differ from the strain's by this fraction (where the
+    /// wheels' forces are fitted, by their own [`WheelForceSpec::speed_tolerance`] if
+    /// that is tighter).
     pub speed_tolerance: f64,
 }
 
@@ -49,7 +48,7 @@ impl Default for DetectorCheck {
         DetectorCheck {
             enabled: true,
             match_tolerance_m: 0.4,
-            speed_tolerance: 0.003,
+            speed_tolerance: 0.01,
         }
     }
 }
@@ -152,6 +151,13 @@ pub fn compare(
     found: &DetectedAxles,
     check: &DetectorCheck,
 ) -> Result<Vec<DetectorFault>, EstimateError> {
+    // A speed no train has: the message's trajectories cannot even be made.
+    if !(msg.speed_mps.is_finite() && msg.speed_mps > 0.0) {
+        return Ok(vec![DetectorFault::WrongSpeed {
+            message_mps: msg.speed_mps,
+            strain_mps: found.message.speed_mps,
+        }]);
+    }
     let x_ref = found.frame.x_ref;
     let zero = found.frame.zero_ns;
     let at = |ns: u64| (ns as i128 - zero as i128) as f64 * 1e-9;
@@ -223,6 +229,9 @@ pub struct Checked {
     /// Every wheel's force history where asked, on the axles of `train` (None where not
     /// asked).
     pub wheels: Option<WheelForces>,
+    /// Whether the axle list stands on the strain: found in it, or a message checked
+    /// against it (not a message weighed as it is, the check off or the strain unreadable).
+    pub verified: bool,
 }
 
 /// [`weigh_checked`], with the axle list the pass was weighed on, and with `forces`, the
@@ -234,18 +243,21 @@ pub fn weigh_checked_on(
     forces: Option<&WheelForceSpec>,
 ) -> Result<Checked, EstimateError> {
     super::fit::validate(config)?;
-    let on_pass = |(estimate, fits, wheels): Weighed| Checked {
-        estimate,
-        fits,
-        train: pass.train.clone(),
-        wheels,
+    let on_pass = |verified: bool| {
+        move |(estimate, fits, wheels): Weighed| Checked {
+            estimate,
+            fits,
+            train: pass.train.clone(),
+            wheels,
+            verified,
+        }
     };
     let own = || estimate_with_fits_and_forces(bank, pass, config, forces);
     if pass.train.axle_distances_m.is_empty() {
         return weigh_on_strain(bank, pass, config, forces);
     }
     if !config.detector.enabled {
-        return own().map(on_pass);
+        return own().map(on_pass(false));
     }
     // The detection and the weighing on the message at once, sharing the cores: where
     // the message agrees with the strain (nearly every pass), its weighing stands. Where
@@ -256,15 +268,20 @@ pub fn weigh_checked_on(
     );
     // A strain the detection cannot read (a quiet or short window): the message stands.
     let Ok(found) = found else {
-        return weighed.map(on_pass);
+        return weighed.map(on_pass(false));
     };
-    if compare(&pass.train, &found, &config.detector)?.is_empty() {
-        return weighed.map(on_pass);
+    // The wheels' forces follow a wrong speed as a force that varies: their tolerance.
+    let mut check = config.detector.clone();
+    if let Some(f) = forces {
+        check.speed_tolerance = check.speed_tolerance.min(f.speed_tolerance);
+    }
+    if compare(&pass.train, &found, &check)?.is_empty() {
+        return weighed.map(on_pass(true));
     }
     // Peaks the message does not have may be side lobes of heavy axles: the fit on the
     // strain's axles, which drops the loadless, has the last word.
     let weighing = StrainWeighing::pruned(bank, pass, config, found)?;
-    let mut faults = compare(&pass.train, &weighing.found, &config.detector)?;
+    let mut faults = compare(&pass.train, &weighing.found, &check)?;
     // A message axle the strain's peaks lack may be a light axle the filter missed: the
     // fit on the message has the last word, and an axle that carries load is no phantom.
     let weighed = if faults
@@ -285,7 +302,7 @@ pub fn weigh_checked_on(
         weighed
     };
     if faults.is_empty() {
-        return weighed.map(on_pass);
+        return weighed.map(on_pass(true));
     }
     let (mut estimate, fits, found) = weighing.finish(bank, pass)?;
     estimate.detector_faults = faults;
@@ -295,6 +312,7 @@ pub fn weigh_checked_on(
         fits,
         train: found.message,
         wheels,
+        verified: true,
     })
 }
 
@@ -313,6 +331,7 @@ pub fn weigh_on_strain(
         fits,
         train: found.message,
         wheels,
+        verified: true,
     })
 }
 

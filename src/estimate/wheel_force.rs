@@ -64,6 +64,14 @@ pub struct WheelForceSpec {
     /// A wheel's turn the watched zone should cover, m (a 0.92 m freight wheel: 2.89 m);
     /// a shorter zone is flagged, as a flat may strike outside it.
     pub turn_m: f64,
+    /// Where the forces are fitted, the message's speed may be off the strain's by this
+    /// fraction (tightening `[estimator.detector]`'s); beyond it, the strain's axles are
+    /// weighed. A load put in the wrong place is followed by a force that varies: on the
+    /// wheel-condition site (benchmark, 60 mm flat, 20 m/s, noise-free), a message 1 %
+    /// fast and weighed on made six round wheels hammer (dynamic ratio over 1.5); 0.25 %
+    /// left only the flat wheel. The strain there gives the speed within 0.001 % (the
+    /// demo's flat wagon under the Table 6 noise at 15 and 16 m/s; docs/estimator.md).
+    pub speed_tolerance: f64,
 }
 
 impl WheelForceSpec {
@@ -83,6 +91,7 @@ impl Default for WheelForceSpec {
             spike_knot_spacing_s: 2e-4,
             spike_smoothing: 1e-5,
             turn_m: 2.89,
+            speed_tolerance: 0.003,
         }
     }
 }
@@ -993,6 +1002,7 @@ fn check_positive(spec: &WheelForceSpec) -> Result<(), EstimateError> {
         ("spike_knot_spacing_s", spec.spike_knot_spacing_s),
         ("spike_smoothing", spec.spike_smoothing),
         ("turn_m", spec.turn_m),
+        ("speed_tolerance", spec.speed_tolerance),
     ] {
         if !(value.is_finite() && value >= 0.0) || (field != "margin_m" && value == 0.0) {
             return Err(EstimateError::Setting {

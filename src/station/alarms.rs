@@ -270,6 +270,16 @@ impl Alarm {
             _ => None,
         }
     }
+
+    /// The wheel a wheel-condition alarm names (axle, side).
+    pub fn wheel(&self) -> Option<(usize, Side)> {
+        match self {
+            Alarm::WheelImpact { axle, side, .. }
+            | Alarm::WheelDynamicRatio { axle, side, .. }
+            | Alarm::WheelFlat { axle, side, .. } => Some((*axle, *side)),
+            _ => None,
+        }
+    }
 }
 
 /// Where an alarm's vehicle is, in words (empty when unknown).

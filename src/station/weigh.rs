@@ -98,14 +98,13 @@ pub fn weigh_pass(
         }
         let forces = config.wheel_forces.enabled.then_some(config.wheel_forces);
         match weigh_checked_on(bank, &rec, config.estimator, forces) {
-            Ok(c) => {
-                let e = c.estimate;
-                fits = c.fits;
+            Ok(mut c) => {
                 if config.wheel_forces.enabled {
                     let min = config.estimator.min_wheel_load_n;
-                    let spec = config.wheel_forces;
-                    wheels = Some(assess(&rec, &e, c.train, c.wheels, spec, min));
+                    wheels = Some(assess(&rec, &mut c, config.wheel_forces, min));
                 }
+                let e = c.estimate;
+                fits = c.fits;
                 // Kept for the drift step only where there are references to follow.
                 if config.drift.enabled && !config.drift.references.is_empty() {
                     estimated = Some(rec.into_owned());

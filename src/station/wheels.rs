@@ -9,10 +9,10 @@ use std::borrow::Cow;
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
-use crate::estimate::fit::WheelForces;
+use crate::estimate::detector::Checked;
 use crate::estimate::wheel_force::{WheelForceEstimate, WheelForceSpec};
 use crate::estimate::{Flag, PassEstimate};
-use crate::pass::{PassRecording, Side, TrainMessage};
+use crate::pass::{PassRecording, Side};
 
 /// The wheel condition of one pass (`wheel_condition` in the pass result).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
@@ -82,6 +82,24 @@ pub enum WheelFlag {
     NotAssessed { reason: String },
 }
 
+impl std::fmt::Display for WheelFlag {
+    /// The flag in words, for people (the station's pages).
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WheelFlag::ZoneShorterThanTurn { zone_m, turn_m } => write!(
+                f,
+                "the watched zone ({zone_m:.2} m) is shorter than a wheel's turn ({turn_m:.2} m): \
+                 a flat may strike outside it"
+            ),
+            WheelFlag::ImpactSaturated { point, rail } => write!(
+                f,
+                "point {point}, {rail} rail, was clipped at the impact: the peak is a lower bound"
+            ),
+            WheelFlag::NotAssessed { reason } => write!(f, "not assessed: {reason}"),
+        }
+    }
+}
+
 /// The zone watched for impacts: the span of the points at `points` (m along the track)
 /// and `margin` either side, m.
 pub fn zone_m(points: &[f64], margin: f64) -> f64 {
@@ -93,57 +111,50 @@ pub fn zone_m(points: &[f64], margin: f64) -> f64 {
     (hi - lo).max(0.0) + 2.0 * margin
 }
 
-/// The wheel condition of a pass weighed as `est` on the axles of `train` (the pass's
-/// own message, or the strain's), from the force fit on them (`fitted`; None where it
-/// was not asked), on the channels of `rec`: each wheel's force history and the report.
-/// Nothing is given as a wheel's condition that the weighing does not stand behind: a
-/// pass whose weighing leaves the signal unexplained ([`Flag::PoorFit`]: a wrong speed
-/// or axle list in its message) is not assessed, nor is a wheel lighter than
-/// `min_wheel_load_n` (a phantom axle's, whose dynamic ratio is a ratio of noise).
+/// The wheel condition of a pass weighed as `c` says (its estimate, the axles it was
+/// weighed on, the force fit on them, None where not asked), on the channels of `rec`:
+/// each wheel's force history and the report. Nothing is given as a wheel's condition
+/// that the weighing does not stand behind: a pass weighed on a message as it is (not
+/// checked against the strain) whose weighing bears a wrong message's marks
+/// ([`unchecked_and_flagged`]) is not assessed, nor is a wheel lighter than
+/// `min_wheel_load_n` (a phantom axle's, whose dynamic ratio is a ratio of noise). A
+/// misfit of the weighing that such a wheel's flat had explained is the pass's flag again.
 pub fn assess(
     rec: &PassRecording,
-    est: &PassEstimate,
-    train: TrainMessage,
-    fitted: Option<WheelForces>,
+    c: &mut Checked,
     spec: &WheelForceSpec,
     min_wheel_load_n: f64,
 ) -> (Vec<WheelForceEstimate>, WheelConditionReport) {
-    let (mut wheels, failed) = match fitted {
+    let (mut wheels, failed) = match c.wheels.take() {
         Some(Ok(w)) => (w, None),
         Some(Err(e)) => (Vec::new(), Some(e.to_string())),
         None => (Vec::new(), Some("the wheel forces were not fitted".into())),
     };
-    let unexplained = est.flags.iter().find_map(|f| match f {
-        Flag::PoorFit {
-            relative_residual,
-            limit,
-        } => Some(format!(
-            "the weighing does not explain the signal (its residual is {:.0} % of it, \
-             limit {:.0} %): the wheels' forces on it are not theirs",
-            100.0 * relative_residual,
-            100.0 * limit
-        )),
-        _ => None,
-    });
+    let unexplained = unchecked_and_flagged(&c.estimate).filter(|_| !c.verified);
     let light = |w: &WheelForceEstimate| w.static_n < min_wheel_load_n;
-    for w in wheels.iter_mut() {
-        if unexplained.is_some() || light(w) {
-            w.flat = None;
-            w.out_of_round = None;
-        }
+    let denied = |w: &WheelForceEstimate| unexplained.is_some() || light(w);
+    let flats: Vec<(usize, Side)> = wheels
+        .iter()
+        .filter(|w| denied(w) && w.flat.is_some())
+        .map(|w| (w.axle, w.side))
+        .collect();
+    restore_misfits(&mut c.estimate, &flats);
+    for w in wheels.iter_mut().filter(|w| denied(w)) {
+        w.flat = None;
+        w.out_of_round = None;
     }
     // The impacts' times and points are the axles' the pass was weighed on.
-    let on = if train == rec.train {
+    let on = if c.train == rec.train {
         Cow::Borrowed(rec)
     } else {
         Cow::Owned(PassRecording {
-            train,
+            train: c.train.clone(),
             ..rec.clone()
         })
     };
     let points: Vec<f64> = rec.channels.iter().map(|c| c.position_m).collect();
     let zone = zone_m(&points, spec.margin_m);
-    let mut report = report(&wheels, est, &on, zone, spec.turn_m);
+    let mut report = report(&wheels, &c.estimate, &on, zone, spec.turn_m);
     let pass_level = failed.into_iter().chain(unexplained);
     report
         .flags
@@ -161,6 +172,54 @@ pub fn assess(
         }
     }
     (wheels, report)
+}
+
+/// Why the wheels' forces of a weighing on an axle message taken as it is may not be
+/// theirs: the first of its flags that a wrong message leaves (the signal unexplained, a
+/// stretch of it, a loadless axle, an axle the strain puts elsewhere). A wrong speed or
+/// axle list is followed by forces that vary: a message 1 % fast, the flat wheel's axle
+/// left out, or an axle's time 50 ms late each made round wheels hammer and lost the
+/// flat, under a residual of 29 %, below the poor-fit limit.
+pub fn unchecked_and_flagged(est: &PassEstimate) -> Option<String> {
+    let flag = est.flags.iter().find(|f| {
+        matches!(
+            f,
+            Flag::PoorFit { .. }
+                | Flag::LocalMisfit { .. }
+                | Flag::ImplausibleLoad { .. }
+                | Flag::DetectorMismatch { .. }
+        )
+    })?;
+    Some(format!(
+        "the axle message was weighed as it is, unchecked against the strain, and the \
+         weighing is flagged ({flag}): the wheels' forces on it may not be theirs"
+    ))
+}
+
+/// The weighing's misfits that the flats of `wheels` explained, made its flag again
+/// (the worst of them and any flag there already) where those flats are not given.
+fn restore_misfits(est: &mut PassEstimate, wheels: &[(usize, Side)]) {
+    let (back, kept): (Vec<_>, Vec<_>) = std::mem::take(&mut est.impact_misfits)
+        .into_iter()
+        .partition(|m| wheels.contains(&(m.axle, m.side)));
+    est.impact_misfits = kept;
+    let ratio = |f: &Flag| match f {
+        Flag::LocalMisfit { ratio, .. } => Some(*ratio),
+        _ => None,
+    };
+    for m in back {
+        let Some(flag) = est.misfits.iter().find(|f| {
+            matches!(f, Flag::LocalMisfit { point, time_s, .. }
+                if *point == m.point && *time_s == m.time_s)
+        }) else {
+            continue;
+        };
+        match est.flags.iter().position(|f| ratio(f).is_some()) {
+            Some(k) if ratio(&est.flags[k]) >= ratio(flag) => {}
+            Some(k) => est.flags[k] = flag.clone(),
+            None => est.flags.push(flag.clone()),
+        }
+    }
 }
 
 impl WheelConditionReport {

@@ -1778,6 +1778,25 @@ async fn a_flat_wheel_raises_its_alarm_over_zenoh_and_http_and_replays_to_the_sa
     let (code, served) = station.get_json(&format!("/passes/{}", r.pass_id)).await;
     assert_eq!(code, 200);
     assert_eq!(served["wheel_condition"], serde_json::to_value(wc).unwrap());
+    // The pass page shows every wheel, the flat one marked, with its flat's length.
+    let (code, page) = station.get(&format!("/ui/passes/{}", r.pass_id)).await;
+    assert_eq!(code, 200);
+    let page = String::from_utf8(page).unwrap();
+    let wheels = &page[page.find("<h2>Wheel condition</h2>").expect("the section")..];
+    let wheels = &wheels[..wheels.find("</table>").unwrap()];
+    assert_eq!(wheels.matches("<tr>").count(), 1 + wc.wheels.len());
+    assert_eq!(
+        wheels.matches("<span class=\"alarm\">").count(),
+        1,
+        "{wheels}"
+    );
+    let row = &wheels[wheels.find("<span class=\"alarm\">").unwrap()..];
+    let row = &row[..row.find("</tr>").unwrap()];
+    assert!(row.contains(" 11</td><td>left</td>"), "{row}");
+    assert!(
+        row.contains(&format!("<td>{:.0} ± ", measured.length_mm)),
+        "{row}"
+    );
     let (code, forces) = station
         .get_json(&format!("/passes/{}/wheel-forces", r.pass_id))
         .await;

@@ -239,20 +239,28 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
         .map(|w| (w["axle"].as_u64().unwrap(), w["side"].as_str().unwrap()))
         .collect();
     assert_eq!(hammering, [(10, "left")]);
-    // Its message's speed 5 % high: not assessed, and the advice to check the message;
-    // checked, the strain's axles weigh and the flat wheel alone hammers.
+    assert!(json["wheel_condition"].get("flags").is_none(), "{json}");
+    // Its message's speed 5 % high: checked against the strain by default, as a station
+    // checks it, and the strain's axles weigh; with the check turned off, the wheel
+    // condition is not assessed, and the advice is to check the message.
     railwim::io::recording::write_pass(
         std::path::Path::new(&path("fast.mcap")),
         &message_speed_off(&pass(true).recording, 1.05, false),
         &Default::default(),
     )
     .unwrap();
+    std::fs::write(
+        path("unchecked.toml"),
+        "[estimator.detector]\nenabled = false\n\n\
+         [basis]\nspeed_min = 10.0\nspeed_max = 40.0\nspeeds = 31\n",
+    )
+    .unwrap();
     let (fast_mcap, bank_bin) = (path("fast.mcap"), path("bank.bin"));
-    let fast = |check: &[&str]| {
+    let fast = |more: &[&str]| {
         let args = [
             &["estimate", &fast_mcap, "--bank", &bank_bin],
             &["--cutoff", "1500", "--wheel-forces", "--json"][..],
-            check,
+            more,
         ]
         .concat();
         let out = crate::cli::railwim(&args);
@@ -262,13 +270,6 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
         (json, err)
     };
     let (json, err) = fast(&[]);
-    let flags = &json["wheel_condition"]["flags"];
-    assert_eq!(flags[0]["flag"], "not-assessed", "{flags}");
-    assert!(
-        err.contains("fast.mcap") && err.contains("--check-detector"),
-        "{err}"
-    );
-    let (json, err) = fast(&["--check-detector"]);
     assert!(!err.contains("--check-detector"), "{err}");
     assert_eq!(
         json["estimate"]["detector_faults"][0]["fault"],
@@ -283,6 +284,14 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
         .map(|w| (w["axle"].as_u64().unwrap(), w["side"].as_str().unwrap()))
         .collect();
     assert_eq!(hammering, [(10, "left")]);
+    let unchecked = path("unchecked.toml");
+    let (json, err) = fast(&["--config", &unchecked]);
+    let flags = &json["wheel_condition"]["flags"];
+    assert_eq!(flags[0]["flag"], "not-assessed", "{flags}");
+    assert!(
+        err.contains("fast.mcap") && err.contains("--check-detector"),
+        "{err}"
+    );
     // The paper's weighing chain, 1 kHz behind 20 Hz, cannot show an impact: said so.
     let weighing = simulate(
         &benchmark_train(),
@@ -925,8 +934,15 @@ fn an_impact_clipped_by_its_amplifier_is_flagged_and_the_same_pass_unclipped_is_
     let spec = WheelForceSpec::default();
     let min = config().min_wheel_load_n;
     let saturated = |rec: &PassRecording| {
-        let (est, wheels) = wheel_forces(&bank, rec);
-        let (wheels, r) = assess(rec, &est, rec.train.clone(), Some(Ok(wheels)), &spec, min);
+        let (estimate, wheels) = wheel_forces(&bank, rec);
+        let mut c = railwim::estimate::detector::Checked {
+            estimate,
+            fits: Vec::new(),
+            train: rec.train.clone(),
+            wheels: Some(Ok(wheels)),
+            verified: true,
+        };
+        let (wheels, r) = assess(rec, &mut c, &spec, min);
         // Each wheel's flags: (axle, side, point, rail) of a clipped impact.
         let flags: Vec<(usize, Side, String, Side)> = r
             .wheels
@@ -1018,24 +1034,48 @@ fn hammering(report: &railwim::station::wheels::WheelConditionReport) -> Vec<(us
         .collect()
 }
 
+/// `rec` with axle `k` (from 1) left out of its message.
+fn without_axle(rec: &PassRecording, k: usize) -> PassRecording {
+    let mut short = rec.clone();
+    let t = &mut short.train;
+    t.axle_distances_m.remove(k - 1);
+    if let Some(v) = &mut t.axle_times_ns {
+        v.remove(k - 1);
+    }
+    if let Some(v) = &mut t.axle_speeds_mps {
+        v.remove(k - 1);
+    }
+    if k == 1 {
+        let d0 = t.axle_distances_m[0];
+        t.axle_distances_m.iter_mut().for_each(|d| *d -= d0);
+    }
+    t.detectors = None;
+    short
+}
+
 #[test]
 fn a_wrong_axle_message_gives_no_wheel_condition_and_checked_the_strain_s_axles_do() {
-    use railwim::estimate::detector::{weigh_checked_on, DetectorFault};
+    use railwim::estimate::detector::weigh_checked_on;
+    use railwim::estimate::PassEstimate;
     use railwim::station::alarms::{Alarm, AlarmConfig};
-    use railwim::station::wheels::assess;
+    use railwim::station::wheels::{assess, WheelConditionReport};
     let bank = bank_10_40();
     let rec = &pass(true).recording;
     let spec = WheelForceSpec::default();
     let assessed = |rec: &PassRecording, check: bool| {
         let mut config = config();
         config.detector.enabled = check;
-        let c = weigh_checked_on(bank, rec, &config, Some(&spec)).expect("weighed");
-        let min = config.min_wheel_load_n;
-        let (_, report) = assess(rec, &c.estimate, c.train, c.wheels, &spec, min);
+        let mut c = weigh_checked_on(bank, rec, &config, Some(&spec)).expect("weighed");
+        let (_, report) = assess(rec, &mut c, &spec, config.min_wheel_load_n);
         (c.estimate, report)
     };
-    let wheel_alarms = |report: &railwim::station::wheels::WheelConditionReport| -> Vec<usize> {
-        AlarmConfig::default()
+    // The site's levels, the dynamic ratio's warning at 1.5 (the flat's is about 2).
+    let levels = AlarmConfig {
+        dynamic_ratio_warning: 1.5,
+        ..AlarmConfig::default()
+    };
+    let wheel_alarms = |report: &WheelConditionReport| -> Vec<usize> {
+        levels
             .check_wheels(report)
             .iter()
             .filter_map(|a| match a {
@@ -1046,52 +1086,60 @@ fn a_wrong_axle_message_gives_no_wheel_condition_and_checked_the_strain_s_axles_
             })
             .collect()
     };
-    // The flat wheel's pass with its message's speed 5 % high, its axle distances kept:
-    // weighed on it as it is, the fit cannot follow the strain (residual 88 % of the
-    // signal), and the forces on it, every wheel but one hammering, are no wheel's.
+    // Checked, each wrong message leaves the flat wheel alone hammering, assessed, with
+    // its alarm.
+    let right = |(est, report): (PassEstimate, WheelConditionReport), fault: &str| {
+        let faults = format!("{:?}", est.detector_faults);
+        assert!(faults.starts_with(&format!("[{fault}")), "{faults}");
+        assert!(report.assessed(), "{:?}", report.flags);
+        assert_eq!(hammering(&report), [(10, Side::Left)], "{faults}");
+        assert_eq!(wheel_alarms(&report), [10], "{faults}");
+    };
+    // Unchecked, a pass whose weighing bears a wrong message's marks is not assessed, no
+    // flat or out-of-round line given, no wheel alarm raised.
+    let refused = |(est, report): (PassEstimate, WheelConditionReport)| {
+        println!("as it is: {:?}\n  {:?}", est.flags, report.flags);
+        assert!(!report.assessed(), "{:?}", est.flags);
+        assert!(report
+            .wheels
+            .iter()
+            .all(|w| w.flat.is_none() && w.out_of_round.is_none()));
+        assert_eq!(wheel_alarms(&report), Vec::<usize>::new());
+        report
+    };
+    // The message's speed 5 % high, its axle distances kept: weighed on as it is, the fit
+    // cannot follow the strain (residual 88 % of the signal: poor-fit), every wheel but
+    // one hammering. Checked, it is none of this train's axles (2 of 12 match where the
+    // message puts them), and the strain's axles weigh.
     let fast = message_speed_off(rec, 1.05, false);
-    let (est, report) = assessed(&fast, false);
-    println!("as it is: {:?}\n{:?}", est.flags, report.flags);
-    assert!(est
-        .flags
-        .iter()
-        .any(|f| matches!(f, railwim::estimate::Flag::PoorFit { .. })));
-    assert!(!report.assessed());
-    assert!(report
-        .wheels
-        .iter()
-        .all(|w| w.flat.is_none() && w.out_of_round.is_none()));
-    assert_eq!(wheel_alarms(&report), Vec::<usize>::new());
-    // Checked against the strain, it is none of this train's axles (2 of 12 match where
-    // the message puts them), the pass is weighed on the strain's axles, and the flat
-    // wheel alone hammers.
-    let (est, report) = assessed(&fast, true);
-    assert!(
-        matches!(est.detector_faults[..], [DetectorFault::OtherTrain { .. }]),
-        "{:?}",
-        est.detector_faults
-    );
-    assert!(report.assessed(), "{:?}", report.flags);
-    assert_eq!(hammering(&report), [(10, Side::Left)]);
+    refused(assessed(&fast, false));
+    right(assessed(&fast, true), "OtherTrain");
     // A detector that times the axles right and gets the speed 1 % high gives the
-    // distances 1 % long too: the axles match, and the speed is wrong. Within the old 1 %
-    // tolerance, weighed on it, axle 6 was put 74 mm from where the strain puts it and
-    // six round wheels hammered. Now it is a wrong speed, and the strain's axles weigh.
-    let (est, report) = assessed(&message_speed_off(rec, 1.01, true), true);
-    assert!(
-        matches!(est.detector_faults[..], [DetectorFault::WrongSpeed { .. }]),
-        "{:?}",
-        est.detector_faults
-    );
-    assert_eq!(hammering(&report), [(10, Side::Left)]);
-    // Within the tolerance (0.25 % off), weighed on the message, only the flat wheel.
+    // distances 1 % long too: the axles match, and the speed is wrong. Weighed on as it
+    // is, axle 6 was put 74 mm from where the strain puts it (detector-mismatch) and six
+    // round wheels hammered, under the poor-fit limit. Checked, a wrong speed.
+    let off = message_speed_off(rec, 1.01, true);
+    refused(assessed(&off, false));
+    right(assessed(&off, true), "WrongSpeed");
+    // Within the wheel forces' tolerance (0.25 % off), weighed on the message.
     let (est, report) = assessed(&message_speed_off(rec, 1.0025, true), true);
-    assert!(est.detector_faults.is_empty(), "{:?}", est.detector_faults);
     assert_eq!(est.axle_source, railwim::estimate::AxleSource::Message);
-    assert_eq!(hammering(&report), [(10, Side::Left)]);
-    // A phantom axle 6 m behind the last, unchecked: its wheels carry no load and are not
-    // assessed (their dynamic ratio would be a ratio of noise) and raise no alarm; the
-    // train's own wheels are assessed.
+    right((est, report), "");
+    // A speed no train has: a wrong speed, and the strain's axles weigh.
+    let mut backwards = rec.clone();
+    backwards.train.speed_mps = -20.0;
+    (
+        backwards.train.axle_times_ns,
+        backwards.train.axle_speeds_mps,
+    ) = (None, None);
+    right(assessed(&backwards, true), "WrongSpeed");
+    // The flat wheel's axle left out: as it is, its strike and its load are the others';
+    // checked, the strain has the axle the message misses.
+    let short = without_axle(rec, 10);
+    refused(assessed(&short, false));
+    right(assessed(&short, true), "MissingAxle");
+    // A phantom axle 6 m behind the last: as it is, a loadless axle, and its wheels are
+    // not assessed on their own too (their dynamic ratio would be a ratio of noise).
     let mut phantom = rec.clone();
     let last = *phantom.train.axle_distances_m.last().unwrap();
     phantom.train.axle_distances_m.push(last + 6.0);
@@ -1103,13 +1151,10 @@ fn a_wrong_axle_message_gives_no_wheel_condition_and_checked_the_strain_s_axles_
         v.push(*v.last().unwrap());
     }
     phantom.train.detectors = None;
-    let (est, report) = assessed(&phantom, false);
+    let report = refused(assessed(&phantom, false));
     let ghosts: Vec<_> = report.wheels.iter().filter(|w| w.axle == 13).collect();
     println!("phantom wheels: {ghosts:?}");
     assert!(!ghosts.is_empty());
-    assert!(ghosts.iter().all(|w| !w.assessed() && w.flat.is_none()));
-    assert!(report.assessed(), "{:?}", report.flags);
-    assert_eq!(hammering(&report), [(10, Side::Left)], "{:?}", est.flags);
-    let alarms = wheel_alarms(&report);
-    assert!(alarms.iter().all(|&a| a == 10), "{alarms:?}");
+    assert!(ghosts.iter().all(|w| !w.assessed()));
+    right(assessed(&phantom, true), "PhantomAxle");
 }

@@ -8,9 +8,10 @@ use super::html::{escape, num, page, table, time, Nav};
 use crate::estimate::AxleSource;
 use crate::io::plot::pass::train_diagram;
 use crate::io::store::{PassSummary, StoredAlarm};
-use crate::pass::Direction;
+use crate::pass::{Direction, Side};
 use crate::station::alarms::Alarm;
 use crate::station::result::{PassResult, StatusMessage};
+use crate::station::wheels::WheelConditionReport;
 
 /// The station page: identity, Zenoh, the basis bank, the channels and the counters.
 pub fn station(status: &StatusMessage, counters: &[(String, u64)]) -> String {
@@ -320,6 +321,9 @@ pub fn pass(r: &PassResult, axle_limit_t: f64) -> String {
         );
         body.push_str(&axle_table(e));
         body.push_str(&vehicle_table(e));
+        if let Some(wc) = &r.wheel_condition {
+            body.push_str(&wheel_condition(wc, &r.alarms));
+        }
         let f = &e.fit;
         let _ = writeln!(
             body,
@@ -374,6 +378,77 @@ fn axle_table(e: &crate::estimate::PassEstimate) -> String {
         ],
         &rows,
     )
+}
+
+/// The wheels' condition at a wheel-condition site: what limits the pass's figures, then
+/// each wheel's indicators, the wheels with an alarm marked.
+fn wheel_condition(wc: &WheelConditionReport, alarms: &[Alarm]) -> String {
+    let alarmed: BTreeSet<(usize, Side)> = alarms.iter().filter_map(Alarm::wheel).collect();
+    let mut out = format!(
+        "<h2>Wheel condition</h2>\n<p>Watched over {:.2} m of track.</p>\n",
+        wc.zone_m
+    );
+    if !wc.flags.is_empty() {
+        let items: Vec<String> = wc
+            .flags
+            .iter()
+            .map(|f| format!("<li class=\"flag\">{}</li>", escape(&f.to_string())))
+            .collect();
+        let _ = writeln!(out, "<ul class=\"alarms\">{}</ul>", items.join(""));
+    }
+    let opt = |v: Option<String>| v.unwrap_or_else(|| "–".into());
+    let rows: Vec<Vec<String>> = wc
+        .wheels
+        .iter()
+        .map(|w| {
+            let mark = if alarmed.contains(&(w.axle, w.side)) {
+                "<span class=\"alarm\">alarm</span> "
+            } else {
+                ""
+            };
+            let flat = w.flat.map(|f| match f.beyond_map {
+                true => format!("≥ {:.0}", f.length_mm),
+                false => format!("{:.0} ± {:.0}", f.length_mm, f.length_u_mm),
+            });
+            let line = w
+                .out_of_round
+                .map(|o| format!("order {}, {:.2} kN", o.order, o.amplitude_n / 1e3));
+            let flags: Vec<String> = w.flags.iter().map(|f| escape(&f.to_string())).collect();
+            vec![
+                format!("{mark}{}", w.axle),
+                w.side.as_str().to_string(),
+                opt(w.vehicle.map(|v| v.to_string())),
+                format!("{:.1}", w.static_kn),
+                format!("{:.1}", w.peak_kn),
+                format!("{:.2}", w.dynamic_ratio),
+                format!("{:.1}", w.dynamic_rms_kn),
+                w.impacts.len().to_string(),
+                opt(w.repeat_m.map(|r| format!("{r:.2}"))),
+                opt(flat),
+                opt(line),
+                flags.join("; "),
+            ]
+        })
+        .collect();
+    out.push_str(&table(
+        "wheels",
+        &[
+            "Axle",
+            "Side",
+            "Vehicle",
+            "Static (kN)",
+            "Peak (kN)",
+            "Dynamic ratio",
+            "Dynamic RMS (kN)",
+            "Impacts",
+            "Repeat (m)",
+            "Flat (mm)",
+            "Out of round",
+            "Flags",
+        ],
+        &rows,
+    ));
+    out
 }
 
 fn vehicle_table(e: &crate::estimate::PassEstimate) -> String {

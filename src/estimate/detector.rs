@@ -170,11 +170,30 @@ pub fn compare(
         .collect();
     let v = found.message.speed_mps.max(f64::MIN_POSITIVE);
     let tol = check.match_tolerance_m / v;
+    // Both speeds of the first axle at the middle of the station (a braking train's
+    // message speed, at the detector, is not its speed there).
+    let vm = traj[0]
+        .time_past(x_ref, 0.0)
+        .map_or(msg.speed_mps, |t| traj[0].speed(t));
+    let vs = found.message.speed_mps;
+    let wrong_speed = (vm / vs - 1.0).abs() > check.speed_tolerance;
+    let enough = |m: &Matching| 2 * m.pairs >= strain.len().max(message.len());
+    let mut matching = match_in_order(&strain, &message, tol);
+    if wrong_speed && !enough(&matching) {
+        // A message whose speed alone is wrong puts each axle further from where it
+        // passes the further back it is: its axles at the strain's motion may all match.
+        if let Some(&first) = strain.first() {
+            let again = match_in_order(&strain, &at_motion(msg, found, first), tol);
+            if enough(&again) {
+                matching = again;
+            }
+        }
+    }
     let Matching {
         pairs,
         only_first: missing,
         only_second: phantom,
-    } = match_in_order(&strain, &message, tol);
+    } = matching;
     if 2 * pairs < strain.len().max(message.len()) {
         return Ok(vec![DetectorFault::OtherTrain {
             matched: pairs,
@@ -194,19 +213,32 @@ pub fn compare(
             .into_iter()
             .map(|j| DetectorFault::PhantomAxle { axle: j + 1 }),
     );
-    // Both speeds of the first axle at the middle of the station (a braking train's
-    // message speed, at the detector, is not its speed there).
-    let vm = traj[0]
-        .time_past(x_ref, 0.0)
-        .map_or(msg.speed_mps, |t| traj[0].speed(t));
-    let vs = found.message.speed_mps;
-    if (vm / vs - 1.0).abs() > check.speed_tolerance {
+    if wrong_speed {
         faults.push(DetectorFault::WrongSpeed {
             message_mps: vm,
             strain_mps: vs,
         });
     }
     Ok(faults)
+}
+
+/// When the message's axles reach the middle of the station at the strain's motion (its
+/// speed and acceleration, `found`), the first at `first` s: the message's distances
+/// taken as right and its speed as wrong.
+fn at_motion(msg: &TrainMessage, found: &DetectedAxles, first: f64) -> Vec<f64> {
+    let (v0, acc) = (found.message.speed_mps, found.acceleration_mps2);
+    msg.axle_distances_m
+        .iter()
+        .map(|&d| {
+            let dt = if acc.abs() < 1e-9 {
+                d / v0
+            } else {
+                // d = v0·dt + acc·dt²/2; no root: the train stopped short of it.
+                (-v0 + (v0 * v0 + 2.0 * acc * d).sqrt()) / acc
+            };
+            first + dt
+        })
+        .collect()
 }
 
 /// Weighs a pass on the axle list the evidence supports: the strain's when there is no

@@ -273,7 +273,7 @@ fn estimate_gives_the_wheel_forces_on_a_wheel_condition_chain_and_refuses_a_weig
     assert!(!err.contains("--check-detector"), "{err}");
     assert_eq!(
         json["estimate"]["detector_faults"][0]["fault"],
-        "other-train"
+        "wrong-speed"
     );
     assert!(json["wheel_condition"].get("flags").is_none(), "{json}");
     let hammering: Vec<(u64, &str)> = json["wheel_forces"]
@@ -1109,11 +1109,12 @@ fn a_wrong_axle_message_gives_no_wheel_condition_and_checked_the_strain_s_axles_
     };
     // The message's speed 5 % high, its axle distances kept: weighed on as it is, the fit
     // cannot follow the strain (residual 88 % of the signal: poor-fit), every wheel but
-    // one hammering. Checked, it is none of this train's axles (2 of 12 match where the
-    // message puts them), and the strain's axles weigh.
+    // one hammering. Checked, 2 of 12 axles match where the message puts them, but all
+    // at the strain's speed: a wrong speed (not another train), and the strain's axles
+    // weigh.
     let fast = message_speed_off(rec, 1.05, false);
     refused(assessed(&fast, false));
-    right(assessed(&fast, true), "OtherTrain");
+    right(assessed(&fast, true), "WrongSpeed");
     // A detector that times the axles right and gets the speed 1 % high gives the
     // distances 1 % long too: the axles match, and the speed is wrong. Weighed on as it
     // is, axle 6 was put 74 mm from where the strain puts it (detector-mismatch) and six

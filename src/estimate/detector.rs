@@ -172,9 +172,10 @@ pub fn compare(
     let tol = check.match_tolerance_m / v;
     // Both speeds of the first axle at the middle of the station (a braking train's
     // message speed, at the detector, is not its speed there).
-    let vm = traj[0]
-        .time_past(x_ref, 0.0)
-        .map_or(msg.speed_mps, |t| traj[0].speed(t));
+    let vm = traj
+        .first()
+        .and_then(|t| t.time_past(x_ref, 0.0).map(|s| t.speed(s)))
+        .unwrap_or(msg.speed_mps);
     let vs = found.message.speed_mps;
     let wrong_speed = (vm / vs - 1.0).abs() > check.speed_tolerance;
     let enough = |m: &Matching| 2 * m.pairs >= strain.len().max(message.len());

@@ -339,14 +339,13 @@ pub fn weigh_checked_on(
     }
     let (mut estimate, fits, found) = weighing.finish(bank, pass)?;
     estimate.detector_faults = faults;
-    let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
-    Ok(Checked {
-        estimate,
-        fits,
-        train: found.message,
-        wheels,
-        verified: true,
-    })
+    Ok(on_strain_axles(
+        bank,
+        pass,
+        config,
+        forces,
+        (estimate, fits, found),
+    ))
 }
 
 /// A pass weighed on the axles in its strain alone, whatever its message says (a pass
@@ -357,15 +356,27 @@ pub fn weigh_on_strain(
     config: &EstimatorConfig,
     forces: Option<&WheelForceSpec>,
 ) -> Result<Checked, EstimateError> {
-    let (mut estimate, fits, found) = weigh_from_strain(bank, pass, config)?;
+    let weighed = weigh_from_strain(bank, pass, config)?;
+    Ok(on_strain_axles(bank, pass, config, forces, weighed))
+}
+
+/// A pass weighed on the strain's axles (`weighed`: its estimate, fits and the axles),
+/// with `forces`, the wheels' force histories on them too.
+fn on_strain_axles(
+    bank: &BasisBank,
+    pass: &PassRecording,
+    config: &EstimatorConfig,
+    forces: Option<&WheelForceSpec>,
+    (mut estimate, fits, found): (PassEstimate, Vec<ChannelFit>, DetectedAxles),
+) -> Checked {
     let wheels = forces.map(|f| on_the_strain(bank, pass, config, f, &found, &mut estimate));
-    Ok(Checked {
+    Checked {
         estimate,
         fits,
         train: found.message,
         wheels,
         verified: true,
-    })
+    }
 }
 
 /// Every wheel's force history on the strain's axles `found` (the pass weighed on them
